@@ -1,0 +1,1 @@
+"""experiments: wires sims, ofjax and policies into runs, benchmarks and reports."""

@@ -1,0 +1,1 @@
+"""policies: low-level point-goal controllers (they never import ofjax or sims)."""
