@@ -1,0 +1,201 @@
+"""Simulated VLM and segmentation backends, computed in JAX from the simulator's ground truth.
+
+They live outside ``ofjax`` on purpose: the method only sees their answers (a probability per
+frontier label, a presence probability, target masks), exactly what a real VLM and an
+open-vocabulary segmenter would return, so the whole episode loop stays one compiled program.
+
+- ``oracle``: a frontier's probability grows with the geodesic progress it offers toward the
+  nearest goal view point (it knows where the goal is).
+- ``semantic``: the prior of the goal category given the type of the room that lies behind the
+  frontier, with calibrated logit noise (it knows what kind of room lies there, not where the
+  object is). The prior is the generator's own placement prior.
+- ``constant``: 0.5 for every frontier (pure exploration).
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from sims.generator import GROUPS, ROOM_PRIORS
+from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, House
+from sims.navgrid import distance_at
+
+VLM_KINDS = ("oracle", "semantic", "constant")
+
+# Categories a segmenter prompted with the key may return by mistake (look-alikes).
+LOOKALIKES = {
+    "chair": ("sofa", "desk"),
+    "bed": ("sofa",),
+    "plant": ("shelf",),
+    "toilet": ("sink", "bathtub"),
+    "tv_monitor": ("cabinet", "shelf"),
+    "sofa": ("bed", "chair"),
+}
+
+
+@functools.lru_cache(maxsize=1)
+def room_category_prior(samples: int = 64) -> np.ndarray:
+    """P(at least one instance of category c in a room of type r), (R_types, C) float32.
+
+    Derived from the generator itself: each furniture group of ``sims.generator.GROUPS`` is
+    sampled to learn which categories it yields, then 1 - prod(1 - p_group P(c | group)) over
+    a room type's groups (``ROOM_PRIORS``). This is what a well-calibrated VLM would believe about
+    room semantics (placement failures in small rooms make it slightly optimistic).
+    """
+    rng = np.random.default_rng(0)
+    yields = {}
+    for name, make in GROUPS.items():
+        counts = np.zeros(len(CATEGORIES))
+        for _ in range(samples):
+            for cat in {c for c, _ in make(rng)}:
+                counts[CATEGORIES.index(cat)] += 1
+        yields[name] = counts / samples
+    prior = np.zeros((len(ROOM_TYPES), len(CATEGORIES)), np.float64)
+    for r, room in enumerate(ROOM_TYPES):
+        absent = np.ones(len(CATEGORIES))
+        for group, p, _ in ROOM_PRIORS[room]:
+            absent *= 1.0 - p * yields[group]
+        prior[r] = 1.0 - absent
+    return prior.astype(np.float32)
+
+
+def lookalike_matrix() -> np.ndarray:
+    """(G_goal, C) bool: may the segmenter confuse goal g with category c."""
+    m = np.zeros((len(GOAL_CATEGORIES), len(CATEGORIES)), bool)
+    for g, goal in enumerate(GOAL_CATEGORIES):
+        for other in LOOKALIKES[goal]:
+            m[g, CATEGORIES.index(other)] = True
+    return m
+
+
+@struct.dataclass
+class EpisodeTruth:
+    """Ground truth a simulated backend may read, for one episode.
+
+    Attributes:
+      house: the episode's House (unbatched).
+      goal_field: (Hg, Wg) float32 geodesic distance to the nearest goal view point, m.
+      grid_origin: (2,) world (x, y) of the grid corner, m.
+      goal: () int32 goal category index (into CATEGORIES).
+    """
+
+    house: House
+    goal_field: jax.Array
+    grid_origin: jax.Array
+    goal: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class SimVLM:
+    """A simulated VLM answering the paper's two queries.
+
+    Attributes:
+      kind: one of ``VLM_KINDS``.
+      progress_scale: oracle's softness, m of geodesic progress per logit unit.
+      noise_logit: semantic's logit noise std (calibration noise).
+      lookahead: m beyond a frontier at which the semantic backend reads the room type.
+      presence_error: probability that the presence answer is flipped (all kinds).
+      presence_pixels: fraction of the image a goal instance must cover to count as present.
+      grid_res: m per cell of ``goal_field``.
+    """
+
+    kind: str = "oracle"
+    progress_scale: float = 0.5
+    noise_logit: float = 0.75
+    lookahead: float = 0.75
+    presence_error: float = 0.0
+    presence_pixels: float = 0.002
+    grid_res: float = 0.1
+
+    def __post_init__(self):
+        if self.kind not in VLM_KINDS:
+            raise ValueError(f"unknown VLM backend {self.kind!r}; choose one of {VLM_KINDS}")
+
+    def frontier_probs(self, key, truth: EpisodeTruth, robot_xy, pos, heading, valid):
+        """Probability per frontier slot that moving there leads to the goal.
+
+        Args: key PRNG key; robot_xy (2,); pos (K, 3); heading (K,) rad; valid (K,) bool.
+        Returns: (K,) float32 in [0, 1], 0.5 on invalid slots (the paper's "unseen" value).
+        """
+        if self.kind == "constant":
+            p = jnp.full(pos.shape[:1], 0.5)
+        elif self.kind == "oracle":
+            at = lambda xy: distance_at(truth.goal_field, xy, truth.grid_origin, self.grid_res)
+            d_robot = at(robot_xy)
+            d_front = jax.vmap(at)(pos[:, :2])
+            progress = jnp.where(jnp.isfinite(d_front), d_robot - d_front, -10.0)
+            p = jax.nn.sigmoid(progress / self.progress_scale)
+        else:
+            ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+            room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
+            prior = jnp.asarray(room_category_prior())[truth.house.room_type[room], truth.goal]
+            logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
+            noise = self.noise_logit * jax.random.normal(key, logit.shape)
+            p = jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)
+        return jnp.where(valid, p, 0.5).astype(jnp.float32)
+
+    def presence(self, key, truth: EpisodeTruth, inst, depth):
+        """Probability that a goal instance is in view within 5 m (the verification query).
+
+        Args: inst (H, W) int32 instance ids; depth (H, W) m.
+        Returns: () float32, near 1 when present, near 0 when absent.
+        """
+        cat = instance_categories(truth.house)[inst]
+        hit = (cat == truth.goal) & (depth > 0.0) & (depth <= 5.0)
+        present = jnp.mean(hit) >= self.presence_pixels
+        flip = jax.random.uniform(key) < self.presence_error
+        return jnp.where(present != flip, 0.95, 0.05).astype(jnp.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class SimSegmenter:
+    """An open-vocabulary segmenter (image + goal text -> instance masks) from the semantic channel.
+
+    Noise model: each visible goal instance is missed with ``p_miss`` per frame; each visible
+    look-alike instance is returned as the goal with ``p_confuse`` per frame, so false
+    positives reach the VLM verification step.
+
+    Attributes:
+      max_masks: M, masks per frame (label image values 1..M).
+      p_miss, p_confuse: per-frame, per-instance probabilities.
+    """
+
+    max_masks: int = 4
+    p_miss: float = 0.1
+    p_confuse: float = 0.02
+
+    def __call__(self, key, truth: EpisodeTruth, inst):
+        """Label image of target masks: (H, W) int32, 0 = background, m in 1..M = mask m."""
+        house = truth.house
+        n_obj = house.obj_category.shape[0]
+        visible = jnp.zeros(n_obj + 1, bool).at[inst].set(True)[1:] & house.obj_valid
+        is_goal = house.obj_category == truth.goal
+        looks = jnp.asarray(lookalike_matrix())[jnp.minimum(truth.goal, len(GOAL_CATEGORIES) - 1)]
+        looks = looks[house.obj_category]
+        k_miss, k_conf = jax.random.split(key)
+        keep = jax.random.uniform(k_miss, (n_obj,)) >= self.p_miss
+        conf = jax.random.uniform(k_conf, (n_obj,)) < self.p_confuse
+        detected = visible & ((is_goal & keep) | (looks & conf))
+        rank = jnp.cumsum(detected) * detected  # 1..n for detected objects, 0 otherwise
+        rank = jnp.where(rank <= self.max_masks, rank, 0)
+        table = jnp.concatenate([jnp.zeros(1, jnp.int32), rank.astype(jnp.int32)])
+        return table[inst]
+
+
+def instance_categories(house: House):
+    """(O + 1,) int32 category of each instance id, -1 for id 0 (structure)."""
+    return jnp.concatenate([jnp.full(1, -1, jnp.int32),
+                            jnp.where(house.obj_valid, house.obj_category, -1).astype(jnp.int32)])
+
+
+def room_at(house: House, xy):
+    """Index of the valid room whose rectangle holds ``xy`` (2,), -1 outside every room."""
+    r = house.room_rect
+    inside = (house.room_valid & (xy[0] >= r[:, 0]) & (xy[0] <= r[:, 2])
+              & (xy[1] >= r[:, 1]) & (xy[1] <= r[:, 3]))
+    return jnp.where(inside.any(), jnp.argmax(inside), -1)

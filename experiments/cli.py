@@ -1,0 +1,144 @@
+"""The `ofjax` command: run evaluations, export and render worlds, benchmark the simulator."""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from experiments.backends import VLM_KINDS
+
+
+class UsageError(Exception):
+    """Bad user input: reported as one line and exit status 2, never as a traceback."""
+
+
+def parse_resolution(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"bad resolution {text!r}: expected WxH, e.g. 160x120") from None
+    if not (16 <= w <= 4096 and 16 <= h <= 4096):
+        raise UsageError(f"bad resolution {text!r}: width and height must be in [16, 4096]")
+    return w, h
+
+
+def parse_pose(text: str) -> tuple[float, float, float]:
+    try:
+        x, y, yaw = (float(v) for v in text.split(","))
+    except ValueError:
+        raise UsageError(f"bad pose {text!r}: expected X,Y,YAW (m, m, rad)") from None
+    return x, y, yaw
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="ofjax", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="evaluate OpenFrontier on procedural houses")
+    run.add_argument("--episodes", type=_positive, default=16)
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--out", default="runs/default")
+    run.add_argument("--vlm", choices=VLM_KINDS, default="oracle")
+    run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
+    run.add_argument("--split", default="hm3d-like")
+    run.add_argument("--categories", default="", help="comma-separated goal categories")
+    run.add_argument("--batch", type=_positive, default=None,
+                     help="episodes per device batch (default: all at once, at most 1024)")
+    run.add_argument("--max-steps", type=_positive, default=500)
+    run.add_argument("--plots", type=int, default=4, help="trajectory pictures to write")
+    run.add_argument("--no-progress", action="store_true")
+
+    world = sub.add_parser("world", help="export or render one procedural house")
+    wsub = world.add_subparsers(dest="world_command", required=True)
+    exp = wsub.add_parser("export", help="scene.xml, world.json, navgrid.npz, episodes")
+    exp.add_argument("--seed", type=int, required=True)
+    exp.add_argument("--out", required=True)
+    exp.add_argument("--split", default="hm3d-like",
+                     help="the house is house 0 of (split, seed), as in `ofjax run`")
+    ren = wsub.add_parser("render", help="depth.npy, rgb.png, semantic.npy at a pose")
+    ren.add_argument("--seed", type=int, required=True)
+    ren.add_argument("--pose", required=True, help="X,Y,YAW in the MuJoCo frame (m, m, rad)")
+    ren.add_argument("--out", required=True)
+    ren.add_argument("--resolution", default="640x480")
+    ren.add_argument("--hfov", type=float, default=79.0)
+    ren.add_argument("--split", default="hm3d-like")
+
+    bench = sub.add_parser("bench", help="throughput benchmarks")
+    bsub = bench.add_subparsers(dest="bench_command", required=True)
+    sim = bsub.add_parser("sim", help="env-steps/s and rays/s across batch sizes")
+    sim.add_argument("--batch-sizes", default="1,4,16")
+    sim.add_argument("--resolution", default="160x120")
+    sim.add_argument("--repeats", type=_positive, default=5)
+    sim.add_argument("--no-reference", action="store_true")
+    return p
+
+
+def _cmd_run(args):
+    from experiments import runner
+
+    width, height = parse_resolution(args.resolution)
+    categories = tuple(c for c in args.categories.split(",") if c)
+    try:
+        cfg = runner.RunConfig(episodes=args.episodes, seed=args.seed, out=args.out,
+                               vlm=args.vlm, width=width, height=height, split=args.split,
+                               categories=categories, batch=args.batch,
+                               max_steps=args.max_steps, plots=args.plots,
+                               progress=not args.no_progress)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    runner.run(cfg)
+
+
+def _cmd_world(args):
+    if args.world_command == "export":
+        from sims.export import export_world
+        for path in export_world(args.seed, args.out, split=args.split).values():
+            print(path)
+        return
+    from experiments.world_render import render_to_files
+    width, height = parse_resolution(args.resolution)
+    if not 1.0 <= args.hfov <= 170.0:
+        raise UsageError(f"bad --hfov {args.hfov}: expected degrees in [1, 170]")
+    for path in render_to_files(args.seed, parse_pose(args.pose), args.out, width, height,
+                                args.hfov, split=args.split):
+        print(path)
+
+
+def _cmd_bench(args):
+    from experiments import bench_sim
+    try:
+        sizes = tuple(int(v) for v in args.batch_sizes.split(","))
+    except ValueError:
+        raise UsageError(f"bad --batch-sizes {args.batch_sizes!r}: expected e.g. 1,16,256")
+    width, height = parse_resolution(args.resolution)
+    bench_sim.print_table(bench_sim.bench_sim(sizes, width, height, args.repeats,
+                                              with_reference=not args.no_reference))
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench}
+    try:
+        handlers[args.command](args)
+    except UsageError as e:
+        print(f"ofjax: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ofjax: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    sys.exit(main())

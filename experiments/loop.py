@@ -1,0 +1,194 @@
+"""The whole OpenFrontier episode loop as one compiled program.
+
+Physics (MJX), sensors, detection every keyframe, simulated VLM and segmenter answers, the
+frontier manager, the point-goal controller and habitat metrics all run inside `lax.scan` on the
+device; the host only launches chunks of steps and sees finished episodes. Written for ONE
+episode and vmapped over episodes (and, if wanted, over a grid of manager parameters).
+
+One chunk = `chunk_keyframes` keyframe intervals of `keyframe_interval` steps: the keyframe step
+(detection + set-of-marks query) is a different trace from the other steps, so no step computes
+a detection it would throw away.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from experiments.backends import EpisodeTruth, SimSegmenter, SimVLM
+from ofjax import agent as ofa
+from ofjax.manager import ManagerParams
+from policies import mapping_planner as planner
+from sims import metrics as nav_metrics
+from sims import world as sim_world
+from sims.navgrid import distance_at
+from sims.render import Camera, camera_pose, intrinsics, render
+
+STOP = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static settings of the episode loop (shapes, loop lengths, backends).
+
+    Attributes:
+      camera: sensor settings (resolution, HFOV, range).
+      agent: OpenFrontier agent settings (keyframe interval = the paper's 6 steps).
+      planner: point-goal controller settings.
+      vlm, segmenter: simulated backends.
+      max_steps: habitat's episode step limit (500).
+      success_distance: habitat ObjectNav success distance (0.1 m).
+      grid_res: m per cell of the DistanceToGoal field.
+      chunk_keyframes: keyframe intervals per compiled chunk (the host's progress granularity).
+    """
+
+    camera: Camera = Camera()
+    agent: ofa.AgentConfig = ofa.AgentConfig()
+    planner: planner.PlannerConfig = planner.PlannerConfig()
+    vlm: SimVLM = SimVLM()
+    segmenter: SimSegmenter = SimSegmenter()
+    max_steps: int = 500
+    success_distance: float = 0.1
+    grid_res: float = 0.1
+    chunk_keyframes: int = 10
+
+    @property
+    def chunk_steps(self) -> int:
+        return self.chunk_keyframes * self.agent.keyframe_interval
+
+    @property
+    def num_chunks(self) -> int:
+        return -(-self.max_steps // self.chunk_steps)
+
+
+@struct.dataclass
+class EpisodeState:
+    """One episode's loop state.
+
+    Attributes:
+      pose: (3,) agent [x, y, yaw] (m, m, rad).
+      t: () int32 actions taken.
+      done: () bool episode over (STOP called or step limit).
+      agent: the OpenFrontier agent state.
+      ctrl: the point-goal controller state.
+      arrived, unreachable: () bool flags of the controller's last step.
+      metrics: habitat metric accumulators.
+      paper_success: () bool STOP within 1 m of a visible goal instance (paper's variant).
+      collisions: () int32 blocked forward steps.
+      key: PRNG key of the episode's simulated-backend noise.
+    """
+
+    pose: jax.Array
+    t: jax.Array
+    done: jax.Array
+    agent: ofa.AgentState
+    ctrl: planner.PlannerState
+    arrived: jax.Array
+    unreachable: jax.Array
+    metrics: nav_metrics.NavMetrics
+    paper_success: jax.Array
+    collisions: jax.Array
+    key: jax.Array
+
+
+def _where(cond, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
+
+
+def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState:
+    """Initial state of one episode starting at ``start_pose`` (3,)."""
+    d0 = distance_at(truth.goal_field, start_pose[:2], truth.grid_origin, cfg.grid_res)
+    return EpisodeState(
+        pose=start_pose.astype(jnp.float32), t=jnp.int32(0), done=jnp.bool_(False),
+        agent=ofa.init(cfg.agent), ctrl=planner.init(start_pose, cfg.planner),
+        arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
+        metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
+        collisions=jnp.int32(0), key=key)
+
+
+def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams, keyframe: bool,
+         cfg: LoopConfig) -> EpisodeState:
+    """One agent step: observe, think, act, score. A finished episode stays as it is."""
+    cam = cfg.camera
+    K = jnp.asarray(intrinsics(cam))
+    T_wc = camera_pose(s.pose, cam)
+    frame = render(truth.house, s.pose, cam)
+    key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
+
+    if keyframe:
+        fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
+        probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
+    else:
+        fr = ofa.no_frontiers(cfg.agent)
+        probs = jnp.full(fr.gain.shape, 0.5)
+    labels = cfg.segmenter(k_seg, truth, frame.inst)
+    presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
+    agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, keyframe, labels,
+                                presence, s.arrived, s.unreachable, cfg.agent, params)
+
+    ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
+    goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
+    ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
+    stop = ofa.wants_stop(agent_state)
+    action = jnp.where(stop, STOP, action)
+
+    pose, blocked = sim_world.step_pose(model, s.pose, action)
+    dtg = distance_at(truth.goal_field, pose[:2], truth.grid_origin, cfg.grid_res)
+    metrics = nav_metrics.update(s.metrics, pose[:2], dtg, stop)
+    house = truth.house
+    visible = jnp.zeros(house.obj_valid.shape[0] + 1, bool).at[frame.inst].set(True)[1:]
+    goal_mask = house.obj_valid & (house.obj_category == truth.goal)
+    paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb, goal_mask, visible)
+    t = s.t + 1
+    new = EpisodeState(
+        pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,
+        arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
+        paper_success=jnp.asarray(paper, bool),
+        collisions=s.collisions + blocked.astype(jnp.int32), key=key)
+    return _where(s.done, s, new)
+
+
+def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
+              cfg: LoopConfig):
+    """``cfg.chunk_steps`` steps of one episode; returns (state, poses (chunk_steps, 3))."""
+    interval = cfg.agent.keyframe_interval
+
+    def one(s, keyframe):
+        s = step(model, truth, s, params, keyframe, cfg)
+        return s, s.pose
+
+    def interval_body(s, _):
+        s, first = one(s, True)
+        s, rest = jax.lax.scan(lambda c, _: one(c, False), s, None, length=interval - 1)
+        return s, jnp.concatenate([first[None], rest])
+
+    s, poses = jax.lax.scan(interval_body, s, None, length=cfg.chunk_keyframes)
+    return s, poses.reshape(-1, 3)
+
+
+def batched(model_axes, cfg: LoopConfig, params_axis=None):
+    """jit(vmap) of reset and run_chunk over episodes.
+
+    Args:
+      model_axes: in_axes pytree of the batched mjx.Model (from ``World.batched_model``).
+      params_axis: None to share ManagerParams across episodes, 0 for one set per episode.
+    Returns:
+      (reset_fn(truth, start_pose, key), chunk_fn(model, truth, state, params)).
+    """
+    reset_fn = jax.jit(jax.vmap(lambda tr, p, k: reset(tr, p, k, cfg)))
+    chunk_fn = jax.jit(jax.vmap(lambda m, tr, s, pa: run_chunk(m, tr, s, pa, cfg),
+                                in_axes=(model_axes, 0, 0, params_axis)))
+    return reset_fn, chunk_fn
+
+
+def finalize(s: EpisodeState, cfg: LoopConfig) -> dict:
+    """Per-episode habitat metrics and loop counters (vmap over episodes)."""
+    out = nav_metrics.finalize(s.metrics, cfg.success_distance)
+    m = s.agent.manager
+    out.update(
+        paper_success=s.paper_success.astype(jnp.float32), called_stop=s.metrics.called_stop,
+        has_target=m.has_target, failure=m.failure, collisions=s.collisions,
+        vlm_queries=s.agent.som_queries + m.vlm_presence_queries)
+    return out

@@ -1,0 +1,90 @@
+"""Per-episode records, the run summary and the closing table (host side, plain Python)."""
+from __future__ import annotations
+
+import collections
+import json
+
+import numpy as np
+
+FAILURE_MODES = ("success", "max_steps", "false_positive", "stuck", "no_frontiers")
+STUCK_WINDOW = 100  # steps: a timed-out agent that moved less than STUCK_RADIUS in them is stuck
+STUCK_RADIUS = 1.0  # m
+
+
+def failure_mode(success: bool, called_stop: bool, has_target: bool, no_frontiers: bool,
+                 poses: np.ndarray) -> str:
+    """Why an episode ended, one of FAILURE_MODES.
+
+    - success: habitat success.
+    - no_frontiers: the manager ran out of frontiers after its emergency rotations.
+    - false_positive: STOP at a target the VLM confirmed, but not a goal view point.
+    - stuck: the step limit came while the agent had moved < 1 m in its last 100 steps.
+    - max_steps: the step limit came otherwise.
+    """
+    if success:
+        return "success"
+    if no_frontiers:
+        return "no_frontiers"
+    if called_stop:
+        return "false_positive" if has_target else "no_frontiers"
+    window = poses[-STUCK_WINDOW - 1:, :2]
+    if len(window) > STUCK_WINDOW and np.linalg.norm(window[-1] - window[0]) < STUCK_RADIUS:
+        return "stuck"
+    return "max_steps"
+
+
+def summarize(records: list[dict], wall_seconds: float, agent_steps: int, device: str,
+              excluded: int) -> dict:
+    """The run's summary.json content."""
+    def mean(key, rows):
+        return float(np.mean([r[key] for r in rows])) if rows else float("nan")
+
+    by_cat = collections.defaultdict(list)
+    for r in records:
+        by_cat[r["object_category"]].append(r)
+    modes = collections.Counter(r["failure_mode"] for r in records)
+    return {
+        "episodes": len(records),
+        "excluded_infeasible": excluded,
+        "success_rate": mean("success", records),
+        "spl": mean("spl", records),
+        "soft_spl": mean("soft_spl", records),
+        "distance_to_goal": mean("distance_to_goal", records),
+        "paper_success_rate": mean("paper_success", records),
+        "per_category": {c: {"episodes": len(rows), "success_rate": mean("success", rows),
+                             "spl": mean("spl", rows), "soft_spl": mean("soft_spl", rows),
+                             "distance_to_goal": mean("distance_to_goal", rows)}
+                         for c, rows in sorted(by_cat.items())},
+        "failure_modes": {m: modes.get(m, 0) for m in FAILURE_MODES},
+        "vlm_queries": int(sum(r["vlm_queries"] for r in records)),
+        "wall_seconds": wall_seconds,
+        "agent_steps": agent_steps,
+        "agent_steps_per_second": agent_steps / wall_seconds if wall_seconds > 0 else 0.0,
+        "device": device,
+    }
+
+
+def table(summary: dict) -> str:
+    """The closing table: overall, per category, failure modes."""
+    lines = [f"{'':14s} {'episodes':>8s} {'SR':>6s} {'SPL':>6s} {'SoftSPL':>7s} {'DTG':>6s}"]
+
+    def row(name, n, s):
+        lines.append(f"{name:14s} {n:8d} {s['success_rate']:6.3f} {s['spl']:6.3f} "
+                     f"{s['soft_spl']:7.3f} {s['distance_to_goal']:6.2f}")
+
+    row("all", summary["episodes"], summary)
+    for cat, s in summary["per_category"].items():
+        row(cat, s["episodes"], s)
+    lines.append("failure modes: " + ", ".join(f"{m} {n}" for m, n in
+                                               summary["failure_modes"].items()))
+    lines.append(f"paper-variant SR {summary['paper_success_rate']:.3f}; "
+                 f"{summary['excluded_infeasible']} infeasible episodes excluded; "
+                 f"{summary['agent_steps_per_second']:.0f} agent-steps/s on "
+                 f"{summary['device']} ({summary['wall_seconds']:.1f} s)")
+    return "\n".join(lines)
+
+
+def write_jsonl(path, records: list[dict]):
+    with open(path, "w") as f:
+        for r in records:
+            f.write(json.dumps(r, sort_keys=True) + "\n")

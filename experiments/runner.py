@@ -1,0 +1,218 @@
+"""`ofjax run`: episodes -> batched compiled loop -> results.jsonl, summary.json, pictures."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from experiments import loop, plots, report
+from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
+from ofjax.manager import default_params
+from sims import episodes as ep_lib
+from sims.house import GOAL_CATEGORIES
+from sims.render import Camera
+from sims.world import World
+
+MAX_BATCH = 1024
+FAILURE_CODE_NO_FRONTIERS = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    """One evaluation run (the CLI's flags). Validated on construction (ValueError)."""
+
+    episodes: int = 16
+    seed: int = 0
+    out: str = "runs/default"
+    vlm: str = "oracle"
+    width: int = 160
+    height: int = 120
+    split: str = "hm3d-like"
+    categories: tuple = ()
+    batch: int | None = None
+    max_steps: int = 500
+    plots: int = 4
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.vlm not in VLM_KINDS:
+            raise ValueError(f"unknown --vlm {self.vlm!r}; choose one of {', '.join(VLM_KINDS)}")
+        bad = [c for c in self.categories if c not in GOAL_CATEGORIES]
+        if bad:
+            raise ValueError(f"unknown category {bad[0]!r}; goal categories are "
+                             f"{', '.join(GOAL_CATEGORIES)}")
+        if self.episodes <= 0 or self.max_steps <= 0:
+            raise ValueError("--episodes and --max-steps must be positive")
+
+    def loop_config(self) -> loop.LoopConfig:
+        return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
+                               vlm=SimVLM(kind=self.vlm), max_steps=self.max_steps)
+
+
+def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
+    """The first ``cfg.episodes`` feasible episodes of the split (in house order) whose category
+    is wanted. Returns (Episodes of the houses drawn, chosen row indices, infeasible count)."""
+    wanted = {GOAL_CATEGORIES.index(c) for c in cfg.categories} or set(range(len(GOAL_CATEGORIES)))
+    per_round = max(1, -(-cfg.episodes // ep_cfg.episodes_per_house))
+    houses, rows, excluded, start = [], [], 0, 0
+    while len(rows) < cfg.episodes:
+        if start > 50 * per_round + 1000:
+            raise ValueError("could not find enough feasible episodes for these categories")
+        eps = ep_lib.make_episodes(cfg.split, cfg.seed, range(start, start + per_round), ep_cfg)
+        for i in range(len(eps.feasible)):
+            if len(rows) >= cfg.episodes:
+                break
+            if not eps.feasible[i]:
+                excluded += 1
+            elif eps.category[i] in wanted:
+                rows.append((len(houses), i))
+        houses.append(eps)
+        start += per_round
+    return houses, rows, excluded
+
+
+def episode_inputs(chunks, rows):
+    """Per-episode device inputs: (EpisodeTruth batch, start poses (N, 3), metadata list)."""
+    def take(field):
+        return np.stack([getattr(chunks[c], field)[chunks[c].house_index[i]] for c, i in rows])
+    house = jax.tree.map(lambda *xs: np.stack(xs), *[
+        jax.tree.map(lambda v, c=c, i=i: v[chunks[c].house_index[i]], chunks[c].houses)
+        for c, i in rows])
+    cat = np.array([chunks[c].category[i] for c, i in rows], np.int32)
+    fields = take("goal_fields")[np.arange(len(rows)), cat]
+    truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2],
+                         goal=cat)
+    start = np.stack([chunks[c].start_pose[i] for c, i in rows])
+    meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
+                 object_category=chunks[c].goal_text[i],
+                 geodesic_distance=float(chunks[c].d0[i])) for c, i in rows]
+    return truth, start, meta
+
+
+def _slice(tree, lo, hi, pad_to):
+    """Rows lo:hi of every leaf, padded with copies of the last row up to ``pad_to`` rows (so
+    the last batch reuses the compiled program)."""
+    def one(v):
+        part = v[lo:hi]
+        pad = pad_to - part.shape[0]
+        return np.concatenate([part, np.repeat(part[-1:], pad, 0)]) if pad else part
+    return jax.tree.map(one, tree)
+
+
+def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
+    """Runs all episodes in device batches. Returns (final metrics dict of (N,) arrays,
+    poses (N, T + 1, 3), manager states (N, ...), loop seconds, compile seconds)."""
+    lcfg = cfg.loop_config()
+    n = start.shape[0]
+    bsz = min(cfg.batch or MAX_BATCH, n)
+    world = World()
+    params = default_params()
+    outs, trajs, mgrs = [], [], []
+    loop_s = compile_s = 0.0
+    bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
+               smoothing=0.0)
+    compiled = None
+    for lo in range(0, n, bsz):
+        hi = min(lo + bsz, n)
+        tr = _slice(truth, lo, hi, bsz)
+        model, axes = world.batched_model(tr.house)
+        reset_fn, chunk_fn = loop.batched(axes, lcfg)
+        s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
+        if compiled is None:
+            t0 = time.perf_counter()
+            compiled = chunk_fn.lower(model, tr, s, params).compile()
+            compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        poses = [np.asarray(s.pose)[:, None]]
+        done_steps = 0
+        for _ in range(lcfg.num_chunks):
+            s, p = compiled(model, tr, s, params)
+            poses.append(np.asarray(p))
+            steps = int(np.minimum(np.asarray(s.t[: hi - lo]), cfg.max_steps).sum())
+            bar.update(steps - done_steps)
+            done_steps = steps
+            if bool(np.asarray(s.done).all()):
+                break
+        jax.block_until_ready(s)
+        loop_s += time.perf_counter() - t0
+        bar.update((hi - lo) * cfg.max_steps - done_steps)
+        fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
+        outs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin))
+        trajs.append(np.concatenate(poses, 1)[: hi - lo])
+        mgrs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
+    bar.close()
+    cat = lambda xs: jax.tree.map(lambda *v: np.concatenate(v), *xs)  # noqa: E731
+    return cat(outs), cat(trajs), cat(mgrs), loop_s, compile_s
+
+
+def records(fin, trajs, meta) -> list[dict]:
+    """One results.jsonl row per episode."""
+    rows = []
+    for i, m in enumerate(meta):
+        steps = int(fin["num_steps"][i])
+        poses = trajs[i][: steps + 1]
+        success = bool(fin["success"][i] > 0.5)
+        rows.append(dict(
+            **m, success=int(success), spl=float(fin["spl"][i]),
+            soft_spl=float(fin["soft_spl"][i]),
+            distance_to_goal=float(fin["distance_to_goal"][i]),
+            path_length=float(fin["path_length"][i]), num_steps=steps,
+            paper_success=int(fin["paper_success"][i] > 0.5),
+            collisions=int(fin["collisions"][i]), vlm_queries=int(fin["vlm_queries"][i]),
+            failure_mode=report.failure_mode(
+                success, bool(fin["called_stop"][i]), bool(fin["has_target"][i]),
+                int(fin["failure"][i]) == FAILURE_CODE_NO_FRONTIERS, poses)))
+    return rows
+
+
+def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
+    os.makedirs(os.path.join(out_dir, "trajectories"), exist_ok=True)
+    res = ep_lib.EpisodeConfig().nav.resolution
+    for i in range(min(count, len(rows))):
+        house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
+        m = jax.tree.map(lambda v: v[i], mgrs)
+        r = rows[i]
+        title = (f"episode {r['episode_id']} {r['scene_id']} goal={r['object_category']} "
+                 f"success={r['success']} SPL={r['spl']:.2f} ({r['failure_mode']})")
+        img = plots.draw_episode(
+            house, trajs[i][: r["num_steps"] + 1], int(truth.goal[i]),
+            np.asarray(truth.goal_field[i]) == 0.0, np.asarray(truth.grid_origin[i]), res,
+            frontiers=m.pos[m.valid], cleared=m.cleared_pos[m.cleared_valid],
+            target=m.target if m.has_target else None, title=title)
+        cv2.imwrite(os.path.join(out_dir, "trajectories", f"episode_{i:04d}.png"), img)
+
+
+def run(cfg: RunConfig) -> dict:
+    """Evaluates ``cfg.episodes`` episodes and writes the run folder. Returns the summary."""
+    t_start = time.perf_counter()
+    chunks, rows, excluded = select_episodes(cfg, ep_lib.EpisodeConfig())
+    truth, start, meta = episode_inputs(chunks, rows)
+    keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
+        jnp.arange(len(rows))))
+    fin, trajs, mgrs, loop_s, compile_s = run_batches(truth, start, keys, cfg, cfg.progress)
+    rows_out = records(fin, trajs, meta)
+    os.makedirs(cfg.out, exist_ok=True)
+    report.write_jsonl(os.path.join(cfg.out, "results.jsonl"), rows_out)
+    agent_steps = int(sum(r["num_steps"] for r in rows_out))
+    summary = report.summarize(rows_out, time.perf_counter() - t_start, agent_steps,
+                               jax.devices()[0].device_kind, excluded)
+    summary["loop_seconds"] = loop_s
+    summary["compile_seconds"] = compile_s
+    summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
+    with open(os.path.join(cfg.out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=1, sort_keys=True)
+    resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(cfg.loop_config()),
+                    manager_params={k: np.asarray(v).item() for k, v in
+                                    dataclasses.asdict(default_params()).items()})
+    with open(os.path.join(cfg.out, "config.json"), "w") as f:
+        json.dump(resolved, f, indent=1, sort_keys=True, default=str)
+    write_plots(cfg.out, truth, trajs, mgrs, rows_out, cfg.plots)
+    print(report.table(summary))
+    return summary

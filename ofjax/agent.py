@@ -1,0 +1,114 @@
+"""The OpenFrontier agent for one episode: perception, VLM answers and the frontier manager.
+
+The agent is split at the two places where a VLM is asked something, so that the caller decides
+how the asking happens (a simulated backend inside one compiled loop, or an asynchronous server):
+
+  frontiers = perceive(obs, state, cfg, params)            # every keyframe (6 steps)
+  probs     = VLM(set-of-marks image of frontiers, goal)   # caller
+  masks     = segmenter(rgb, goal)                          # caller
+  presence  = VLM(rgb, goal)                                # caller (used only when verifying)
+  state     = update(state, obs, frontiers, probs, masks, presence, controller flags, ...)
+  goal      = goal(state, pose) -> point-goal controller
+
+Only RGB-D, the camera pose T_wc and the intrinsics K come in, as on a robot.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from ofjax import manager as mgr
+from ofjax.camera import yaw_of
+from ofjax.frontiers import FrontierConfig, Frontiers, detect
+from ofjax.targets import mask_centroids
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Static agent settings.
+
+    Attributes:
+      frontier: detector settings (K = 11 slots).
+      manager: frontier / cleared / object slot capacities.
+      keyframe_interval: steps between detections and VLM reasoning (paper: 6).
+      max_masks: M, target masks per frame from the segmenter.
+      min_mask_pixels: smaller masks are ignored (too few depth points for a centroid).
+    """
+
+    frontier: FrontierConfig = FrontierConfig()
+    manager: mgr.ManagerConfig = mgr.ManagerConfig()
+    keyframe_interval: int = 6
+    max_masks: int = 4
+    min_mask_pixels: int = 4
+
+
+@struct.dataclass
+class AgentState:
+    """Attributes: manager (ManagerState); som_queries () int32 set-of-marks queries asked."""
+
+    manager: mgr.ManagerState
+    som_queries: jax.Array
+
+
+def init(cfg: AgentConfig) -> AgentState:
+    return AgentState(manager=mgr.init_state(cfg.manager), som_queries=jnp.int32(0))
+
+
+def robot_pose(T_wc):
+    """(3,) [x, y, yaw] of the robot under a level camera at T_wc."""
+    return jnp.stack([T_wc[0, 3], T_wc[1, 3], yaw_of(T_wc)])
+
+
+def perceive(rgb, depth, T_wc, K, state: AgentState, cfg: AgentConfig,
+             params: mgr.ManagerParams) -> Frontiers:
+    """Visual frontiers of a keyframe, filtered with the current (possibly relaxed) g_min."""
+    return detect(rgb, depth, T_wc, K, cfg.frontier, params.g_min * state.manager.g_min_scale)
+
+
+def no_frontiers(cfg: AgentConfig) -> Frontiers:
+    """An all-invalid frontier set, the proposals of a step that is not a keyframe."""
+    k = cfg.frontier.max_clusters
+    z = jnp.zeros((k,), jnp.float32)
+    return Frontiers(pix=jnp.zeros((k, 2)), pos=jnp.zeros((k, 3)), heading=z, gain=z,
+                     valid=jnp.zeros((k,), bool))
+
+
+def update(state: AgentState, T_wc, K, depth, frontiers: Frontiers, probs, keyframe,
+           labels, presence_p, arrived, unreachable, cfg: AgentConfig,
+           params: mgr.ManagerParams):
+    """One agent step of Algorithm 1 after the observation at T_wc.
+
+    Args:
+      frontiers, probs: this step's proposals and their VLM probabilities (K,) (ignored unless
+        ``keyframe``).
+      labels: (H, W) int32 target mask labels from the segmenter (0 = none).
+      presence_p: () VLM presence probability on the current view (used only when verifying).
+      arrived, unreachable: () bool flags of the controller's last step.
+    Returns:
+      (state, ok): ok is False when no frontier could be selected this step.
+    """
+    obj_pos, obj_valid = mask_centroids(labels, depth, T_wc, K, cfg.max_masks,
+                                        cfg.min_mask_pixels)
+    keyframe = jnp.asarray(keyframe, bool)
+    inputs = mgr.StepInputs(
+        robot_pose=robot_pose(T_wc), keyframe=keyframe, prop_pos=frontiers.pos,
+        prop_heading=frontiers.heading, prop_gain=frontiers.gain, prop_prob=probs,
+        prop_valid=frontiers.valid & keyframe, obj_pos=obj_pos, obj_valid=obj_valid,
+        presence_p=presence_p, arrived=arrived, unreachable=unreachable)
+    live = ~state.manager.done
+    m, ok = mgr.manager_step(state.manager, inputs, params)
+    asked = live & keyframe & frontiers.valid.any()
+    return AgentState(manager=m, som_queries=state.som_queries + asked.astype(jnp.int32)), ok
+
+
+def goal(state: AgentState, T_wc):
+    """The controller's goal: (goal_xy (2,), goal_yaw (), use_yaw ()) — see manager.goal."""
+    return mgr.goal(state.manager, robot_pose(T_wc))
+
+
+def wants_stop(state: AgentState):
+    """() bool: the manager finished (target reached within r_goal, or no frontiers left)."""
+    return state.manager.done

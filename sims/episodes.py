@@ -1,0 +1,224 @@
+"""ObjectNav episodes, generated deterministically from (split, seed, house index).
+
+House k of a split is ``generate_house(house_seed(split, seed, k))``. Per house, on device and
+batched over houses with vmap: the navigable grid, the view points of every object and one
+DistanceToGoal field per goal category. Then, on the host with a NumPy generator seeded from the
+same triple, each episode draws
+  * a goal category uniformly among the GOAL categories present in the house (a valid object of
+    that category with at least one view point);
+  * a start: a uniformly random navigable cell centre whose geodesic distance to the category's
+    view points is finite and >= ``min_start_distance``, resampled up to ``max_tries`` times,
+    and a uniform yaw in [-pi, pi).
+An episode with no category or no acceptable start is infeasible: it stays in the record with
+``feasible=False`` (and d0 = inf) so that it is counted, and evaluation excludes it.
+
+Habitat's dataset fields per episode: ``d0`` (its ``info.geodesic_distance``), the closest goal
+instance (the one whose own view points are geodesically nearest to the start) and the Euclidean
+distance from the start (on the floor, z = 0) to that instance's box centre.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from sims import navgrid
+from sims.generator import generate_house
+from sims.house import GOAL_CATEGORIES, House, HouseSpec, stack_houses
+
+NUM_GOALS = len(GOAL_CATEGORIES)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeConfig:
+    """Static episode-generation settings.
+
+    Attributes:
+      episodes_per_house: E, episodes drawn per house.
+      min_start_distance: m, smallest geodesic start-to-goal distance.
+      max_tries: start cells drawn before an episode is declared infeasible.
+      nav: grid settings.  house: house capacities.
+    """
+
+    episodes_per_house: int = 4
+    min_start_distance: float = 1.0
+    max_tries: int = 64
+    nav: navgrid.NavGridConfig = navgrid.NavGridConfig()
+    house: HouseSpec = HouseSpec()
+
+
+@dataclasses.dataclass(frozen=True)
+class Episodes:
+    """Episodes of B houses, N = B * E rows (house-major). NumPy arrays.
+
+    Attributes:
+      house_index: (N,) int32 row of the episode's house in ``houses``.
+      category: (N,) int32 index into GOAL_CATEGORIES (= CATEGORIES), -1 without a category.
+      start_pose: (N, 3) float32 (x, y, yaw), m and rad; zeros when infeasible.
+      d0: (N,) float32 geodesic start-to-goal distance (DistanceToGoal at reset), m; inf when
+        infeasible.
+      euclidean: (N,) float32 start (z = 0) to the closest instance's box centre, m.
+      closest_object: (N,) int32 object index of the closest goal instance, -1 when infeasible.
+      feasible: (N,) bool.
+      episode_id, scene_id, goal_text: N strings each ("12", "val/house_00003", "chair").
+      houses: House with a leading axis B.  house_ids: (B,) int64 the house indices k.
+      nav: (B, Hg, Wg) bool navigable cells.  view_points: (B, O, Hg, Wg) bool.
+      goal_fields: (B, NUM_GOALS, Hg, Wg) float32 DistanceToGoal field per category, m.
+    """
+
+    house_index: np.ndarray
+    category: np.ndarray
+    start_pose: np.ndarray
+    d0: np.ndarray
+    euclidean: np.ndarray
+    closest_object: np.ndarray
+    feasible: np.ndarray
+    episode_id: list
+    scene_id: list
+    goal_text: list
+    houses: House
+    house_ids: np.ndarray
+    nav: np.ndarray
+    view_points: np.ndarray
+    goal_fields: np.ndarray
+
+    @property
+    def num_infeasible(self) -> int:
+        """Episodes excluded from evaluation (no goal category or no valid start)."""
+        return int((~self.feasible).sum())
+
+
+def house_seed(split: str, seed: int, index: int) -> int:
+    """Stable 32-bit house seed from (split, seed, index): crc32 of the split name, never Python's
+    per-process salted ``hash``."""
+    ss = np.random.SeedSequence([zlib.crc32(split.encode()), seed, index])
+    return int(ss.generate_state(1)[0])
+
+
+def scene_name(index: int) -> str:
+    """Scene name of house ``index``, e.g. "house_00003" (the basename of its scene id)."""
+    return f"house_{index:05d}"
+
+
+def scene_id(split: str, index: int) -> str:
+    """Scene id of house ``index`` of a split, e.g. "val/house_00003"."""
+    return f"{split}/{scene_name(index)}"
+
+
+def category_view_mask(vp, obj_category, obj_valid, category):
+    """(Hg, Wg) bool: view points of any valid instance of ``category``. vp: (O, Hg, Wg)."""
+    of_cat = (obj_category == category) & obj_valid
+    return jnp.any(vp & of_cat[:, None, None], axis=0)
+
+
+def goal_field(nav, vp_mask_of_category, res):
+    """DistanceToGoal field: geodesic distance (m) to the nearest view point of any instance of
+    the category; (Hg, Wg) float32, inf where unreachable. See ``navgrid.geodesic``."""
+    return navgrid.geodesic(nav, vp_mask_of_category, res)
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _house_fields(houses: House, cfg: navgrid.NavGridConfig):
+    """nav (B, Hg, Wg), view points (B, O, Hg, Wg), goal fields (B, NUM_GOALS, Hg, Wg)."""
+    def one(house):
+        nav = navgrid.navigable(house, cfg)
+        vp = navgrid.view_points(house, nav, cfg)
+        masks = jax.vmap(category_view_mask, in_axes=(None, None, None, 0))(
+            vp, house.obj_category, house.obj_valid, jnp.arange(NUM_GOALS))
+        fields = jax.vmap(goal_field, in_axes=(None, 0, None))(nav, masks, cfg.resolution)
+        return nav, vp, fields
+
+    return jax.vmap(one)(jax.tree.map(jnp.asarray, houses))
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _instance_distances(nav, vp, start_cell, res):
+    """(N, O) geodesic distance from each start cell to each object's nearest view point.
+
+    nav: (N, Hg, Wg); vp: (N, O, Hg, Wg); start_cell: (N, 2) int32 [i, j].
+    """
+    def one(nav, vp, ij):
+        src = jnp.zeros(nav.shape, bool).at[ij[0], ij[1]].set(True)
+        d = navgrid.geodesic(nav, src, res)
+        return jnp.min(jnp.where(vp, d, jnp.inf), axis=(1, 2))
+
+    return jax.vmap(one)(nav, vp, start_cell)
+
+
+def _present(house: House, vp) -> list[int]:
+    """Goal categories with a valid instance that has at least one view point."""
+    has_vp = vp.any(axis=(1, 2)) & house.obj_valid
+    return [c for c in range(NUM_GOALS) if (has_vp & (house.obj_category == c)).any()]
+
+
+def _draw(rng, present, nav, fields, cfg: EpisodeConfig):
+    """One episode's (category, flat start cell, yaw, feasible) for one house."""
+    if not present:
+        return -1, -1, 0.0, False
+    c = int(rng.choice(present))
+    cells = np.flatnonzero(nav)
+    for _ in range(cfg.max_tries):
+        cell = int(rng.choice(cells))
+        d = fields[c].ravel()[cell]
+        if np.isfinite(d) and d >= cfg.min_start_distance:
+            return c, cell, float(rng.uniform(-np.pi, np.pi)), True
+    return c, -1, 0.0, False
+
+
+def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = EpisodeConfig(),
+                  houses: list[House] | None = None) -> Episodes:
+    """Episodes of the given houses of a split; the same arguments give identical episodes.
+
+    Args:
+      split: split name (part of every seed and scene id).  seed: int.
+      house_indices: sequence of house indices k.
+      cfg: EpisodeConfig.
+      houses: the houses themselves (one per index); None generates house k from
+        ``house_seed(split, seed, k)``. Tests pass hand-made houses here.
+    Returns:
+      Episodes with N = len(house_indices) * cfg.episodes_per_house rows.
+    """
+    ks = [int(k) for k in house_indices]
+    if houses is None:
+        houses = [generate_house(house_seed(split, seed, k), cfg.house) for k in ks]
+    batch = stack_houses(houses)
+    nav, vp, fields = (np.asarray(a) for a in _house_fields(batch, cfg.nav))
+    res, wg, e = cfg.nav.resolution, cfg.nav.shape[1], cfg.episodes_per_house
+
+    rows = []  # (house row, category, flat cell, yaw, feasible)
+    for b, k in enumerate(ks):
+        # stream 1 of the house's seed triple: episodes never share draws with the house itself
+        rng = np.random.default_rng(np.random.SeedSequence(
+            [zlib.crc32(split.encode()), seed, k, 1]))
+        present = _present(houses[b], vp[b])
+        rows += [(b, *_draw(rng, present, nav[b], fields[b], cfg)) for _ in range(e)]
+    row, cat, cell, yaw, ok = (np.array(x) for x in zip(*rows))
+    ij = np.stack([np.maximum(cell, 0) // wg, np.maximum(cell, 0) % wg], -1).astype(np.int32)
+    xy = batch.bounds[row, :2] + (ij[:, ::-1] + 0.5) * res  # cell [i, j] -> (x, y)
+    start = np.where(ok[:, None], np.concatenate([xy, yaw[:, None]], -1), 0.0)
+    d0 = np.where(ok, fields[row, np.maximum(cat, 0), ij[:, 0], ij[:, 1]], np.inf)
+
+    inst_d = np.asarray(_instance_distances(nav[row], vp[row], ij, res))  # (N, O)
+    goal = (batch.obj_category[row] == cat[:, None]) & batch.obj_valid[row] & ok[:, None]
+    inst_d = np.where(goal, inst_d, np.inf)
+    closest = np.where(ok, np.argmin(inst_d, axis=1), -1)
+    aabb = batch.obj_aabb[row, np.maximum(closest, 0)]
+    centre3 = 0.5 * (aabb[:, :3] + aabb[:, 3:])
+    start3 = np.concatenate([start[:, :2], np.zeros((len(row), 1))], -1)
+    n = len(row)
+    return Episodes(
+        house_index=row.astype(np.int32), category=cat.astype(np.int32),
+        start_pose=start.astype(np.float32),
+        d0=d0.astype(np.float32),
+        euclidean=np.where(ok, np.linalg.norm(centre3 - start3, axis=-1), np.inf)
+        .astype(np.float32),
+        closest_object=closest.astype(np.int32), feasible=ok.astype(bool),
+        episode_id=[str(ks[row[i]] * e + i % e) for i in range(n)],
+        scene_id=[scene_id(split, ks[row[i]]) for i in range(n)],
+        goal_text=[GOAL_CATEGORIES[c] if c >= 0 else "" for c in cat],
+        houses=batch, house_ids=np.asarray(ks, np.int64), nav=nav, view_points=vp,
+        goal_fields=fields)
