@@ -143,10 +143,9 @@ class Frontiers:
     valid: jax.Array
 
 
-def _shifted(x, r, oy, ox):
-    """x (h, w) edge-padded by r, then the window of offset (oy, ox): x[i + oy, j + ox]."""
-    h, w = x.shape
-    xp = jnp.pad(x, r, mode="edge")
+def _shifted(xp, r, oy, ox):
+    """x[i + oy, j + ox] for every (i, j), from xp = x edge-padded by r."""
+    h, w = xp.shape[0] - 2 * r, xp.shape[1] - 2 * r
     return xp[r + oy:r + oy + h, r + ox:r + ox + w]
 
 
@@ -171,6 +170,8 @@ def pixel_frontiers(depth, T_wc, K, cfg: FrontierConfig) -> PixelFrontiers:
     slope = cfg.jump_slope_rows * s / (cam_h * K[1, 1])
 
     r = cfg.window
+    # Edge replication: the field of view's border never looks like unobserved space.
+    padded = [jnp.pad(x, r, mode="edge") for x in (d, valid, floor)]
     extent = jnp.zeros_like(d)
     dx = jnp.zeros(d.shape, jnp.int32)
     dy = jnp.zeros(d.shape, jnp.int32)
@@ -178,7 +179,7 @@ def pixel_frontiers(depth, T_wc, K, cfg: FrontierConfig) -> PixelFrontiers:
         for ox in range(-r, r + 1):
             if oy == 0 and ox == 0:
                 continue
-            dq, vq, fq = (_shifted(x, r, oy, ox) for x in (d, valid, floor))
+            dq, vq, fq = (_shifted(xp, r, oy, ox) for xp in padded)
             beyond = ~vq & (d >= cfg.near_min)
             near = jnp.minimum(d, dq)
             jump = jnp.abs(dq - d)

@@ -347,13 +347,11 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
 
     is_vp = s.kind[i] == VIEWPOINT
     query = reached & is_vp
-    ok = query & objs.confirmed(presence_p, params.p_presence)
-    o = jnp.maximum(s.obj[i], 0)
+    objects, ok, x_star = objs.verify_and_set_target(s.objects, s.obj[i], query, drop & is_vp,
+                                                     presence_p, params.p_presence)
     s = _clear_slot(s, i, drop | reached)
     s = s.replace(
-        objects=objs.reject(s.objects, o, (drop & is_vp) | (query & ~ok)),
-        target=jnp.where(ok, s.objects.pos[o], s.target),
-        has_target=s.has_target | ok,
+        objects=objects, target=jnp.where(ok, x_star, s.target), has_target=s.has_target | ok,
         vlm_presence_queries=s.vlm_presence_queries + query.astype(jnp.int32),
         selected=jnp.where(drop | reached, -1, s.selected),
         stall=jnp.where(tracking, stall, s.stall),

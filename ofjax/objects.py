@@ -120,3 +120,20 @@ def reject(objects: ObjectSet, slot: jax.Array, do: jax.Array) -> ObjectSet:
 def confirmed(presence_p: jax.Array, p_presence) -> jax.Array:
     """VerifyAndSetTarget's test: the VLM presence probability strictly above p_presence."""
     return presence_p > p_presence
+
+
+def verify_and_set_target(objects: ObjectSet, slot, query, dropped, presence_p, p_presence):
+    """VerifyAndSetTarget for the viewpoint of hypothesis `slot`.
+
+    Args:
+      slot: () int32 the viewpoint's object slot.
+      query: () bool the viewpoint was reached: the VLM is asked about the current view.
+      dropped: () bool the viewpoint was dropped (stalled / unreachable): never verified.
+      presence_p: () VLM presence probability; p_presence: its threshold (traced).
+    Returns:
+      (objects with the hypothesis rejected unless confirmed, ok () bool confirmed, target (3,)
+      the hypothesis centroid x* [m], meaningful when ok).
+    """
+    ok = query & confirmed(presence_p, p_presence)
+    objects = reject(objects, slot, dropped | (query & ~ok))
+    return objects, ok, objects.pos[jnp.maximum(slot, 0)]

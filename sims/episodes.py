@@ -41,12 +41,16 @@ class EpisodeConfig:
       episodes_per_house: E, episodes drawn per house.
       min_start_distance: m, smallest geodesic start-to-goal distance.
       max_tries: start cells drawn before an episode is declared infeasible.
+      house_batch: houses per device call (the last call is padded): one compilation for any
+        number of houses, and bounded device memory (the view-point rays of a house hold
+        ~0.2 GB of hit distances).
       nav: grid settings.  house: house capacities.
     """
 
     episodes_per_house: int = 4
     min_start_distance: float = 1.0
     max_tries: int = 64
+    house_batch: int = 8
     nav: navgrid.NavGridConfig = navgrid.NavGridConfig()
     house: HouseSpec = HouseSpec()
 
@@ -149,6 +153,17 @@ def _instance_distances(nav, vp, start_cell, res):
     return jax.vmap(one)(nav, vp, start_cell)
 
 
+def _chunked(fn, args, size):
+    """fn over the leading axis of the pytree ``args`` in calls of exactly ``size`` rows (the last
+    call padded by repeating its last row); NumPy outputs concatenated and trimmed to the input."""
+    n = jax.tree.leaves(args)[0].shape[0]
+    outs = []
+    for s in range(0, n, size):
+        idx = np.minimum(np.arange(s, s + size), n - 1)
+        outs.append(jax.tree.map(np.asarray, fn(*jax.tree.map(lambda a: a[idx], args))))
+    return jax.tree.map(lambda *o: np.concatenate(o)[:n], *outs)
+
+
 def _present(house: House, vp) -> list[int]:
     """Goal categories with a valid instance that has at least one view point."""
     has_vp = vp.any(axis=(1, 2)) & house.obj_valid
@@ -169,6 +184,25 @@ def _draw(rng, present, nav, fields, cfg: EpisodeConfig):
     return c, -1, 0.0, False
 
 
+def _closest_goals(batch: House, nav, vp, row, cat, ij, xy, ok, cfg: EpisodeConfig):
+    """Per episode: the goal instance whose own view points are geodesically nearest to the
+    start cell ij (N, 2), and the Euclidean distance from the start xy (N, 2) (on the floor,
+    z = 0) to its box centre.
+
+    Returns:
+      closest: (N,) int32 object index, -1 when infeasible.  euclid: (N,) float32 m, inf then.
+    """
+    inst_d = _chunked(lambda *a: _instance_distances(*a, cfg.nav.resolution),
+                      (nav[row], vp[row], ij), cfg.house_batch * cfg.episodes_per_house)
+    goal = (batch.obj_category[row] == cat[:, None]) & batch.obj_valid[row] & ok[:, None]
+    closest = np.where(ok, np.argmin(np.where(goal, inst_d, np.inf), axis=1), -1)
+    aabb = batch.obj_aabb[row, np.maximum(closest, 0)]
+    centre = 0.5 * (aabb[:, :3] + aabb[:, 3:])
+    start = np.concatenate([xy, np.zeros((len(row), 1))], -1)
+    euclid = np.where(ok, np.linalg.norm(centre - start, axis=-1), np.inf)
+    return closest.astype(np.int32), euclid.astype(np.float32)
+
+
 def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = EpisodeConfig(),
                   houses: list[House] | None = None) -> Episodes:
     """Episodes of the given houses of a split; the same arguments give identical episodes.
@@ -186,7 +220,7 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     if houses is None:
         houses = [generate_house(house_seed(split, seed, k), cfg.house) for k in ks]
     batch = stack_houses(houses)
-    nav, vp, fields = (np.asarray(a) for a in _house_fields(batch, cfg.nav))
+    nav, vp, fields = _chunked(lambda h: _house_fields(h, cfg.nav), (batch,), cfg.house_batch)
     res, wg, e = cfg.nav.resolution, cfg.nav.shape[1], cfg.episodes_per_house
 
     rows = []  # (house row, category, flat cell, yaw, feasible)
@@ -202,21 +236,12 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     start = np.where(ok[:, None], np.concatenate([xy, yaw[:, None]], -1), 0.0)
     d0 = np.where(ok, fields[row, np.maximum(cat, 0), ij[:, 0], ij[:, 1]], np.inf)
 
-    inst_d = np.asarray(_instance_distances(nav[row], vp[row], ij, res))  # (N, O)
-    goal = (batch.obj_category[row] == cat[:, None]) & batch.obj_valid[row] & ok[:, None]
-    inst_d = np.where(goal, inst_d, np.inf)
-    closest = np.where(ok, np.argmin(inst_d, axis=1), -1)
-    aabb = batch.obj_aabb[row, np.maximum(closest, 0)]
-    centre3 = 0.5 * (aabb[:, :3] + aabb[:, 3:])
-    start3 = np.concatenate([start[:, :2], np.zeros((len(row), 1))], -1)
+    closest, euclid = _closest_goals(batch, nav, vp, row, cat, ij, xy, ok, cfg)
     n = len(row)
     return Episodes(
         house_index=row.astype(np.int32), category=cat.astype(np.int32),
-        start_pose=start.astype(np.float32),
-        d0=d0.astype(np.float32),
-        euclidean=np.where(ok, np.linalg.norm(centre3 - start3, axis=-1), np.inf)
-        .astype(np.float32),
-        closest_object=closest.astype(np.int32), feasible=ok.astype(bool),
+        start_pose=start.astype(np.float32), d0=d0.astype(np.float32),
+        euclidean=euclid, closest_object=closest, feasible=ok.astype(bool),
         episode_id=[str(ks[row[i]] * e + i % e) for i in range(n)],
         scene_id=[scene_id(split, ks[row[i]]) for i in range(n)],
         goal_text=[GOAL_CATEGORIES[c] if c >= 0 else "" for c in cat],

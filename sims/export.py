@@ -6,7 +6,10 @@ Files written by ``export_world`` into ``out_dir``:
     axis-aligned bounds), box count, episode counts and a note on the frames.
   * ``navgrid.npz``: ``navigable`` (Hg, Wg) bool, ``resolution`` (m), ``origin`` (world (x, y) of
     the grid corner, m); cell [i, j] centre = origin + ((j + 0.5) res, (i + 0.5) res).
-  * ``episodes.json.gz``: the house's feasible episodes in habitat's ObjectNav dataset schema.
+  * ``episodes.json.gz``: the house's feasible episodes in habitat's ObjectNav dataset schema
+    (goal ``object_id`` = instance id = object index + 1; at most MAX_VIEW_POINTS view points per
+    goal, evenly spaced over its cells, each facing the object; ``iou`` is written as 1.0, habitat's
+    visible-area ratio is not computed; ``radius`` and ``shortest_paths`` are null as in HM3D).
 
 Frames. MuJoCo: z up, yaw about +z, yaw 0 looks along +x. Habitat: y up, an agent at identity
 rotation looks along -z. Positions map as (x, y, z)_habitat = (x, z, -y)_mujoco (a rotation of

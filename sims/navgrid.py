@@ -44,7 +44,6 @@ class NavGridConfig:
       view_window: cells; side of the square around each object searched for view points. It
         must cover the footprint plus ``view_radius`` on every side (52 cells = 5.2 m: objects up
         to 3.2 m wide at 0.1 m resolution; the generator's widest, a counter, is 2.8 m).
-      max_iters: bound on geodesic relaxation sweeps; None means Hg * Wg (always enough).
     """
 
     resolution: float = 0.1
@@ -54,7 +53,6 @@ class NavGridConfig:
     view_radius: float = 1.0
     camera_height: float = 0.88
     view_window: int = 52
-    max_iters: int | None = None
 
 
 def cell_centers(origin, shape, res):

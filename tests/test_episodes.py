@@ -10,7 +10,8 @@ from sims import episodes, navgrid
 from sims.generator import toy_house
 from sims.house import GOAL_CATEGORIES
 
-CFG = episodes.EpisodeConfig(episodes_per_house=4)
+# two houses per device call: one compilation serves every test of the session
+CFG = episodes.EpisodeConfig(episodes_per_house=4, house_batch=2)
 HOUSE_SEED_VAL_0_0 = 4138658922
 
 
@@ -83,15 +84,14 @@ def test_goal_field_is_geodesic_to_the_category_view_points(eps):
 
 
 def test_infeasible_episodes_are_counted():
-    # two houses, like the fixture, so the compiled device work is reused
+    # two houses, like the fixture, so the compiled device work is reused; no start is 100 m
+    # from a goal in the toy house, and the bare house has no goal object at all
     toy = toy_house(CFG.house)
-    bare = dataclasses.replace(toy, obj_valid=np.zeros_like(toy.obj_valid))  # no goal objects
+    bare = dataclasses.replace(toy, obj_valid=np.zeros_like(toy.obj_valid))
     e = CFG.episodes_per_house
-    out = episodes.make_episodes("val", 0, [0, 1], CFG, houses=[toy, bare])
-    assert out.feasible[:e].all() and not out.feasible[e:].any()
-    assert out.num_infeasible == e
-    assert np.all(out.category[e:] == -1) and out.goal_text[e:] == [""] * e
-    assert np.all(np.isinf(out.d0[e:])) and np.all(out.closest_object[e:] == -1)
     far = dataclasses.replace(CFG, min_start_distance=100.0)
-    out = episodes.make_episodes("val", 0, [0, 1], far, houses=[toy, toy])
-    assert out.num_infeasible == 2 * e and np.all(np.isinf(out.d0))
+    out = episodes.make_episodes("val", 0, [0, 1], far, houses=[toy, bare])
+    assert out.num_infeasible == 2 * e and not out.feasible.any()
+    assert np.all(out.category[:e] >= 0) and out.goal_text[:e] != [""] * e
+    assert np.all(out.category[e:] == -1) and out.goal_text[e:] == [""] * e
+    assert np.all(np.isinf(out.d0)) and np.all(out.closest_object == -1)

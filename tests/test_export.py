@@ -9,7 +9,8 @@ import pytest
 from sims import episodes, export
 from sims.house import GOAL_CATEGORIES
 
-CFG = episodes.EpisodeConfig(episodes_per_house=4)
+# two houses per device call: one compilation serves every test of the session
+CFG = episodes.EpisodeConfig(episodes_per_house=4, house_batch=2)
 EPISODE_KEYS = {"episode_id", "scene_id", "scene_dataset_config", "additional_obj_config_paths",
                 "start_position", "start_rotation", "info", "goals", "start_room",
                 "shortest_paths", "object_category"}
@@ -21,6 +22,11 @@ GOAL_KEYS = {"position", "radius", "object_id", "object_name", "object_name_id",
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("world")
     return export.export_world(7, out, split="val", index=3, cfg=CFG), out
+
+
+@pytest.fixture(scope="module")
+def eps():
+    return episodes.make_episodes("val", 7, [3], CFG)
 
 
 def test_position_and_rotation_round_trip():
@@ -65,24 +71,22 @@ def test_files_and_world_json(exported):
     assert world["episodes"]["feasible"] + world["episodes"]["infeasible"] == 4
 
 
-def test_navgrid_npz(exported):
+def test_navgrid_npz(exported, eps):
     paths, _ = exported
     grid = np.load(paths["navgrid"])
     assert set(grid.files) == {"navigable", "resolution", "origin"}
     assert grid["navigable"].dtype == bool and grid["navigable"].shape == CFG.nav.shape
     assert float(grid["resolution"]) == pytest.approx(0.1) and grid["origin"].shape == (2,)
-    eps = episodes.make_episodes("val", 7, [3], CFG)
     assert np.array_equal(grid["navigable"], eps.nav[0])
 
 
-def test_habitat_episodes_schema_and_frames(exported):
+def test_habitat_episodes_schema_and_frames(exported, eps):
     paths, _ = exported
     with gzip.open(paths["episodes"], "rt") as f:
         data = json.load(f)
     assert set(data) == {"episodes", "category_to_task_category_id",
                          "category_to_scene_annotation_category_id", "goals_by_category"}
     assert data["category_to_task_category_id"] == {c: i for i, c in enumerate(GOAL_CATEGORIES)}
-    eps = episodes.make_episodes("val", 7, [3], CFG)
     grid = np.load(paths["navgrid"])
     nav, origin, res = grid["navigable"], grid["origin"], float(grid["resolution"])
     rows = np.flatnonzero(eps.feasible)

@@ -281,6 +281,17 @@ def test_presence_threshold_is_strict(p, confirmed):
         np.testing.assert_allclose(s.target, [1.0, 0, 0.5])
 
 
+def test_verify_and_set_target_rejects_unless_confirmed():
+    objects = O.absorb(O.empty_objects(2), jnp.array([[1.0, 2.0, 0.5]]), jnp.array([True]), 0.5)
+    yes, no = jnp.bool_(True), jnp.bool_(False)
+    out, ok, x = O.verify_and_set_target(objects, jnp.int32(0), yes, no, 0.9, 0.7)
+    assert bool(ok) and not bool(out.rejected[0])
+    np.testing.assert_allclose(x, [1.0, 2.0, 0.5])
+    for query, dropped, p in ((yes, no, 0.7), (no, yes, 0.9)):  # not above / never verified
+        out, ok, _ = O.verify_and_set_target(objects, jnp.int32(0), query, dropped, p, 0.7)
+        assert not bool(ok) and bool(out.rejected[0])
+
+
 def test_emergency_rounds_halve_g_min_then_fail():
     s, pose, no = M.init_state(CFG), jnp.array([1.0, 2.0, 0.0]), jnp.bool_(False)
     for rnd in range(int(P.n_emergency)):
