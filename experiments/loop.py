@@ -5,9 +5,11 @@ frontier manager, the point-goal controller and habitat metrics all run inside `
 device; the host only launches chunks of steps and sees finished episodes. Written for ONE
 episode and vmapped over episodes (and, if wanted, over a grid of manager parameters).
 
-One chunk = `chunk_keyframes` keyframe intervals of `keyframe_interval` steps: the keyframe step
-(detection + set-of-marks query) is a different trace from the other steps, so no step computes
-a detection it would throw away.
+Keyframes (detection + set-of-marks query) come every `keyframe_interval` steps (the paper's 6)
+and also whenever the agent has just turned to face an emergency rotation frontier: such a
+frontier exists only to look in a new direction, which is worthless without a detection there.
+Under vmap a per-episode keyframe cannot skip work (a `cond` becomes a `select`), so detection is
+computed every step and used on keyframes only; it is a small part of a step.
 """
 from __future__ import annotations
 
@@ -41,7 +43,7 @@ class LoopConfig:
       max_steps: habitat's episode step limit (500).
       success_distance: habitat ObjectNav success distance (0.1 m).
       grid_res: m per cell of the DistanceToGoal field.
-      chunk_keyframes: keyframe intervals per compiled chunk (the host's progress granularity).
+      chunk_steps: steps per compiled chunk (the host's progress granularity).
     """
 
     camera: Camera = Camera()
@@ -52,11 +54,7 @@ class LoopConfig:
     max_steps: int = 500
     success_distance: float = 0.1
     grid_res: float = 0.1
-    chunk_keyframes: int = 10
-
-    @property
-    def chunk_steps(self) -> int:
-        return self.chunk_keyframes * self.agent.keyframe_interval
+    chunk_steps: int = 50
 
     @property
     def num_chunks(self) -> int:
@@ -74,6 +72,7 @@ class EpisodeState:
       agent: the OpenFrontier agent state.
       ctrl: the point-goal controller state.
       arrived, unreachable: () bool flags of the controller's last step.
+      facing: () bool the controller's last step ended facing a rotation frontier's heading.
       metrics: habitat metric accumulators.
       paper_success: () bool STOP within 1 m of a visible goal instance (paper's variant).
       collisions: () int32 blocked forward steps.
@@ -87,6 +86,7 @@ class EpisodeState:
     ctrl: planner.PlannerState
     arrived: jax.Array
     unreachable: jax.Array
+    facing: jax.Array
     metrics: nav_metrics.NavMetrics
     paper_success: jax.Array
     collisions: jax.Array
@@ -103,12 +103,12 @@ def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState
     return EpisodeState(
         pose=start_pose.astype(jnp.float32), t=jnp.int32(0), done=jnp.bool_(False),
         agent=ofa.init(cfg.agent), ctrl=planner.init(start_pose, cfg.planner),
-        arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
+        arrived=jnp.bool_(False), unreachable=jnp.bool_(False), facing=jnp.bool_(False),
         metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
         collisions=jnp.int32(0), key=key)
 
 
-def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams, keyframe: bool,
+def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
          cfg: LoopConfig) -> EpisodeState:
     """One agent step: observe, think, act, score. A finished episode stays as it is."""
     cam = cfg.camera
@@ -117,12 +117,9 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams, key
     frame = render(truth.house, s.pose, cam)
     key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
 
-    if keyframe:
-        fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
-        probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
-    else:
-        fr = ofa.no_frontiers(cfg.agent)
-        probs = jnp.full(fr.gain.shape, 0.5)
+    keyframe = (s.t % cfg.agent.keyframe_interval == 0) | s.facing
+    fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
+    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
     labels = cfg.segmenter(k_seg, truth, frame.inst)
     presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
     agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, keyframe, labels,
@@ -144,7 +141,8 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams, key
     t = s.t + 1
     new = EpisodeState(
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,
-        arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
+        arrived=info["arrived"], unreachable=info["unreachable"],
+        facing=use_yaw & info["aligned"], metrics=metrics,
         paper_success=jnp.asarray(paper, bool),
         collisions=s.collisions + blocked.astype(jnp.int32), key=key)
     return _where(s.done, s, new)
@@ -153,19 +151,11 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams, key
 def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
               cfg: LoopConfig):
     """``cfg.chunk_steps`` steps of one episode; returns (state, poses (chunk_steps, 3))."""
-    interval = cfg.agent.keyframe_interval
-
-    def one(s, keyframe):
-        s = step(model, truth, s, params, keyframe, cfg)
+    def one(s, _):
+        s = step(model, truth, s, params, cfg)
         return s, s.pose
 
-    def interval_body(s, _):
-        s, first = one(s, True)
-        s, rest = jax.lax.scan(lambda c, _: one(c, False), s, None, length=interval - 1)
-        return s, jnp.concatenate([first[None], rest])
-
-    s, poses = jax.lax.scan(interval_body, s, None, length=cfg.chunk_keyframes)
-    return s, poses.reshape(-1, 3)
+    return jax.lax.scan(one, s, None, length=cfg.chunk_steps)
 
 
 def batched(model_axes, cfg: LoopConfig, params_axis=None):

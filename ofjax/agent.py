@@ -68,13 +68,6 @@ def perceive(rgb, depth, T_wc, K, state: AgentState, cfg: AgentConfig,
     return detect(rgb, depth, T_wc, K, cfg.frontier, params.g_min * state.manager.g_min_scale)
 
 
-def no_frontiers(cfg: AgentConfig) -> Frontiers:
-    """An all-invalid frontier set, the proposals of a step that is not a keyframe."""
-    k = cfg.frontier.max_clusters
-    z = jnp.zeros((k,), jnp.float32)
-    return Frontiers(pix=jnp.zeros((k, 2)), pos=jnp.zeros((k, 3)), heading=z, gain=z,
-                     valid=jnp.zeros((k,), bool))
-
 
 def update(state: AgentState, T_wc, K, depth, frontiers: Frontiers, probs, keyframe,
            labels, presence_p, arrived, unreachable, cfg: AgentConfig,

@@ -328,7 +328,7 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
     d is the xy distance robot -> selected frontier. HandleStall: stall resets when d fell by at
     least eps_stall, else counts up; stall >= T_stall or `unreachable` drops the frontier. Else it
     is reached when d < r_near or `arrived` (rotation frontiers: |wrap(yaw - heading)| < yaw_tol
-    instead). Dropped and reached frontiers both go to the cleared set. A reached viewpoint asks
+    instead; viewpoints: both, so that the verifying view faces the object). Dropped and reached frontiers both go to the cleared set. A reached viewpoint asks
     the VLM (presence_p on the current view): p > p_presence confirms its object as target x*,
     otherwise the hypothesis is rejected; a dropped viewpoint rejects its hypothesis too. With a
     target, ||p_r - x*||_xy < r_goal ends the episode.
@@ -342,7 +342,10 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
     stall = jnp.where(s.d_prev - d >= params.eps_stall, 0, s.stall + 1)
     drop = tracking & ((stall >= params.t_stall) | unreachable)
     yaw_ok = jnp.abs(wrap(robot_pose[2] - s.heading[i])) < params.yaw_tol
-    at = jnp.where(s.kind[i] == ROTATION, yaw_ok, (d < params.r_near) | arrived)
+    near = (d < params.r_near) | arrived
+    # A viewpoint is a pose facing its object: the VLM must see the object when it verifies.
+    at = jnp.where(s.kind[i] == ROTATION, yaw_ok,
+                   jnp.where(s.kind[i] == VIEWPOINT, near & yaw_ok, near))
     reached = tracking & ~drop & at
 
     is_vp = s.kind[i] == VIEWPOINT
@@ -364,15 +367,15 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
 def goal(s: ManagerState, robot_pose):
     """The controller's goal: x* with a target, else the selected frontier, else stay put.
 
-    Returns (goal_xy (2,) [m], goal_yaw () [rad], use_yaw () bool: turn in place to goal_yaw,
-    only for rotation frontiers).
+    Returns (goal_xy (2,) [m], goal_yaw () [rad], use_yaw () bool: once there, turn in place to
+    goal_yaw; for rotation and viewpoint frontiers).
     """
     i = jnp.maximum(s.selected, 0)
     on_frontier = (s.selected >= 0) & ~s.has_target
     xy = jnp.where(s.has_target, s.target[:2], jnp.where(on_frontier, s.pos[i, :2],
                                                          robot_pose[:2]))
     yaw = jnp.where(on_frontier, s.heading[i], robot_pose[2])
-    return xy, yaw, on_frontier & (s.kind[i] == ROTATION)
+    return xy, yaw, on_frontier & (s.kind[i] != EXPLORE)
 
 
 def manager_step(s: ManagerState, inp: StepInputs, params: ManagerParams):

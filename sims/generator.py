@@ -8,6 +8,9 @@ Layout conventions (on top of ``sims/house.py``):
 - Every wall a room sees is its own half-thickness slab coloured by its room type (the full
   thickness on the outer walls), so the two faces of an interior wall can differ in colour.
 - Doors are gaps in both slabs with a lintel box from 2.0 m up to the ceiling.
+- Objects are furniture groups from ``sims/furniture.py`` (``GROUPS``, re-exported here), drawn
+  per room from ``ROOM_PRIORS`` and placed against a wall or free-standing so that the room stays
+  navigable.
 
 Everything is drawn from ``np.random.default_rng((seed, attempt))``: same seed, same house.
 """
@@ -15,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sims.furniture import GROUPS, PART_RGB, turn
 from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, House, HouseSpec, empty_house
 
 AGENT_CLEAR = 0.2  # m: agent radius 0.18 plus a margin, for the navigability check
@@ -214,213 +218,6 @@ def _structure(rng, rects, types, doors, w, d, spec):
     return boxes
 
 
-# ----------------------------------------------------------------------------- furniture
-# A template is a list of parts (name, lo, hi) in the object frame: u along the wall it backs
-# onto (centred at 0), v away from that wall (v = 0 at the wall), z up from the floor; metres.
-
-PART_RGB = {
-    "bed": {"frame": (0.45, 0.30, 0.18), "head": (0.38, 0.25, 0.15),
-            "mattress": (0.93, 0.93, 0.90), "pillow": (0.80, 0.85, 0.96)},
-    "chair": {"seat": (0.58, 0.34, 0.18), "back": (0.50, 0.30, 0.16), "leg": (0.30, 0.20, 0.12)},
-    "sofa": {"base": (0.30, 0.40, 0.56), "back": (0.26, 0.35, 0.50), "arm": (0.24, 0.32, 0.46)},
-    "toilet": {"tank": (0.97, 0.97, 0.97), "bowl": (0.95, 0.95, 0.96), "lid": (0.88, 0.88, 0.90)},
-    "tv_monitor": {"stand": (0.22, 0.19, 0.16), "neck": (0.10, 0.10, 0.10),
-                   "panel": (0.04, 0.04, 0.05)},
-    "plant": {"pot": (0.66, 0.35, 0.22), "foliage": (0.20, 0.55, 0.22)},
-    "table": {"top": (0.62, 0.43, 0.25), "leg": (0.45, 0.30, 0.18)},
-    "cabinet": {"body": (0.76, 0.70, 0.62), "top": (0.52, 0.42, 0.33)},
-    "sink": {"base": (0.84, 0.84, 0.80), "basin": (0.99, 0.99, 1.00), "mirror": (0.68, 0.80, 0.86)},
-    "bathtub": {"shell": (0.96, 0.96, 0.96), "water": (0.66, 0.84, 0.95)},
-    "counter": {"base": (0.90, 0.87, 0.80), "top": (0.24, 0.24, 0.26), "upper": (0.86, 0.84, 0.78)},
-    "shelf": {"side": (0.48, 0.34, 0.21), "board": (0.56, 0.40, 0.26)},
-    "desk": {"top": (0.34, 0.30, 0.28), "leg": (0.24, 0.22, 0.20)},
-}
-
-
-def _p(name, u0, v0, z0, u1, v1, z1):
-    return name, np.array([u0, v0, z0]), np.array([u1, v1, z1])
-
-
-def _bed(rng):
-    w, d = rng.choice([1.0, 1.4, 1.6, 1.8]), rng.uniform(1.95, 2.1)
-    parts = [_p("frame", -w / 2, 0, 0, w / 2, d, 0.3),
-             _p("head", -w / 2, 0, 0.3, w / 2, 0.08, rng.uniform(0.9, 1.2)),
-             _p("mattress", -w / 2 + 0.03, 0.08, 0.3, w / 2 - 0.03, d - 0.03, 0.52)]
-    n = 1 if w < 1.2 else 2
-    pw = (w - 0.1) / n
-    for k in range(n):
-        u0 = -w / 2 + 0.05 + k * pw
-        parts.append(_p("pillow", u0 + 0.03, 0.12, 0.52, u0 + pw - 0.03, 0.5, 0.64))
-    return parts
-
-
-def _chair(rng):
-    s, top = rng.uniform(0.42, 0.5), rng.uniform(0.85, 1.0)
-    return [_p("seat", -s / 2, 0, 0.4, s / 2, s, 0.46),
-            _p("back", -s / 2, 0, 0.46, s / 2, 0.05, top),
-            _p("leg", -s / 2, 0, 0, -s / 2 + 0.04, s, 0.4),
-            _p("leg", s / 2 - 0.04, 0, 0, s / 2, s, 0.4)]
-
-
-def _sofa(rng):
-    w, d = rng.uniform(1.6, 2.2), rng.uniform(0.85, 0.95)
-    return [_p("back", -w / 2, 0, 0, w / 2, 0.2, 0.85),
-            _p("base", -w / 2 + 0.15, 0.2, 0, w / 2 - 0.15, d, 0.45),
-            _p("arm", -w / 2, 0.2, 0, -w / 2 + 0.15, d, 0.62),
-            _p("arm", w / 2 - 0.15, 0.2, 0, w / 2, d, 0.62)]
-
-
-def _toilet(rng):
-    d = rng.uniform(0.65, 0.72)
-    return [_p("tank", -0.2, 0, 0, 0.2, 0.2, 0.8), _p("bowl", -0.18, 0.2, 0, 0.18, d, 0.4),
-            _p("lid", -0.19, 0.2, 0.4, 0.19, d + 0.01, 0.44)]
-
-
-def _tv(rng):
-    w, h = rng.uniform(1.0, 1.6), rng.uniform(0.45, 0.6)
-    pw, ph = rng.uniform(0.85, min(1.3, w)), rng.uniform(0.5, 0.7)
-    return [_p("stand", -w / 2, 0, 0, w / 2, 0.4, h),
-            _p("neck", -0.1, 0.1, h, 0.1, 0.2, h + 0.06),
-            _p("panel", -pw / 2, 0.12, h + 0.06, pw / 2, 0.18, h + 0.06 + ph)]
-
-
-def _monitor(rng, z0, d):
-    """A computer monitor (a tv_monitor) standing on a desk top at height z0 of depth d."""
-    pw, ph = rng.uniform(0.5, 0.7), rng.uniform(0.3, 0.42)
-    v = d / 2 - 0.1
-    return [_p("neck", -0.06, v, z0, 0.06, v + 0.08, z0 + 0.12),
-            _p("panel", -pw / 2, v + 0.02, z0 + 0.12, pw / 2, v + 0.06, z0 + 0.12 + ph)]
-
-
-def _plant(rng):
-    p, f, fh = rng.uniform(0.28, 0.4), rng.uniform(0.5, 0.75), rng.uniform(0.9, 1.5)
-    return [_p("pot", -p / 2, (f - p) / 2, 0, p / 2, (f + p) / 2, 0.35),
-            _p("foliage", -f / 2, 0, 0.35, f / 2, f, 0.75 * fh),
-            _p("foliage", -f / 3, f / 6, 0.75 * fh, f / 3, 5 * f / 6, fh)]
-
-
-def _table(rng, low=False):
-    w, d = (rng.uniform(0.9, 1.2), rng.uniform(0.5, 0.6)) if low else \
-        (rng.uniform(1.2, 1.8), rng.uniform(0.8, 1.0))
-    h, leg = (0.42 if low else 0.74), 0.06
-    parts = [_p("top", -w / 2, 0, h - 0.04, w / 2, d, h)]
-    for u in (-w / 2, w / 2 - leg):
-        for v in (0, d - leg):
-            parts.append(_p("leg", u, v, 0, u + leg, v + leg, h - 0.04))
-    return parts
-
-
-def _cabinet(rng, small=False):
-    w, d, h = (0.45, 0.4, 0.55) if small else \
-        (rng.uniform(0.6, 1.2), rng.uniform(0.45, 0.6), rng.uniform(0.8, 1.9))
-    return [_p("body", -w / 2, 0, 0, w / 2, d, h), _p("top", -w / 2, 0, h, w / 2, d, h + 0.03)]
-
-
-def _sink(rng):
-    w = rng.uniform(0.6, 0.9)
-    return [_p("base", -w / 2, 0, 0, w / 2, 0.5, 0.8),
-            _p("basin", -w / 2 + 0.08, 0.08, 0.8, w / 2 - 0.08, 0.45, 0.9),
-            _p("mirror", -w / 2 + 0.05, 0, 1.2, w / 2 - 0.05, 0.02, 1.8)]
-
-
-def _bathtub(rng):
-    w, d = rng.uniform(1.5, 1.7), rng.uniform(0.7, 0.8)
-    return [_p("shell", -w / 2, 0, 0, w / 2, d, 0.5),
-            _p("water", -w / 2 + 0.08, 0.08, 0.5, w / 2 - 0.08, d - 0.08, 0.52)]
-
-
-def _counter(rng):
-    w = rng.uniform(1.6, 2.8)
-    return [_p("base", -w / 2, 0, 0, w / 2, 0.58, 0.86),
-            _p("top", -w / 2, 0, 0.86, w / 2, 0.6, 0.9),
-            _p("upper", -w / 2, 0, 1.45, w / 2, 0.35, 2.0)]
-
-
-def _shelf(rng):
-    w, d, h = rng.uniform(0.8, 1.2), rng.uniform(0.3, 0.4), rng.uniform(1.5, 2.0)
-    parts = [_p("side", -w / 2, 0, 0, -w / 2 + 0.03, d, h),
-             _p("side", w / 2 - 0.03, 0, 0, w / 2, d, h)]
-    for z in (0.05, h / 2, h - 0.03):
-        parts.append(_p("board", -w / 2 + 0.03, 0, z - 0.03, w / 2 - 0.03, d, z))
-    return parts
-
-
-def _desk(rng):
-    w, d = rng.uniform(1.1, 1.5), rng.uniform(0.6, 0.7)
-    return [_p("top", -w / 2, 0, 0.72, w / 2, d, 0.76),
-            _p("leg", -w / 2, 0, 0, -w / 2 + 0.05, d, 0.72),
-            _p("leg", w / 2 - 0.05, 0, 0, w / 2, d, 0.72)]
-
-
-def _turn(parts, k, du=0.0, dv=0.0):
-    """Parts rotated by k quarter turns counter-clockwise about z, then shifted by (du, dv)."""
-    c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
-    out = []
-    for name, lo, hi in parts:
-        us, vs = np.array([lo[0], hi[0]]), np.array([lo[1], hi[1]])
-        x, y = c * us[:, None] - s * vs[None, :], s * us[:, None] + c * vs[None, :]
-        out.append((name, np.array([x.min() + du, y.min() + dv, lo[2]]),
-                    np.array([x.max() + du, y.max() + dv, hi[2]])))
-    return out
-
-
-def _facing(parts, v_edge, toward):
-    """A chair turned to face the +v (toward=+1) or -v (toward=-1) direction, its front 5 cm
-    before v_edge: how chairs are set at tables and desks."""
-    s = parts[0][2][1]  # seat depth
-    return _turn(parts, 0, 0, v_edge - 0.05 - s) if toward > 0 else \
-        _turn(parts, 2, 0, v_edge + 0.05 + s)
-
-
-def _group_bed(rng):
-    bed = _bed(rng)
-    group = [("bed", bed)]
-    if rng.random() < 0.5:  # a nightstand beside the headboard
-        u = rng.choice([-1, 1]) * (bed[0][2][0] + 0.05 + 0.225)
-        group.append(("cabinet", _turn(_cabinet(rng, small=True), 0, u)))
-    return group
-
-
-def _group_desk(rng):
-    desk = _desk(rng)
-    d = desk[0][2][1]
-    group = [("desk", desk)]
-    if rng.random() < 0.85:
-        group.append(("chair", _facing(_chair(rng), d, -1)))
-    if rng.random() < 0.6:
-        group.append(("tv_monitor", _monitor(rng, 0.76, d)))
-    return group
-
-
-def _group_dining(rng):
-    table = _table(rng)
-    w, d = table[0][2][0] * 2, table[0][2][1]
-    group = [("table", table)]
-    per_side = 2 if w >= 1.5 else 1
-    for v_edge, toward in ((0.0, 1), (d, -1)) if rng.random() < 0.7 else ((0.0, 1),):
-        for k in range(per_side):
-            u = (k - (per_side - 1) / 2) * w / per_side
-            group.append(("chair", _turn(_facing(_chair(rng), v_edge, toward), 0, u)))
-    return group
-
-
-def _group_sofa(rng):
-    sofa = _sofa(rng)
-    group = [("sofa", sofa)]
-    if rng.random() < 0.4:  # a coffee table in front of it
-        group.append(("table", _turn(_table(rng, low=True), 0, 0, sofa[1][2][1] + 0.4)))
-    return group
-
-
-GROUPS = {
-    "bed": _group_bed, "desk": _group_desk, "dining": _group_dining, "sofa": _group_sofa,
-    "tv": lambda rng: [("tv_monitor", _tv(rng))],
-    **{c: (lambda rng, c=c, f=f: [(c, f(rng))]) for c, f in (
-        ("chair", _chair), ("plant", _plant), ("toilet", _toilet), ("cabinet", _cabinet),
-        ("sink", _sink), ("bathtub", _bathtub), ("counter", _counter), ("shelf", _shelf))},
-}
-
-
 # ----------------------------------------------------------------------------- placement
 
 def _rect_gap(a, b):
@@ -484,7 +281,7 @@ def _try_group(rng, group, mode, interior, placed, door_rects, door_pts, tries=2
     ix0, iy0, ix1, iy1 = interior
     for _ in range(tries):
         k = int(rng.integers(4))
-        g = [(c, _turn(p, k)) for c, p in group]
+        g = [(c, turn(p, k)) for c, p in group]
         f = _footprint([q for _, p in g for q in p])
         gw, gd = f[2] - f[0], f[3] - f[1]
         pad = 0.01 if mode == "wall" else 0.75
@@ -496,7 +293,7 @@ def _try_group(rng, group, mode, interior, placed, door_rects, door_pts, tries=2
                 rng.choice(y_rng) if snap else rng.uniform(*y_rng))
         if mode == "wall":  # object frame's v = 0 side flush with wall k's face
             x, y = ((x, y_rng[0]), (x_rng[1], y), (x, y_rng[1]), (x_rng[0], y))[k]
-        g = [(c, _turn(p, 0, x - f[0], y - f[1])) for c, p in g]
+        g = [(c, turn(p, 0, x - f[0], y - f[1])) for c, p in g]
         fps = [_footprint(p) for _, p in g]
         if any(_rect_gap(a, b) < 0.05 for a in fps for b in placed):
             continue
@@ -626,9 +423,9 @@ def toy_house(spec: HouseSpec = HouseSpec()) -> House:
     types = [ROOM_TYPES.index("bedroom"), ROOM_TYPES.index("living_room")]
     doors = [(0, 1, 0, 3.0, 1.5, 2.5)]
     structure = _structure(rng, rects, types, doors, w, d, spec)
-    chair = _turn(_chair(rng), 0, 1.5, t)  # back to the south wall's face at y = t
-    plant = _plant(rng)
+    chair = turn(GROUPS["chair"](rng)[0][1], 0, 1.5, t)  # back to the south wall's face at y = t
+    plant = GROUPS["plant"](rng)[0][1]
     pf = _footprint(plant)
-    plant = _turn(plant, 2, w - t - pf[2] - 0.05, d - t)  # rotated to face south, in the corner
+    plant = turn(plant, 2, w - t - pf[2] - 0.05, d - t)  # rotated to face south, in the corner
     objects = [("chair", 0, chair), ("plant", 1, plant)]
     return _pack(rng, spec, structure, objects, rects, types, (0.0, 0.0, w, d))

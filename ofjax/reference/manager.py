@@ -167,8 +167,11 @@ class RefManager:
             self.stall = 0 if self.d_prev - d >= p["eps_stall"] else self.stall + 1
             self.d_prev = d
             drop = self.stall >= p["t_stall"] or unreachable
+            facing = abs(wrap(pose[2] - f["heading"])) < p["yaw_tol"]
             if f["kind"] == ROTATION:
-                at = abs(wrap(pose[2] - f["heading"])) < p["yaw_tol"]
+                at = facing
+            elif f["kind"] == VIEWPOINT:
+                at = (d < p["r_near"] or arrived) and facing
             else:
                 at = d < p["r_near"] or arrived
             if drop or at:
@@ -192,7 +195,7 @@ class RefManager:
             return self.target[:2], pose[2], False
         if self.selected >= 0:
             f = self.slots[self.selected]
-            return f["pos"][:2], f["heading"], f["kind"] == ROTATION
+            return f["pos"][:2], f["heading"], f["kind"] in (ROTATION, VIEWPOINT)
         return list(pose[:2]), pose[2], False
 
     def step(self, pose, keyframe, props, dets, presence_p, arrived, unreachable, p):
