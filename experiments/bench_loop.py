@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import time
 
@@ -71,8 +72,20 @@ COMPONENTS = {
     "step": ("loop.step, other step", False, True),
     "chunk": ("loop.run_chunk (per step)", False, False),
 }
-STEP_PARTS = ("render", "perceive", "vlm_probs", "presence_seg", "update_key", "update",
-              "update_map", "act", "step_pose")
+# Older loops trace the keyframe step separately (``loop.step(..., keyframe, cfg)``); newer ones
+# decide keyframes inside the trace (``ofjax.agent.wants_keyframe``), so detection and the
+# frontier query are computed on every step and there is one step program.
+STATIC_KEYFRAME = "keyframe" in inspect.signature(loop.step).parameters
+if not STATIC_KEYFRAME:
+    COMPONENTS.update({
+        "perceive": ("ofjax.agent.perceive (frontiers)", True, True),
+        "vlm_probs": ("SimVLM.frontier_probs", True, True),
+        "update": ("ofjax.agent.update (traced keyframe)", True, True),
+        "step": ("loop.step (traced keyframe)", True, True),
+    })
+    del COMPONENTS["update_key"], COMPONENTS["step_key"]
+STEP_PARTS = tuple(n for n in ("render", "perceive", "vlm_probs", "presence_seg", "update_key",
+                               "update", "update_map", "act", "step_pose") if n in COMPONENTS)
 
 
 def _time(fn, args, repeats: int) -> tuple[float, float, object]:
@@ -100,13 +113,15 @@ def _prepare(truth, s: loop.EpisodeState, params, cfg: loop.LoopConfig) -> dict:
     probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
     labels = cfg.segmenter(k_seg, truth, frame.inst)
     presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
-    agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, True, labels, presence,
-                                s.arrived, s.unreachable, cfg.agent, params)
+    keyframe = True if STATIC_KEYFRAME else ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent,
+                                                                 params)
+    agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, keyframe, labels,
+                                presence, s.arrived, s.unreachable, cfg.agent, params)
     ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
     goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
     _, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
     return dict(T_wc=T_wc, frame=frame, k_vlm=k_vlm, k_seg=k_seg, k_pres=k_pres, fr=fr,
-                probs=probs, labels=labels, presence=presence, ctrl=ctrl, goal_xy=goal_xy,
+                probs=probs, labels=labels, presence=presence, keyframe=keyframe, ctrl=ctrl, goal_xy=goal_xy,
                 goal_yaw=goal_yaw, use_yaw=use_yaw, action=action, iters=info["iters"],
                 n_frontiers=agent_state.manager.valid.sum())
 
@@ -129,9 +144,15 @@ def _programs(cfg: loop.LoopConfig, model_axes):
 
     def update(keyframe):
         def fn(m, tr, s, pa, p):
-            fr = p["fr"] if keyframe else ofa.no_frontiers(acfg)
-            probs = p["probs"] if keyframe else jnp.full(fr.gain.shape, 0.5)
-            return ofa.update(s.agent, p["T_wc"], K, p["frame"].depth, fr, probs, keyframe,
+            fr, probs = p["fr"], p["probs"]
+            if not STATIC_KEYFRAME:  # the loop decides keyframes inside the trace
+                keyframe_ = p["keyframe"]
+            elif keyframe:
+                keyframe_ = True
+            else:
+                fr = ofa.no_frontiers(acfg)
+                probs, keyframe_ = jnp.full(fr.gain.shape, 0.5), False
+            return ofa.update(s.agent, p["T_wc"], K, p["frame"].depth, fr, probs, keyframe_,
                               p["labels"], p["presence"], s.arrived, s.unreachable, acfg, pa)
         return fn
 
@@ -155,6 +176,8 @@ def _programs(cfg: loop.LoopConfig, model_axes):
         return planner.relax(ctrl.dist, free, planner.diagonal_ok(free), pcfg)
 
     def step(keyframe):
+        if not STATIC_KEYFRAME:
+            return lambda m, tr, s, pa, p: loop.step(m, tr, s, pa, cfg)
         return lambda m, tr, s, pa, p: loop.step(m, tr, s, pa, keyframe, cfg)
 
     fns = {
@@ -167,7 +190,7 @@ def _programs(cfg: loop.LoopConfig, model_axes):
         "chunk": lambda m, tr, s, pa, p: loop.run_chunk(m, tr, s, pa, cfg),
     }
     axes = (model_axes, 0, 0, None, 0)
-    return {k: jax.jit(jax.vmap(f, in_axes=axes)) for k, f in fns.items()}
+    return {k: jax.jit(jax.vmap(f, in_axes=axes)) for k, f in fns.items() if k in COMPONENTS}
 
 
 def _episodes(run_cfg: RunConfig):
@@ -212,17 +235,24 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
     interval = lcfg.agent.keyframe_interval
     device = jax.devices()[0].device_kind
     params = default_params()
+    t0 = time.perf_counter()
     truth_all, start_all, keys_all = _episodes(run_cfg)
+    if verbose:
+        print(f"episodes: {time.perf_counter() - t0:.1f} s", flush=True)
     world = World()
     rows = []
     for b in batch_sizes:
         truth = _slice(truth_all, 0, b, b)
+        t0 = time.perf_counter()
         model, axes = world.batched_model(truth.house)
         reset_fn, chunk_fn = loop.batched(axes, lcfg)
         s = reset_fn(truth, jnp.asarray(start_all[:b]), jnp.asarray(keys_all[:b]))
         for _ in range(warm_chunks):
             s, _ = chunk_fn(model, truth, s, params)
         s = jax.block_until_ready(s)
+        if verbose:
+            print(f"B={b}: reset + {warm_chunks} warm chunks (incl. compile): "
+                  f"{time.perf_counter() - t0:.1f} s", flush=True)
         prep = jax.jit(jax.vmap(lambda tr, st, pa: _prepare(tr, st, pa, lcfg),
                                 in_axes=(0, 0, None)))(truth, s, params)
         extras = dict(warm_steps=float(np.mean(np.asarray(s.t))),
@@ -253,8 +283,8 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
             batch_rows.append(row)
         by = {r["component"]: r for r in batch_rows}
         ref = by["chunk"]["ms"] if "chunk" in by else None
-        if ref is None and "step" in by and "step_key" in by:
-            ref = (by["step_key"]["ms"] + (interval - 1) * by["step"]["ms"]) / interval
+        if ref is None and "step" in by and ("step_key" in by or not STATIC_KEYFRAME):
+            ref = sum(by[n]["amort_ms"] for n in ("step_key", "step") if n in by)
         for r in batch_rows:
             if ref and r["weight"] > 0:
                 r["pct"] = 100.0 * r["amort_ms"] / ref

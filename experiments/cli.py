@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import os
 import sys
 
@@ -127,6 +129,8 @@ def _cmd_bench(args):
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
+        from mujoco import mjx  # noqa: F401
     handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench}
     try:
         handlers[args.command](args)

@@ -72,7 +72,6 @@ class EpisodeState:
       agent: the OpenFrontier agent state.
       ctrl: the point-goal controller state.
       arrived, unreachable: () bool flags of the controller's last step.
-      facing: () bool the controller's last step ended facing a rotation frontier's heading.
       metrics: habitat metric accumulators.
       paper_success: () bool STOP within 1 m of a visible goal instance (paper's variant).
       collisions: () int32 blocked forward steps.
@@ -86,7 +85,6 @@ class EpisodeState:
     ctrl: planner.PlannerState
     arrived: jax.Array
     unreachable: jax.Array
-    facing: jax.Array
     metrics: nav_metrics.NavMetrics
     paper_success: jax.Array
     collisions: jax.Array
@@ -103,7 +101,7 @@ def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState
     return EpisodeState(
         pose=start_pose.astype(jnp.float32), t=jnp.int32(0), done=jnp.bool_(False),
         agent=ofa.init(cfg.agent), ctrl=planner.init(start_pose, cfg.planner),
-        arrived=jnp.bool_(False), unreachable=jnp.bool_(False), facing=jnp.bool_(False),
+        arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
         metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
         collisions=jnp.int32(0), key=key)
 
@@ -117,7 +115,7 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
     frame = render(truth.house, s.pose, cam)
     key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
 
-    keyframe = (s.t % cfg.agent.keyframe_interval == 0) | s.facing
+    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, params)
     fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
     probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
     labels = cfg.segmenter(k_seg, truth, frame.inst)
@@ -141,8 +139,7 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
     t = s.t + 1
     new = EpisodeState(
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,
-        arrived=info["arrived"], unreachable=info["unreachable"],
-        facing=use_yaw & info["aligned"], metrics=metrics,
+        arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
         paper_success=jnp.asarray(paper, bool),
         collisions=s.collisions + blocked.astype(jnp.int32), key=key)
     return _where(s.done, s, new)

@@ -102,6 +102,13 @@ def goal(state: AgentState, T_wc):
     return mgr.goal(state.manager, robot_pose(T_wc))
 
 
+def wants_keyframe(state: AgentState, T_wc, t, cfg: AgentConfig, params: mgr.ManagerParams):
+    """() bool: detect and ask the VLM now: every ``keyframe_interval`` steps (step t), and when
+    the robot has turned to face an emergency rotation frontier."""
+    return ((t % cfg.keyframe_interval) == 0) | mgr.facing_rotation(state.manager,
+                                                                     robot_pose(T_wc), params)
+
+
 def wants_stop(state: AgentState):
     """() bool: the manager finished (target reached within r_goal, or no frontiers left)."""
     return state.manager.done

@@ -331,11 +331,13 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
     instead; viewpoints: both, so that the verifying view faces the object). Dropped and reached frontiers both go to the cleared set. A reached viewpoint asks
     the VLM (presence_p on the current view): p > p_presence confirms its object as target x*,
     otherwise the hypothesis is rejected; a dropped viewpoint rejects its hypothesis too. With a
-    target, ||p_r - x*||_xy < r_goal ends the episode.
+    target, ||p_r - x*||_xy < r_goal ends the episode, and so does `arrived` on a target set
+    before this step (the closest point the controller can reach).
 
     Args: robot_pose (3,) [x, y, yaw]; presence_p (); arrived, unreachable () bool.
     """
     live = ~s.done
+    had_target = s.has_target
     tracking = live & (s.selected >= 0) & ~s.has_target
     i = jnp.maximum(s.selected, 0)
     d = _xy_dist(s.pos[i], robot_pose)
@@ -360,8 +362,18 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
         stall=jnp.where(tracking, stall, s.stall),
         d_prev=jnp.where(tracking, d, s.d_prev).astype(jnp.float32),
     )
-    stop = live & s.has_target & (_xy_dist(s.target, robot_pose) < params.r_goal)
-    return s.replace(done=s.done | stop)
+    # "Approach it as closely as possible": within r_goal, or wherever the controller says it is
+    # as close as it can get (an object in a corner may have no free cell within r_goal).
+    close = (_xy_dist(s.target, robot_pose) < params.r_goal) | (had_target & arrived)
+    return s.replace(done=s.done | (live & s.has_target & close))
+
+
+def facing_rotation(s: ManagerState, robot_pose, params: ManagerParams):
+    """() bool: the selected frontier is a rotation frontier that the robot now faces. The caller
+    makes this step a keyframe: a rotation exists only to look there."""
+    i = jnp.maximum(s.selected, 0)
+    yaw_ok = jnp.abs(wrap(robot_pose[2] - s.heading[i])) < params.yaw_tol
+    return ~s.done & (s.selected >= 0) & (s.kind[i] == ROTATION) & yaw_ok
 
 
 def goal(s: ManagerState, robot_pose):

@@ -160,6 +160,7 @@ class RefManager:
     def after_step(self, pose, presence_p, arrived, unreachable, p):
         if self.done:
             return
+        had_target = self.has_target
         if self.selected >= 0 and not self.has_target:
             i = self.selected
             f = self.slots[i]
@@ -187,7 +188,8 @@ class RefManager:
                             self.has_target, self.target = True, list(o["pos"])
                         else:
                             o["rejected"] = True
-        if self.has_target and xy_dist(self.target, pose) < p["r_goal"]:
+        if self.has_target and (xy_dist(self.target, pose) < p["r_goal"]
+                                or (had_target and arrived)):
             self.done = True
 
     def goal(self, pose):

@@ -1,0 +1,112 @@
+"""The one-way import graph of docs/DESIGN.md, checked statically (AST) and at runtime.
+
+ofjax (the method) never imports sims, policies or experiments; sims and policies never import
+ofjax or experiments; policies never imports sims. Imports anywhere in a file count (inside
+functions, under ``if TYPE_CHECKING``), and so do ``importlib.import_module("...")`` and
+``__import__("...")`` with a literal name.
+"""
+import ast
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+FORBIDDEN = {
+    "ofjax": {"sims", "policies", "experiments"},
+    "sims": {"ofjax", "experiments"},
+    "policies": {"ofjax", "experiments", "sims"},
+}
+OUTSIDE = "<beyond top level>"
+
+
+def module_parts(path: Path) -> list[str]:
+    """Dotted module name of a repo file, as parts; a package's __init__ is the package."""
+    parts = list(path.relative_to(REPO).with_suffix("").parts)
+    return parts[:-1] if parts[-1] == "__init__" else parts
+
+
+def imported_modules(source: str, parts: list[str], is_package: bool) -> list[tuple[str, int]]:
+    """(absolute dotted module name, line) of every import in ``source`` of module ``parts``.
+
+    Relative imports are resolved against the module's package; one that climbs above the top
+    level gives OUTSIDE.
+    """
+    package = parts if is_package else parts[:-1]
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Import):
+            out += [(a.name, node.lineno) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level == 0:
+                out.append((node.module, node.lineno))
+                continue
+            keep = len(package) - (node.level - 1)
+            if keep <= 0:
+                out.append((OUTSIDE, node.lineno))
+                continue
+            base = package[:keep] + (node.module.split(".") if node.module else [])
+            out.append((".".join(base), node.lineno))
+        elif isinstance(node, ast.Call) and node.args:
+            f = node.func
+            name = f.attr if isinstance(f, ast.Attribute) else getattr(f, "id", None)
+            arg = node.args[0]
+            if (name in ("import_module", "__import__") and isinstance(arg, ast.Constant)
+                    and isinstance(arg.value, str) and not arg.value.startswith(".")):
+                out.append((arg.value, node.lineno))
+    return out
+
+
+def package_files(pkg: str) -> list[Path]:
+    return sorted(p for p in (REPO / pkg).rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def test_resolver_on_synthetic_sources():
+    src = "\n".join([
+        "import numpy as np, sims.house",
+        "from . import camera",
+        "from .. import frontiers",
+        "from ..reference.manager import x",
+        "from ... import sims",
+        "def f():",
+        "    import policies.mapping_planner",
+        "    importlib.import_module('experiments.loop')",
+        "    __import__('sims')",
+    ])
+    got = [m for m, _ in imported_modules(src, ["ofjax", "reference", "frontiers"], False)]
+    assert sorted(got) == sorted([
+        "numpy", "sims.house", "ofjax.reference", "ofjax", "ofjax.reference.manager", OUTSIDE,
+        "policies.mapping_planner", "experiments.loop", "sims"])
+    got = [m for m, _ in imported_modules("from . import camera", ["ofjax"], True)]
+    assert got == ["ofjax"]
+
+
+@pytest.mark.parametrize("pkg", sorted(FORBIDDEN))
+def test_import_direction(pkg):
+    files = package_files(pkg)
+    assert files, f"no .py files under {pkg}/"
+    bad = []
+    for path in files:
+        parts = module_parts(path)
+        found = imported_modules(path.read_text(), parts, path.name == "__init__.py")
+        for name, line in found:
+            top = name.split(".")[0]
+            if top in FORBIDDEN[pkg] or name == OUTSIDE:
+                bad.append(f"{path.relative_to(REPO)}:{line} imports {name}")
+    assert not bad, f"{pkg} must not import {sorted(FORBIDDEN[pkg])}:\n" + "\n".join(bad)
+
+
+def test_method_modules_load_no_world_or_policy_at_runtime():
+    code = ("import json, sys\n"
+            "import ofjax.agent, ofjax.manager, ofjax.frontiers, ofjax.som, ofjax.prompts\n"
+            "print(json.dumps(sorted(m for m in sys.modules\n"
+            "                        if m.split('.')[0] in ('sims', 'policies', 'experiments'))))\n")
+    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    loaded = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert loaded == [], f"importing the method modules loaded {loaded}"
