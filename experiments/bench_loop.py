@@ -17,6 +17,9 @@ computed once, and then every component of ``loop.step`` is timed in isolation a
   act               policies.mapping_planner.act (warm cache)            every step
   step_pose         sims.world.step_pose (MJX collisions)                every step
   step_key, step    experiments.loop.step, keyframe / other step         1 / interval-1 of each
+                    (a loop that decides keyframes inside the trace has one ``step`` program,
+                    and perceive / vlm_probs / update then run on every step: see
+                    STATIC_KEYFRAME)
   chunk             experiments.loop.run_chunk                           -> agent-steps/s
 
 and two diagnostics that are not part of the step budget: ``act_cold`` (act with its cache

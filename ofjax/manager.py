@@ -331,8 +331,8 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
     instead; viewpoints: both, so that the verifying view faces the object). Dropped and reached frontiers both go to the cleared set. A reached viewpoint asks
     the VLM (presence_p on the current view): p > p_presence confirms its object as target x*,
     otherwise the hypothesis is rejected; a dropped viewpoint rejects its hypothesis too. With a
-    target, ||p_r - x*||_xy < r_goal ends the episode, and so does `arrived` on a target set
-    before this step (the closest point the controller can reach).
+    target, ||p_r - x*||_xy < r_goal ends the episode, and so do `arrived` or `unreachable` on a
+    target set before this step (the controller is as close as it can get).
 
     Args: robot_pose (3,) [x, y, yaw]; presence_p (); arrived, unreachable () bool.
     """
@@ -363,8 +363,10 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
         d_prev=jnp.where(tracking, d, s.d_prev).astype(jnp.float32),
     )
     # "Approach it as closely as possible": within r_goal, or wherever the controller says it is
-    # as close as it can get (an object in a corner may have no free cell within r_goal).
-    close = (_xy_dist(s.target, robot_pose) < params.r_goal) | (had_target & arrived)
+    # as close as it can get (an object in a corner may have no free cell within r_goal, or only
+    # cells it cannot plan to).
+    close = ((_xy_dist(s.target, robot_pose) < params.r_goal)
+             | (had_target & (arrived | unreachable)))
     return s.replace(done=s.done | (live & s.has_target & close))
 
 

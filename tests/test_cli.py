@@ -1,8 +1,7 @@
 """The `ofjax` console entry end to end, always through the installed console script.
 
-* `ofjax run`: the compiled episode loop runs exactly twice in this file (two identical tiny runs,
-  started together in the background as soon as the module's first test starts, so the cheap
-  tests below overlap them): exit status, results.jsonl rows (exact types, ranges, habitat metric
+* `ofjax run`: the compiled episode loop runs exactly twice in this file (two identical tiny runs
+  into two folders, module-scoped fixture): exit status, results.jsonl rows (exact types, ranges, habitat metric
   formulas), summary.json against the rows, config.json, the trajectory picture, the progress
   bar and the closing table, and byte-identical results.jsonl for the same seed and config.
 * Bad input (unknown category, bad resolution, bad --vlm, unknown flag, negative --episodes, a
@@ -109,33 +108,8 @@ def _check_ok(res: Result, what: str):
 
 
 # ---------------------------------------------------------------------------------------------
-# the two real runs, started early in the background
-
-_RUN_JOBS: dict[str, tuple[Job, Path]] = {}
-
-
-def _start_runs(base: Path):
-    if not _RUN_JOBS:
-        for name in ("a", "b"):
-            out = base / f"run_{name}"
-            _RUN_JOBS[name] = (Job(RUN_FLAGS + ["--out", str(out)], base / "logs", f"run_{name}"),
-                               out)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _runs_in_background(request, tmp_path_factory):
-    """Starts both runs when the module starts, if any selected test of it needs them."""
-    base = tmp_path_factory.mktemp("cli_runs")
-    request.module._RUN_BASE = base
-    wanted = any("run_out" in getattr(item, "fixturenames", ())
-                 for item in request.session.items if getattr(item, "module", None)
-                 is request.module)
-    if wanted:
-        _start_runs(base)
-    yield
-    for job, _ in _RUN_JOBS.values():
-        job.kill()
-    _RUN_JOBS.clear()
+# the two real runs, one after the other: episode generation peaks at several GB of host memory
+# per process, so they are not run side by side
 
 
 @dataclasses.dataclass
@@ -148,13 +122,14 @@ class RunOutput:
 
 
 @pytest.fixture(scope="module")
-def run_out(request) -> RunOutput:
-    _start_runs(request.module._RUN_BASE)
-    results = {}
-    for name, (job, _) in _RUN_JOBS.items():
-        results[name] = job.wait(RUN_TIMEOUT_S)
+def run_out(tmp_path_factory) -> RunOutput:
+    base = tmp_path_factory.mktemp("cli_runs")
+    dirs, results = {}, {}
+    for name in ("a", "b"):
+        dirs[name] = base / f"run_{name}"
+        results[name] = Job(RUN_FLAGS + ["--out", str(dirs[name])], base / "logs",
+                            f"run_{name}").wait(RUN_TIMEOUT_S)
         _check_ok(results[name], f"ofjax {' '.join(RUN_FLAGS)} (run {name})")
-    dirs = {name: out for name, (_, out) in _RUN_JOBS.items()}
     a = dirs["a"]
     rows = [json.loads(line) for line in (a / "results.jsonl").read_text().splitlines()]
     return RunOutput(dirs=dirs, results=results, rows=rows,
@@ -383,7 +358,7 @@ def test_render_agrees_with_mj_ray_on_the_exported_scene(world, frame):
 
 
 # ---------------------------------------------------------------------------------------------
-# `ofjax run` (waits for the two background runs)
+# `ofjax run`
 
 
 def test_run_writes_the_run_folder(run_out):

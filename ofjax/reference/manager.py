@@ -189,7 +189,7 @@ class RefManager:
                         else:
                             o["rejected"] = True
         if self.has_target and (xy_dist(self.target, pose) < p["r_goal"]
-                                or (had_target and arrived)):
+                                or (had_target and (arrived or unreachable))):
             self.done = True
 
     def goal(self, pose):
