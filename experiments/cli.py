@@ -123,11 +123,14 @@ def _cmd_bench(args):
     except ValueError:
         raise UsageError(f"bad --batch-sizes {args.batch_sizes!r}: expected e.g. 1,16,256")
     width, height = parse_resolution(args.resolution)
-    bench_sim.print_table(bench_sim.bench_sim(sizes, width, height, args.repeats,
-                                              with_reference=not args.no_reference))
+    print(bench_sim.format_table(bench_sim.bench_sim(sizes, width, height, args.repeats,
+                                                     with_reference=not args.no_reference)))
 
 
 def main(argv=None) -> int:
+    # Leave GPU memory to other processes (a VLM server beside the run, say); JAX reads this
+    # when its backend starts, which is after this point.
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     args = build_parser().parse_args(argv)
     with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
         from mujoco import mjx  # noqa: F401
@@ -144,5 +147,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     sys.exit(main())

@@ -31,7 +31,7 @@ class _Canvas:
     def __init__(self, bounds):
         self.x0, self.y0, x1, y1 = (float(v) for v in bounds)
         self.w = int((x1 - self.x0) * PX_PER_M) + 2 * MARGIN
-        self.h = int((y1 - self.y0) * PX_PER_M) + 2 * MARGIN + 40  # + title band
+        self.h = int((y1 - self.y0) * PX_PER_M) + 2 * MARGIN + 56  # + title band
         self.img = np.full((self.h, self.w, 3), 255, np.uint8)
 
     def px(self, xy) -> tuple[int, int]:
@@ -55,6 +55,7 @@ def draw_episode(house, poses, goal_category: int, view_mask, grid_origin, grid_
       grid_origin: (2,) world (x, y) of the grid corner; grid_res: m per cell.
       frontiers: optional (F, 3) positions of frontiers left in the manager at the end.
       cleared: optional (C, 3) cleared positions.  target: optional (3,) confirmed target x*.
+      title: up to two lines.
     Returns:
       (H, W, 3) uint8 BGR image.
     """
@@ -98,7 +99,9 @@ def draw_episode(house, poses, goal_category: int, view_mask, grid_origin, grid_
     cv2.arrowedLine(c.img, tuple(pts[-1]), c.px(tip), (0, 0, 0), 2, tipLength=0.4)
     if target is not None:
         cv2.drawMarker(c.img, c.px(target), _TARGET, cv2.MARKER_STAR, 16, 2)
-    cv2.putText(c.img, title, (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    for k, line in enumerate(title.split("\n")[:2]):
+        cv2.putText(c.img, line, (8, 16 + 17 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
     _legend(c)
     return c.img
 
@@ -108,7 +111,7 @@ def _legend(c: _Canvas):
              ("cleared", _CLEARED), ("target x*", _TARGET), ("goal region", _GOAL_REGION))
     x = 8
     for name, colour in items:
-        cv2.rectangle(c.img, (x, 32), (x + 10, 42), colour, -1)
-        cv2.putText(c.img, name, (x + 14, 41), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1,
+        cv2.rectangle(c.img, (x, 42), (x + 10, 52), colour, -1)
+        cv2.putText(c.img, name, (x + 14, 51), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1,
                     cv2.LINE_AA)
         x += 14 + 8 * len(name) + 10

@@ -179,8 +179,9 @@ def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
         house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
         m = jax.tree.map(lambda v: v[i], mgrs)
         r = rows[i]
-        title = (f"episode {r['episode_id']} {r['scene_id']} goal={r['object_category']} "
-                 f"success={r['success']} SPL={r['spl']:.2f} ({r['failure_mode']})")
+        title = (f"episode {r['episode_id']}  {r['scene_id']}  goal: {r['object_category']}\n"
+                 f"success {r['success']}  SPL {r['spl']:.2f}  steps {r['num_steps']}  "
+                 f"({r['failure_mode']})")
         img = plots.draw_episode(
             house, trajs[i][: r["num_steps"] + 1], int(truth.goal[i]),
             np.asarray(truth.goal_field[i]) == 0.0, np.asarray(truth.grid_origin[i]), res,

@@ -47,7 +47,7 @@ class PlannerConfig:
     inflation_radius: float = 0.25  # m: agent radius 0.18 + margin for cell quantisation
     depth_max: float = 5.0  # m: points beyond are ignored (0 means no return)
     pixel_stride: int = 4  # project every n-th pixel in both image axes
-    max_iters: int = 384  # relaxation sweeps per ``act`` at most
+    max_iters: int = 48  # relaxation sweeps per ``act`` at most (vmap pays the batch maximum)
     turn_tolerance: float = math.radians(15.0)  # half of the 30 deg turn
     stop_radius: float = 0.25  # m: arrived within this of the goal
     lookahead: float = 0.4  # m: waypoint distance along the path

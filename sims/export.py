@@ -157,7 +157,7 @@ def _row(houses: House, b: int) -> House:
     return jax.tree.map(lambda v: np.asarray(v[b]), houses)
 
 
-def export_world(seed: int, out_dir, split: str = "val", index: int = 0,
+def export_world(seed: int, out_dir, split: str = "hm3d-like", index: int = 0,
                  cfg: ep_lib.EpisodeConfig = ep_lib.EpisodeConfig(),
                  house: House | None = None) -> dict:
     """Writes house ``index`` of (split, seed) and its episodes into out_dir.

@@ -287,7 +287,9 @@ def visibility(house: House, nav, cfg: NavGridConfig):
         return full[w:w + hg, w:w + wg]
 
     inst = jnp.arange(1, house.obj_valid.shape[0] + 1, dtype=jnp.int32)
-    return jax.vmap(one)(house.obj_aabb, inst, house.obj_valid)
+    # A few objects at a time: all O at once holds O x (w^2 rays x G boxes) slab tests (GBs).
+    return jax.lax.map(lambda a: one(*a), (house.obj_aabb, inst, house.obj_valid),
+                       batch_size=4)
 
 
 def view_points(house: House, nav, cfg: NavGridConfig):

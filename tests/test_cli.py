@@ -1,9 +1,10 @@
 """The `ofjax` console entry end to end, always through the installed console script.
 
-* `ofjax run`: the compiled episode loop runs exactly twice in this file (two identical tiny runs
-  into two folders, module-scoped fixture): exit status, results.jsonl rows (exact types, ranges, habitat metric
-  formulas), summary.json against the rows, config.json, the trajectory picture, the progress
-  bar and the closing table, and byte-identical results.jsonl for the same seed and config.
+* `ofjax run`: the compiled episode loop runs exactly twice in this file (two identical tiny
+  runs into two folders, module-scoped fixture): exit status, results.jsonl rows (exact types,
+  ranges, habitat metric formulas), summary.json against the rows, config.json, the trajectory
+  picture, the progress bar and the closing table, and byte-identical results.jsonl for the
+  same seed and config.
 * Bad input (unknown category, bad resolution, bad --vlm, unknown flag, negative --episodes, a
   pose without yaw): non-zero exit, one `error:` line naming the bad value, no traceback, no
   output folder (they fail before any compilation).

@@ -102,8 +102,8 @@ def test_import_direction(pkg):
 def test_method_modules_load_no_world_or_policy_at_runtime():
     code = ("import json, sys\n"
             "import ofjax.agent, ofjax.manager, ofjax.frontiers, ofjax.som, ofjax.prompts\n"
-            "print(json.dumps(sorted(m for m in sys.modules\n"
-            "                        if m.split('.')[0] in ('sims', 'policies', 'experiments'))))\n")
+            "tops = ('sims', 'policies', 'experiments')\n"
+            "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in tops)))\n")
     env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=300)
