@@ -82,20 +82,23 @@ class EpisodeTruth:
       goal_field: (Hg, Wg) float32 geodesic distance to the nearest goal view point, m.
       grid_origin: (2,) world (x, y) of the grid corner, m.
       goal: () int32 goal category index (into CATEGORIES).
+      vlm_kind: () int32 index into VLM_KINDS of the simulated VLM answering this episode
+        (traced, so one compiled program runs a backend comparison side by side).
     """
 
     house: House
     goal_field: jax.Array
     grid_origin: jax.Array
     goal: jax.Array
+    vlm_kind: jax.Array
 
 
 @dataclasses.dataclass(frozen=True)
 class SimVLM:
-    """A simulated VLM answering the paper's two queries.
+    """A simulated VLM answering the paper's two queries; ``EpisodeTruth.vlm_kind`` picks which of
+    ``VLM_KINDS`` answers the frontier query.
 
     Attributes:
-      kind: one of ``VLM_KINDS``.
       progress_scale: oracle's softness, m of geodesic progress per logit unit.
       noise_logit: semantic's logit noise std (calibration noise).
       lookahead: m beyond a frontier at which the semantic backend reads the room type.
@@ -104,7 +107,6 @@ class SimVLM:
       grid_res: m per cell of ``goal_field``.
     """
 
-    kind: str = "oracle"
     progress_scale: float = 0.5
     noise_logit: float = 0.75
     lookahead: float = 0.75
@@ -112,32 +114,31 @@ class SimVLM:
     presence_pixels: float = 0.002
     grid_res: float = 0.1
 
-    def __post_init__(self):
-        if self.kind not in VLM_KINDS:
-            raise ValueError(f"unknown VLM backend {self.kind!r}; choose one of {VLM_KINDS}")
-
     def frontier_probs(self, key, truth: EpisodeTruth, robot_xy, pos, heading, valid):
         """Probability per frontier slot that moving there leads to the goal.
 
         Args: key PRNG key; robot_xy (2,); pos (K, 3); heading (K,) rad; valid (K,) bool.
         Returns: (K,) float32 in [0, 1], 0.5 on invalid slots (the paper's "unseen" value).
         """
-        if self.kind == "constant":
-            p = jnp.full(pos.shape[:1], 0.5)
-        elif self.kind == "oracle":
-            at = lambda xy: distance_at(truth.goal_field, xy, truth.grid_origin, self.grid_res)
-            d_robot = at(robot_xy)
-            d_front = jax.vmap(at)(pos[:, :2])
-            progress = jnp.where(jnp.isfinite(d_front), d_robot - d_front, -10.0)
-            p = jax.nn.sigmoid(progress / self.progress_scale)
-        else:
-            ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
-            room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
-            prior = jnp.asarray(room_category_prior())[truth.house.room_type[room], truth.goal]
-            logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
-            noise = self.noise_logit * jax.random.normal(key, logit.shape)
-            p = jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)
+        answers = jnp.stack([self._oracle(truth, robot_xy, pos),
+                             self._semantic(key, truth, pos, heading),
+                             jnp.full(pos.shape[:1], 0.5)])  # in VLM_KINDS order
+        p = answers[truth.vlm_kind]
         return jnp.where(valid, p, 0.5).astype(jnp.float32)
+
+    def _oracle(self, truth: EpisodeTruth, robot_xy, pos):
+        at = lambda xy: distance_at(truth.goal_field, xy, truth.grid_origin, self.grid_res)  # noqa: E731
+        d_front = jax.vmap(at)(pos[:, :2])
+        progress = jnp.where(jnp.isfinite(d_front), at(robot_xy) - d_front, -10.0)
+        return jax.nn.sigmoid(progress / self.progress_scale)
+
+    def _semantic(self, key, truth: EpisodeTruth, pos, heading):
+        ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
+        room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
+        prior = jnp.asarray(room_category_prior())[truth.house.room_type[room], truth.goal]
+        logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
+        noise = self.noise_logit * jax.random.normal(key, logit.shape)
+        return jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)
 
     def presence(self, key, truth: EpisodeTruth, inst, depth):
         """Probability that a goal instance is in view within 5 m (the verification query).

@@ -50,7 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--episodes", type=_positive, default=16)
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", default="runs/default")
-    run.add_argument("--vlm", choices=VLM_KINDS, default="oracle")
+    run.add_argument("--vlm", default="oracle",
+                     help=f"simulated VLM: one of {', '.join(VLM_KINDS)}, or several "
+                          "comma-separated to run the same episodes under each side by side")
     run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
     run.add_argument("--split", default="hm3d-like")
     run.add_argument("--categories", default="", help="comma-separated goal categories")
@@ -92,7 +94,7 @@ def _cmd_run(args):
     categories = tuple(c for c in args.categories.split(",") if c)
     try:
         cfg = runner.RunConfig(episodes=args.episodes, seed=args.seed, out=args.out,
-                               vlm=args.vlm, width=width, height=height, split=args.split,
+                               vlm=tuple(args.vlm.split(",")), width=width, height=height, split=args.split,
                                categories=categories, batch=args.batch,
                                max_steps=args.max_steps, plots=args.plots,
                                progress=not args.no_progress)

@@ -31,7 +31,7 @@ class RunConfig:
     episodes: int = 16
     seed: int = 0
     out: str = "runs/default"
-    vlm: str = "oracle"
+    vlm: tuple = ("oracle",)  # several: the same episodes under each, side by side in one batch
     width: int = 160
     height: int = 120
     split: str = "hm3d-like"
@@ -42,8 +42,9 @@ class RunConfig:
     progress: bool = True
 
     def __post_init__(self):
-        if self.vlm not in VLM_KINDS:
-            raise ValueError(f"unknown --vlm {self.vlm!r}; choose one of {', '.join(VLM_KINDS)}")
+        bad = [v for v in self.vlm if v not in VLM_KINDS] or ([] if self.vlm else [""])
+        if bad:
+            raise ValueError(f"unknown --vlm {bad[0]!r}; choose from {', '.join(VLM_KINDS)}")
         bad = [c for c in self.categories if c not in GOAL_CATEGORIES]
         if bad:
             raise ValueError(f"unknown category {bad[0]!r}; goal categories are "
@@ -53,7 +54,7 @@ class RunConfig:
 
     def loop_config(self) -> loop.LoopConfig:
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
-                               vlm=SimVLM(kind=self.vlm), max_steps=self.max_steps)
+                               vlm=SimVLM(), max_steps=self.max_steps)
 
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
@@ -88,7 +89,7 @@ def episode_inputs(chunks, rows):
     cat = np.array([chunks[c].category[i] for c, i in rows], np.int32)
     fields = take("goal_fields")[np.arange(len(rows)), cat]
     truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2],
-                         goal=cat)
+                         goal=cat, vlm_kind=np.zeros_like(cat))
     start = np.stack([chunks[c].start_pose[i] for c, i in rows])
     meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
                  object_category=chunks[c].goal_text[i],
@@ -179,7 +180,8 @@ def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
         house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
         m = jax.tree.map(lambda v: v[i], mgrs)
         r = rows[i]
-        title = (f"episode {r['episode_id']}  {r['scene_id']}  goal: {r['object_category']}\n"
+        title = (f"episode {r['episode_id']}  {r['scene_id']}  goal: {r['object_category']}  "
+                 f"vlm: {r['vlm']}\n"
                  f"success {r['success']}  SPL {r['spl']:.2f}  steps {r['num_steps']}  "
                  f"({r['failure_mode']})")
         img = plots.draw_episode(
@@ -190,20 +192,40 @@ def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
         cv2.imwrite(os.path.join(out_dir, "trajectories", f"episode_{i:04d}.png"), img)
 
 
+def with_backends(truth: EpisodeTruth, start, meta, vlms):
+    """The same episodes once per simulated VLM (kind-major), for a side-by-side comparison."""
+    n = len(meta)
+    tile = lambda v: np.concatenate([v] * len(vlms))  # noqa: E731
+    truth = jax.tree.map(tile, truth).replace(
+        vlm_kind=np.repeat([VLM_KINDS.index(v) for v in vlms], n).astype(np.int32))
+    meta = [dict(m, vlm=v) for v in vlms for m in meta]
+    return truth, tile(start), meta
+
+
 def run(cfg: RunConfig) -> dict:
-    """Evaluates ``cfg.episodes`` episodes and writes the run folder. Returns the summary."""
+    """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
+    folder. Returns the summary."""
     t_start = time.perf_counter()
     chunks, rows, excluded = select_episodes(cfg, ep_lib.EpisodeConfig())
-    truth, start, meta = episode_inputs(chunks, rows)
+    truth, start, meta = with_backends(*episode_inputs(chunks, rows), cfg.vlm)
+    # Episode i draws the same backend noise under every VLM kind.
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
-        jnp.arange(len(rows))))
+        jnp.arange(len(meta)) % len(rows)))
     fin, trajs, mgrs, loop_s, compile_s = run_batches(truth, start, keys, cfg, cfg.progress)
     rows_out = records(fin, trajs, meta)
     os.makedirs(cfg.out, exist_ok=True)
     report.write_jsonl(os.path.join(cfg.out, "results.jsonl"), rows_out)
     agent_steps = int(sum(r["num_steps"] for r in rows_out))
-    summary = report.summarize(rows_out, time.perf_counter() - t_start, agent_steps,
-                               jax.devices()[0].device_kind, excluded)
+    device = jax.devices()[0].device_kind
+    wall = time.perf_counter() - t_start
+    summary = report.summarize([r for r in rows_out if r["vlm"] == cfg.vlm[0]], wall,
+                               agent_steps, device, excluded)
+    if len(cfg.vlm) > 1:
+        summary["per_vlm"] = {v: report.summarize([r for r in rows_out if r["vlm"] == v], wall,
+                                                  agent_steps, device, excluded)
+                              for v in cfg.vlm}
+    summary["vlm"] = cfg.vlm[0]
+    summary["episodes_total"] = len(rows_out)
     summary["loop_seconds"] = loop_s
     summary["compile_seconds"] = compile_s
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
@@ -215,5 +237,7 @@ def run(cfg: RunConfig) -> dict:
     with open(os.path.join(cfg.out, "config.json"), "w") as f:
         json.dump(resolved, f, indent=1, sort_keys=True, default=str)
     write_plots(cfg.out, truth, trajs, mgrs, rows_out, cfg.plots)
-    print(report.table(summary))
+    for v, sub in summary.get("per_vlm", {cfg.vlm[0]: summary}).items():
+        print(f"vlm: {v}")
+        print(report.table(sub))
     return summary

@@ -4,8 +4,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.backends import (EpisodeTruth, SimSegmenter, SimVLM, instance_categories,
-                                  lookalike_matrix, room_at, room_category_prior)
+from experiments.backends import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
+                                  instance_categories, lookalike_matrix, room_at,
+                                  room_category_prior)
 from sims import episodes as ep_lib
 from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES
 from sims.navgrid import distance_at
@@ -18,8 +19,13 @@ def episode():
     house = jax.tree.map(lambda v: jnp.asarray(v[eps.house_index[i]]), eps.houses)
     cat = int(eps.category[i])
     truth = EpisodeTruth(house=house, goal_field=jnp.asarray(eps.goal_fields[0, cat]),
-                         grid_origin=house.bounds[:2], goal=jnp.int32(cat))
+                         grid_origin=house.bounds[:2], goal=jnp.int32(cat),
+                         vlm_kind=jnp.int32(0))
     return truth, eps.start_pose[i]
+
+
+def answering(truth, kind):
+    return truth.replace(vlm_kind=jnp.int32(VLM_KINDS.index(kind)))
 
 
 def test_prior_is_a_probability_table_with_the_generator_s_rules():
@@ -35,7 +41,8 @@ def test_prior_is_a_probability_table_with_the_generator_s_rules():
 
 def test_oracle_prefers_frontiers_with_geodesic_progress(episode):
     truth, start = episode
-    vlm = SimVLM("oracle")
+    truth = answering(truth, "oracle")
+    vlm = SimVLM()
     field = np.asarray(truth.goal_field)
     ii, jj = np.nonzero(np.isfinite(field))
     xy = np.asarray(truth.grid_origin) + (np.stack([jj, ii], -1) + 0.5) * 0.1
@@ -53,8 +60,9 @@ def test_oracle_prefers_frontiers_with_geodesic_progress(episode):
 
 def test_semantic_reads_the_room_behind_the_frontier(episode):
     truth, _ = episode
+    truth = answering(truth, "semantic")
     house = jax.tree.map(np.asarray, truth.house)
-    vlm = SimVLM("semantic", noise_logit=0.0)
+    vlm = SimVLM(noise_logit=0.0)
     rooms = np.flatnonzero(house.room_valid)
     centres = np.array([[(house.room_rect[r, 0] + house.room_rect[r, 2]) / 2,
                          (house.room_rect[r, 1] + house.room_rect[r, 3]) / 2, 0.0]
@@ -72,15 +80,13 @@ def test_semantic_reads_the_room_behind_the_frontier(episode):
 def test_constant_and_invalid_slots_are_one_half(episode):
     truth, start = episode
     valid = jnp.array([True, False, True])
-    for kind in ("constant", "oracle", "semantic"):
-        p = SimVLM(kind).frontier_probs(jax.random.PRNGKey(1), truth, jnp.asarray(start[:2]),
-                                        jnp.zeros((3, 3)), jnp.zeros(3), valid)
+    for kind in VLM_KINDS:
+        p = SimVLM().frontier_probs(jax.random.PRNGKey(1), answering(truth, kind),
+                                    jnp.asarray(start[:2]), jnp.zeros((3, 3)), jnp.zeros(3), valid)
         assert float(p[1]) == 0.5
-    p = SimVLM("constant").frontier_probs(jax.random.PRNGKey(1), truth, jnp.asarray(start[:2]),
-                                          jnp.zeros((3, 3)), jnp.zeros(3), valid)
+    p = SimVLM().frontier_probs(jax.random.PRNGKey(1), answering(truth, "constant"),
+                                jnp.asarray(start[:2]), jnp.zeros((3, 3)), jnp.zeros(3), valid)
     np.testing.assert_array_equal(np.asarray(p), 0.5)
-    with pytest.raises(ValueError, match="unknown VLM backend"):
-        SimVLM("gpt")
 
 
 def test_presence_and_segmenter_follow_the_semantic_channel(episode):
@@ -93,7 +99,7 @@ def test_presence_and_segmenter_follow_the_semantic_channel(episode):
     inst[5:15, 5:15] = goal_ids[0]
     inst[20:25, 20:30] = other[0]
     depth = np.full((30, 40), 2.0, np.float32)
-    vlm = SimVLM("oracle")
+    vlm = SimVLM()
     key = jax.random.PRNGKey(0)
     assert float(vlm.presence(key, truth, jnp.asarray(inst), jnp.asarray(depth))) > 0.9
     far = np.where(inst == goal_ids[0], 6.0, depth).astype(np.float32)  # beyond 5 m: absent
