@@ -81,13 +81,12 @@ def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
 
 def episode_inputs(chunks, rows):
     """Per-episode device inputs: (EpisodeTruth batch, start poses (N, 3), metadata list)."""
-    def take(field):
-        return np.stack([getattr(chunks[c], field)[chunks[c].house_index[i]] for c, i in rows])
     house = jax.tree.map(lambda *xs: np.stack(xs), *[
         jax.tree.map(lambda v, c=c, i=i: v[chunks[c].house_index[i]], chunks[c].houses)
         for c, i in rows])
     cat = np.array([chunks[c].category[i] for c, i in rows], np.int32)
-    fields = take("goal_fields")[np.arange(len(rows)), cat]
+    fields = np.stack([chunks[c].goal_fields[chunks[c].house_index[i], chunks[c].category[i]]
+                       for c, i in rows])
     truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2],
                          goal=cat, vlm_kind=np.zeros_like(cat))
     start = np.stack([chunks[c].start_pose[i] for c, i in rows])
@@ -119,12 +118,13 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
     loop_s = compile_s = 0.0
     bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
                smoothing=0.0)
-    compiled = None
+    compiled = reset_fn = None
     for lo in range(0, n, bsz):
         hi = min(lo + bsz, n)
         tr = _slice(truth, lo, hi, bsz)
         model, axes = world.batched_model(tr.house)
-        reset_fn, chunk_fn = loop.batched(axes, lcfg)
+        if reset_fn is None:  # every batch has the same shapes: one program for all
+            reset_fn, chunk_fn = loop.batched(axes, lcfg)
         s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
         if compiled is None:
             t0 = time.perf_counter()
@@ -146,7 +146,10 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
         bar.update((hi - lo) * cfg.max_steps - done_steps)
         fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
         outs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin))
-        trajs.append(np.concatenate(poses, 1)[: hi - lo])
+        path = np.concatenate(poses, 1)[: hi - lo]
+        # a batch that finished early stops short: hold its last pose so batches stack
+        short = lcfg.num_chunks * lcfg.chunk_steps + 1 - path.shape[1]
+        trajs.append(np.pad(path, ((0, 0), (0, short), (0, 0)), mode="edge"))
         mgrs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
     bar.close()
     cat = lambda xs: jax.tree.map(lambda *v: np.concatenate(v), *xs)  # noqa: E731
