@@ -94,7 +94,7 @@ def _cmd_run(args):
     categories = tuple(c for c in args.categories.split(",") if c)
     try:
         cfg = runner.RunConfig(episodes=args.episodes, seed=args.seed, out=args.out,
-                               vlm=tuple(args.vlm.split(",")), width=width, height=height, split=args.split,
+                               vlm=args.vlm, width=width, height=height, split=args.split,
                                categories=categories, batch=args.batch,
                                max_steps=args.max_steps, plots=args.plots,
                                progress=not args.no_progress)

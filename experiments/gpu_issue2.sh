@@ -12,18 +12,14 @@ ofjax() { python3 -m experiments.cli "$@"; }
 {
   date -u; nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv
   python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
-  echo "== oracle, 1024 episodes, batch 1024"
-  timeout 240 ofjax run --episodes 1024 --batch 1024 --vlm oracle --resolution 160x120 \
-    --out /tmp/oracle --plots 2
-  echo "== semantic vs constant, the same 512 episodes side by side, batch 1024"
-  timeout 180 ofjax run --episodes 512 --batch 1024 --vlm semantic,constant \
-    --resolution 160x120 --out /tmp/semcon --plots 0
+  # 512 episodes under each backend = 1,536 in two batches of 1,024 slots: the first batch
+  # (full) gives the agent-steps/s at 1,024 episodes, summary.json "batches"[0].
+  echo "== oracle, semantic, constant on the same 512 episodes, batch 1024"
+  timeout 330 ofjax run --episodes 512 --batch 1024 --vlm oracle,semantic,constant \
+    --resolution 160x120 --out /tmp/cmp --plots 2
   echo "== bench sim"
-  timeout 100 ofjax bench sim --batch-sizes 1,64,1024 --resolution 160x120 --repeats 3
+  timeout 80 ofjax bench sim --batch-sizes 1,64,1024 --resolution 160x120 --repeats 3
 } 2>&1 | tee "$log"
-for run in oracle semcon; do
-  for f in summary.json results.jsonl; do cp "/tmp/$run/$f" "$out/${run}_$f" 2>/dev/null; done
-done
-cp /tmp/oracle/config.json "$out/oracle_config.json" 2>/dev/null
-cp "$(ls /tmp/oracle/trajectories/*.png 2>/dev/null | head -1)" "$out/trajectory.png" 2>/dev/null
+for f in summary.json results.jsonl config.json; do cp "/tmp/cmp/$f" "$out/$f" 2>/dev/null; done
+cp "$(ls /tmp/cmp/trajectories/*.png 2>/dev/null | head -1)" "$out/trajectory.png" 2>/dev/null
 exit 0

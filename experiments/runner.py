@@ -42,6 +42,8 @@ class RunConfig:
     progress: bool = True
 
     def __post_init__(self):
+        if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
+            object.__setattr__(self, "vlm", tuple(self.vlm.split(",")))
         bad = [v for v in self.vlm if v not in VLM_KINDS] or ([] if self.vlm else [""])
         if bad:
             raise ValueError(f"unknown --vlm {bad[0]!r}; choose from {', '.join(VLM_KINDS)}")
@@ -108,14 +110,14 @@ def _slice(tree, lo, hi, pad_to):
 
 def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
     """Runs all episodes in device batches. Returns (final metrics dict of (N,) arrays,
-    poses (N, T + 1, 3), manager states (N, ...), loop seconds, compile seconds)."""
+    poses (N, T + 1, 3), manager states (N, ...), per-batch timing rows, compile seconds)."""
     lcfg = cfg.loop_config()
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
     world = World()
     params = default_params()
     outs, trajs, mgrs = [], [], []
-    loop_s = compile_s = 0.0
+    timing, compile_s = [], 0.0
     bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
                smoothing=0.0)
     compiled = reset_fn = None
@@ -142,10 +144,12 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
             if bool(np.asarray(s.done).all()):
                 break
         jax.block_until_ready(s)
-        loop_s += time.perf_counter() - t0
+        loop_s = time.perf_counter() - t0
         bar.update((hi - lo) * cfg.max_steps - done_steps)
         fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
         outs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin))
+        timing.append(dict(episodes=hi - lo, slots=bsz, loop_seconds=loop_s,
+                           agent_steps=int(outs[-1]["num_steps"].sum())))
         path = np.concatenate(poses, 1)[: hi - lo]
         # a batch that finished early stops short: hold its last pose so batches stack
         short = lcfg.num_chunks * lcfg.chunk_steps + 1 - path.shape[1]
@@ -153,7 +157,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
         mgrs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
     bar.close()
     cat = lambda xs: jax.tree.map(lambda *v: np.concatenate(v), *xs)  # noqa: E731
-    return cat(outs), cat(trajs), cat(mgrs), loop_s, compile_s
+    return cat(outs), cat(trajs), cat(mgrs), timing, compile_s
 
 
 def records(fin, trajs, meta) -> list[dict]:
@@ -214,7 +218,8 @@ def run(cfg: RunConfig) -> dict:
     # Episode i draws the same backend noise under every VLM kind.
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
         jnp.arange(len(meta)) % len(rows)))
-    fin, trajs, mgrs, loop_s, compile_s = run_batches(truth, start, keys, cfg, cfg.progress)
+    fin, trajs, mgrs, timing, compile_s = run_batches(truth, start, keys, cfg, cfg.progress)
+    loop_s = sum(b["loop_seconds"] for b in timing)
     rows_out = records(fin, trajs, meta)
     os.makedirs(cfg.out, exist_ok=True)
     report.write_jsonl(os.path.join(cfg.out, "results.jsonl"), rows_out)
@@ -232,6 +237,9 @@ def run(cfg: RunConfig) -> dict:
     summary["loop_seconds"] = loop_s
     summary["compile_seconds"] = compile_s
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
+    # A full batch's own rate is the throughput figure; a padded last batch dilutes the total.
+    summary["batches"] = [dict(b, agent_steps_per_second=b["agent_steps"] / b["loop_seconds"])
+                          for b in timing]
     with open(os.path.join(cfg.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
     resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(cfg.loop_config()),

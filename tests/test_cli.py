@@ -146,6 +146,7 @@ ERROR_CASES = {
     "resolution_no_height": (["run", "--resolution", "12x"], "12x"),
     "resolution_zero": (["run", "--resolution", "0x0"], "0x0"),
     "unknown_vlm": (["run", "--vlm", "gpt"], "gpt"),
+    "unknown_vlm_in_list": (["run", "--vlm", "oracle,gpt"], "gpt"),
     "unknown_flag": (["run", "--frobnicate", "3"], "--frobnicate"),
     "negative_episodes": (["run", "--episodes", "-3"], "-3"),
     "pose_without_yaw": (["world", "render", "--seed", "0", "--pose", "1,2"], "1,2"),
@@ -424,6 +425,9 @@ def test_summary_agrees_with_rows(run_out):
         assert s["agent_steps"] == sum(r["num_steps"] for r in rows)
     if "vlm_queries" in s:
         assert s["vlm_queries"] == sum(r["vlm_queries"] for r in rows)
+    if "batches" in s:  # the top-level summary of a run (not a per-VLM part)
+        assert sum(b["episodes"] for b in s["batches"]) == s["episodes_total"] == len(rows)
+        assert sum(b["agent_steps"] for b in s["batches"]) == s["agent_steps"]
 
 
 def _values(tree, key):
@@ -441,7 +445,7 @@ def _values(tree, key):
 def test_config_json_is_the_resolved_config(run_out):
     cfg = run_out.config
     assert RUN_W in list(_values(cfg, "width")) and RUN_H in list(_values(cfg, "height"))
-    assert "oracle" in list(_values(cfg, "vlm")) + list(_values(cfg, "kind"))
+    assert ["oracle"] in list(_values(cfg, "vlm"))
     assert RUN_MAX_STEPS in list(_values(cfg, "max_steps"))
     assert RUN_EPISODES in list(_values(cfg, "episodes"))
     assert 0 in list(_values(cfg, "seed"))
