@@ -14,10 +14,10 @@ ofjax() { python3 -m experiments.cli "$@"; }
   # 512 episodes under each backend = 1,536 in two batches of 1,024 slots: the first batch
   # (full) gives the agent-steps/s at 1,024 episodes, summary.json "batches"[0].
   echo "== oracle, semantic, constant on the same 512 episodes, batch 1024"
-  timeout 330 ofjax run --episodes 512 --batch 1024 --vlm oracle,semantic,constant \
+  timeout ${RUN_TIMEOUT:-330} ofjax run --episodes 512 --batch 1024 --vlm oracle,semantic,constant \
     --resolution 160x120 --out /tmp/cmp --plots 2
   echo "== bench sim"
-  timeout 80 ofjax bench sim --batch-sizes 1,64,1024 --resolution 160x120 --repeats 3
+  timeout ${BENCH_TIMEOUT:-80} ofjax bench sim --batch-sizes ${BENCH_SIZES:-1,64,1024} --resolution 160x120 --repeats 3
 } 2>&1 | tee "$log"
 for f in summary.json results.jsonl config.json; do cp "/tmp/cmp/$f" "$out/$f" 2>/dev/null; done
 cp "$(ls /tmp/cmp/trajectories/*.png 2>/dev/null | head -1)" "$out/trajectory.png" 2>/dev/null
