@@ -16,9 +16,10 @@ ofjax() { python3 -m experiments.cli "$@"; }
   echo "== oracle, semantic, constant on the same 512 episodes, batch 1024"
   timeout ${RUN_TIMEOUT:-330} ofjax run --episodes 512 --batch 1024 --vlm oracle,semantic,constant \
     --resolution 160x120 --out /tmp/cmp --plots 2
+  # copied at once: a later stage cut off by the call's limit must not lose these
+  for f in summary.json results.jsonl config.json; do cp "/tmp/cmp/$f" "$out/$f"; done
+  cp "$(ls /tmp/cmp/trajectories/*.png | head -1)" "$out/trajectory.png"
   echo "== bench sim"
   timeout ${BENCH_TIMEOUT:-80} ofjax bench sim --batch-sizes ${BENCH_SIZES:-1,64,1024} --resolution 160x120 --repeats 3
 } 2>&1 | tee "$log"
-for f in summary.json results.jsonl config.json; do cp "/tmp/cmp/$f" "$out/$f" 2>/dev/null; done
-cp "$(ls /tmp/cmp/trajectories/*.png 2>/dev/null | head -1)" "$out/trajectory.png" 2>/dev/null
 exit 0
