@@ -20,6 +20,7 @@ import numpy as np
 
 from sims.furniture import GROUPS, PART_RGB, turn
 from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, House, HouseSpec, empty_house
+from sims.textures import TEXTURES
 
 AGENT_CLEAR = 0.2  # m: agent radius 0.18 plus a margin, for the navigability check
 DOOR_CLEAR = 0.7  # m: objects stay this far from door openings
@@ -41,6 +42,17 @@ ROOM_COLOURS = {
     "hallway": ((0.72, 0.70, 0.64), (0.90, 0.90, 0.88)),
 }
 TRIM_RGB = (0.97, 0.97, 0.95)  # lintels and ceiling
+# Floor and wall textures per room type (names from sims/textures.py): the surface cues a person
+# (or a VLM) reads a room type from, besides its furniture.
+ROOM_TEXTURES = {
+    "bedroom": ("planks", "stripes"),
+    "bathroom": ("tiles", "tiles"),
+    "kitchen": ("tiles", "plain"),
+    "living_room": ("planks", "plain"),
+    "dining_room": ("planks", "stripes"),
+    "office": ("carpet", "plain"),
+    "hallway": ("carpet", "plain"),
+}
 
 # Per room type: (group, probability, placement) in placement priority order; "wall" groups
 # stand against a wall, "free" groups (a dining table with chairs) stand in the middle.
@@ -189,13 +201,15 @@ def _cut(lo, hi, gaps):
 
 
 def _structure(rng, rects, types, doors, w, d, spec):
-    """Floor, ceiling, wall slabs and lintels as boxes (lo (3,), hi (3,), rgb (3,))."""
+    """Floor, ceiling, wall slabs and lintels as boxes (lo (3,), hi (3,), rgb (3,), texture id)."""
     h, top = spec.wall_thickness / 2, spec.wall_height
-    boxes = [((0.0, 0.0, top), (w, d, top + 2 * SLAB), TRIM_RGB)]
+    boxes = [((0.0, 0.0, top), (w, d, top + 2 * SLAB), TRIM_RGB, 0)]
     for i, (x0, y0, x1, y1) in enumerate(rects):
+        room = ROOM_TYPES[types[i]]
         floor_rgb, wall_rgb = (np.clip(np.array(c) + rng.normal(0, 0.02, 3), 0, 1)
-                               for c in ROOM_COLOURS[ROOM_TYPES[types[i]]])
-        boxes.append(((x0, y0, -2 * SLAB), (x1, y1, 0.0), floor_rgb))
+                               for c in ROOM_COLOURS[room])
+        floor_tex, wall_tex = (TEXTURES.index(t) for t in ROOM_TEXTURES[room])
+        boxes.append(((x0, y0, -2 * SLAB), (x1, y1, 0.0), floor_rgb, floor_tex))
         # Outer walls: this room's slab takes the full thickness, outwards to the bounds.
         ox0, oy0 = h * (abs(x0 - h) < 1e-6), h * (abs(y0 - h) < 1e-6)
         ox1, oy1 = h * (abs(x1 - (w - h)) < 1e-6), h * (abs(y1 - (d - h)) < 1e-6)
@@ -210,11 +224,11 @@ def _structure(rng, rects, types, doors, w, d, spec):
                     if i in (di, dj) and dax == ax and abs(dc - c) < 1e-6]
             for a, b in _cut(lo, hi, gaps):
                 lo3, hi3 = ((s0, a, 0.0), (s1, b, top)) if ax == 0 else ((a, s0, 0.0), (b, s1, top))
-                boxes.append((lo3, hi3, wall_rgb))
+                boxes.append((lo3, hi3, wall_rgb, wall_tex))
     for _, _, ax, c, a, b in doors:
         lo3, hi3 = ((c - h, a, LINTEL_Z), (c + h, b, top)) if ax == 0 else \
             ((a, c - h, LINTEL_Z), (b, c + h, top))
-        boxes.append((lo3, hi3, TRIM_RGB))
+        boxes.append((lo3, hi3, TRIM_RGB, 0))
     return boxes
 
 
@@ -351,10 +365,10 @@ def _furnish(rng, spec, rects, types, doors, n_boxes):
 def _pack(rng, spec, structure, objects, rects, types, bounds):
     """Fills the fixed-capacity House arrays; object colours get a small per-object jitter."""
     f = empty_house(spec)
-    boxes = [(lo, hi, rgb, 0) for lo, hi, rgb in structure]
+    boxes = [(lo, hi, rgb, 0, tex) for lo, hi, rgb, tex in structure]
     for k, (cat, room, parts) in enumerate(objects):
         jitter = rng.normal(0, 0.04, 3)
-        boxes += [(lo, hi, np.clip(np.array(PART_RGB[cat][name]) + jitter, 0, 1), k + 1)
+        boxes += [(lo, hi, np.clip(np.array(PART_RGB[cat][name]) + jitter, 0, 1), k + 1, 0)
                   for name, lo, hi in parts]
         lo = np.min([p[1] for p in parts], axis=0)
         hi = np.max([p[2] for p in parts], axis=0)
@@ -362,11 +376,11 @@ def _pack(rng, spec, structure, objects, rects, types, bounds):
         f["obj_aabb"][k], f["obj_valid"][k] = np.concatenate([lo, hi]), True
     if len(boxes) > spec.max_boxes or len(rects) > spec.max_rooms:
         raise ValueError(f"house needs {len(boxes)} boxes and {len(rects)} rooms; spec {spec}")
-    for g, (lo, hi, rgb, inst) in enumerate(boxes):
+    for g, (lo, hi, rgb, inst, tex) in enumerate(boxes):
         lo, hi = np.asarray(lo, np.float32), np.asarray(hi, np.float32)
         f["box_pos"][g], f["box_half"][g] = (lo + hi) / 2, (hi - lo) / 2
         f["box_rgba"][g] = (*rgb, 1.0)
-        f["box_inst"][g], f["box_valid"][g] = inst, True
+        f["box_inst"][g], f["box_valid"][g], f["box_tex"][g] = inst, True, tex
     f["room_rect"][: len(rects)] = rects
     f["room_type"][: len(rects)] = types
     f["room_valid"][: len(rects)] = True

@@ -43,6 +43,7 @@ class House:
       box_pos: (G, 3) float32 box centres, m.
       box_half: (G, 3) float32 half extents, m.
       box_rgba: (G, 4) float32 colours in [0, 1].
+      box_tex: (G,) int32 surface texture, an index into ``sims.textures.TEXTURES`` (0 plain).
       box_inst: (G,) int32 object instance id (``object index + 1``), 0 for structure.
       box_valid: (G,) bool, False for empty slots.
       room_rect: (R, 4) float32 [xmin, ymin, xmax, ymax] of each room, m.
@@ -58,6 +59,7 @@ class House:
     box_pos: np.ndarray
     box_half: np.ndarray
     box_rgba: np.ndarray
+    box_tex: np.ndarray
     box_inst: np.ndarray
     box_valid: np.ndarray
     room_rect: np.ndarray
@@ -79,6 +81,7 @@ def empty_house(spec: HouseSpec) -> dict[str, np.ndarray]:
         box_pos=box_pos,
         box_half=np.full((g, 3), 1e-3, np.float32),
         box_rgba=np.zeros((g, 4), np.float32),
+        box_tex=np.zeros((g,), np.int32),
         box_inst=np.zeros((g,), np.int32),
         box_valid=np.zeros((g,), bool),
         room_rect=np.zeros((r, 4), np.float32),

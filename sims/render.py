@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from sims import textures
 from sims.house import House
 
 _EPS = 1e-9  # same guard against axis-parallel rays as sims/raycast.py
@@ -175,16 +176,22 @@ def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int):
     return t, box, face, (dx, dy, dz)
 
 
-def _shade(house: House, t, box, face, dirs, hit):
-    """(H, W, 3) uint8: box colour x (ambient + Lambert on the entered face) x distance falloff."""
+def _shade(house: House, pose_xyyaw, cam: Camera, t, box, face, dirs, hit):
+    """(H, W, 3) uint8: box colour x texture x (ambient + Lambert on the entered face) x distance
+    falloff."""
     dx, dy, dz = dirs
     h, w = t.shape
+    th = jnp.where(hit, t, 0.0)
+    p = jnp.stack([jnp.broadcast_to(pose_xyyaw[0] + th * dx[None, :], (h, w)),
+                   jnp.broadcast_to(pose_xyyaw[1] + th * dy[None, :], (h, w)),
+                   jnp.broadcast_to(cam.height_m + th * dz[:, None], (h, w))], -1)
+    texture = textures.brightness(house.box_tex[box], *textures.face_coords(p, face))
     # The outward normal of the entered face is -sign(ray component) along that face's axis.
     comp = jnp.stack([jnp.broadcast_to(dx[None, :], (h, w)), jnp.broadcast_to(dy[None, :], (h, w)),
                       jnp.broadcast_to(dz[:, None], (h, w))])
     d_face = jnp.take_along_axis(comp, face[None], axis=0)[0]
     lambert = jnp.maximum(-jnp.sign(d_face) * jnp.asarray(_LIGHT)[face], 0.0)
-    shade = (_AMBIENT + (1.0 - _AMBIENT) * lambert) / (1.0 + _FALLOFF * jnp.where(hit, t, 0.0))
+    shade = texture * (_AMBIENT + (1.0 - _AMBIENT) * lambert) / (1.0 + _FALLOFF * th)
     colour = house.box_rgba[box, :3] * shade[..., None]
     colour = jnp.where(hit[..., None], colour, jnp.asarray(_BACKGROUND))
     return jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
@@ -204,7 +211,7 @@ def render(house: House, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK) ->
     """
     t, box, face, dirs = _cast(house, pose_xyyaw, cam, chunk)
     hit = t <= cam.max_depth
-    return Frame(rgb=_shade(house, t, box, face, dirs, hit),
+    return Frame(rgb=_shade(house, pose_xyyaw, cam, t, box, face, dirs, hit),
                  depth=jnp.where(hit, t, 0.0).astype(jnp.float32),
                  inst=jnp.where(hit, house.box_inst[box], 0).astype(jnp.int32))
 

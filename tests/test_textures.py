@@ -1,0 +1,103 @@
+"""Surface textures: pattern properties, room-type assignment, and that they touch colour only."""
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import gallery
+from sims import textures as tx
+from sims.generator import ROOM_TEXTURES, generate_house
+from sims.house import CATEGORIES, ROOM_TYPES
+from sims.render import Camera, render
+
+RNG = np.random.default_rng(0)
+U, V = (jnp.asarray(RNG.uniform(0.0, 12.0, 4000), jnp.float32) for _ in range(2))
+
+
+def _b(name, u, v):
+    return np.asarray(tx.brightness(jnp.full(u.shape, tx.TEXTURES.index(name)), u, v))
+
+
+def test_plain_is_one_everywhere():
+    np.testing.assert_array_equal(_b("plain", U, V), 1.0)
+
+
+def test_tiles_grout_on_the_lattice_and_bright_between():
+    k = jnp.asarray(RNG.integers(1, 30, 200), jnp.float32)
+    on_line = _b("tiles", k * tx.TILE, jnp.asarray(RNG.uniform(0, 9, 200), jnp.float32))
+    centre = _b("tiles", (k + 0.5) * tx.TILE, (k + 0.5) * tx.TILE)
+    np.testing.assert_allclose(on_line, tx.GROUT_SHADE)
+    np.testing.assert_allclose(centre, 1.0)
+
+
+def test_planks_constant_within_a_plank_and_varied_between():
+    b = _b("planks", U, V)
+    seams = np.isclose(b, tx.SEAM_SHADE)
+    lo, hi = 1 - tx.PLANK_SPREAD / 2, 1 + tx.PLANK_SPREAD / 2
+    assert ((b[~seams] >= lo) & (b[~seams] <= hi)).all()
+    assert b[~seams].std() > tx.PLANK_SPREAD / 6  # planks are not all one shade
+    # two points 1 cm apart along the middle of one plank's row share its shade
+    v = (np.floor(np.asarray(V) / tx.PLANK_WIDTH) + 0.5) * tx.PLANK_WIDTH
+    a, c = _b("planks", U, jnp.asarray(v)), _b("planks", U + 0.01, jnp.asarray(v))
+    # (they differ only where a plank end falls between them: under 1 % of draws)
+    assert np.isclose(a, c).mean() > 0.97
+
+
+def test_stripes_alternate_along_u():
+    u = (jnp.arange(40) + 0.5) * tx.STRIPE
+    b = _b("stripes", u, jnp.zeros_like(u))
+    np.testing.assert_allclose(b[0::2], 1.0)
+    np.testing.assert_allclose(b[1::2], tx.STRIPE_SHADE)
+
+
+def test_face_coords_span_the_face():
+    p = jnp.asarray([[1.0, 2.0, 3.0]] * 3)
+    u, v = tx.face_coords(p, jnp.asarray([0, 1, 2]))
+    np.testing.assert_allclose(np.asarray(u), [2.0, 1.0, 1.0])
+    np.testing.assert_allclose(np.asarray(v), [3.0, 3.0, 2.0])
+
+
+def test_every_floor_and_wall_carries_its_room_types_texture():
+    house = generate_house(5)
+    lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
+    floors = house.box_valid & (hi[:, 2] <= 1e-6)
+    for r in np.nonzero(house.room_valid)[0]:
+        x0, y0, x1, y1 = house.room_rect[r]
+        mine = floors & np.isclose(lo[:, 0], x0) & np.isclose(lo[:, 1], y0) \
+            & np.isclose(hi[:, 0], x1) & np.isclose(hi[:, 1], y1)
+        assert mine.sum() == 1
+        floor_tex = ROOM_TEXTURES[ROOM_TYPES[house.room_type[r]]][0]
+        assert tx.TEXTURES[house.box_tex[mine][0]] == floor_tex
+    assert (house.box_tex[house.box_inst > 0] == 0).all()  # furniture is plain-coloured
+
+
+@pytest.fixture(scope="module")
+def two_renders():
+    house = jax.tree.map(jnp.asarray, generate_house(5))
+    plain = house.replace(box_tex=jnp.zeros_like(house.box_tex))
+    cam = Camera(width=64, height=48)
+    r = np.asarray(house.room_rect[0])
+    pose = jnp.asarray([(r[0] + r[2]) / 2, (r[1] + r[3]) / 2, 0.3])
+    fn = jax.jit(lambda h: render(h, pose, cam))
+    return fn(house), fn(plain), house
+
+
+def test_textures_change_colour_only(two_renders):
+    textured, plain, house = two_renders
+    np.testing.assert_array_equal(np.asarray(textured.depth), np.asarray(plain.depth))
+    np.testing.assert_array_equal(np.asarray(textured.inst), np.asarray(plain.inst))
+    textured_px = np.asarray(house.box_tex).max() > 0
+    assert textured_px and (np.asarray(textured.rgb) != np.asarray(plain.rgb)).any()
+
+
+def test_gallery_shows_every_object_of_the_house(tmp_path):
+    found = gallery.gallery(str(tmp_path), width=48, height=36, max_houses=1)
+    house = generate_house(gallery.house_seed("hm3d-like", 0, 0))
+    present = {CATEGORIES[c] for c in house.obj_category[house.obj_valid]}
+    assert all(found[c] > 0 for c in present), found
+    assert all(found[ROOM_TYPES[t]] > 0 for t in house.room_type[house.room_valid])
+    for name, n in (("rooms.png", len(ROOM_TYPES)), ("objects.png", len(CATEGORIES))):
+        img = cv2.imread(str(tmp_path / name))
+        rows = -(-n // 4)
+        assert img.shape == (36 * rows, 48 * 4, 3)
