@@ -21,9 +21,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from sims.generator import GROUPS, ROOM_PRIORS
-from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, House
+from sims.furniture import GROUPS
+from sims.splits import load_split
+from sims.house import CATEGORIES, ROOM_TYPES, House
 from sims.navgrid import distance_at
+from sims.trirender import TriMesh
 
 VLM_KINDS = ("oracle", "semantic", "constant")
 
@@ -34,22 +36,38 @@ LOOKALIKES = {
     "plant": ("shelf",),
     "toilet": ("sink", "bathtub"),
     "tv_monitor": ("cabinet", "shelf"),
-    "sofa": ("bed", "chair"),
+    "sofa": ("bed", "chair", "seating"),
+    "table": ("desk", "counter"),
+    "picture": ("tv_monitor",),
+    "cabinet": ("chest_of_drawers", "shelf"),
+    "cushion": ("sofa",),
+    "chest_of_drawers": ("cabinet",),
+    "sink": ("toilet", "counter"),
+    "stool": ("chair",),
+    "towel": ("clothes",),
+    "shower": ("bathtub",),
+    "bathtub": ("shower", "sink"),
+    "counter": ("table", "cabinet"),
+    "fireplace": ("cabinet",),
+    "gym_equipment": ("table",),
+    "seating": ("sofa", "chair"),
+    "clothes": ("towel",),
 }
 
 
-@functools.lru_cache(maxsize=1)
-def room_category_prior(samples: int = 64) -> np.ndarray:
+@functools.lru_cache(maxsize=None)
+def room_category_prior(split: str = "hm3d-like", samples: int = 64) -> np.ndarray:
     """P(at least one instance of category c in a room of type r), (R_types, C) float32.
 
-    Derived from the generator itself: each furniture group of ``sims.generator.GROUPS`` is
+    Derived from the generator itself: each furniture group of ``sims.furniture.GROUPS`` is
     sampled to learn which categories it yields, then 1 - prod(1 - p_group P(c | group)) over
-    a room type's groups (``ROOM_PRIORS``). This is what a well-calibrated VLM would believe about
-    room semantics (placement failures in small rooms make it slightly optimistic).
+    a room type's groups in the split's room priors. This is what a well-calibrated VLM would
+    believe about room semantics (placement failures in small rooms make it slightly optimistic).
     """
-    rng = np.random.default_rng(0)
+    priors = load_split(split).room_priors
     yields = {}
-    for name, make in GROUPS.items():
+    for k, (name, make) in enumerate(sorted(GROUPS.items())):
+        rng = np.random.default_rng([0, k])
         counts = np.zeros(len(CATEGORIES))
         for _ in range(samples):
             for cat in {c for c, _ in make(rng)}:
@@ -58,18 +76,18 @@ def room_category_prior(samples: int = 64) -> np.ndarray:
     prior = np.zeros((len(ROOM_TYPES), len(CATEGORIES)), np.float64)
     for r, room in enumerate(ROOM_TYPES):
         absent = np.ones(len(CATEGORIES))
-        for group, p, _ in ROOM_PRIORS[room]:
+        for group, p, _ in priors[room]:
             absent *= 1.0 - p * yields[group]
         prior[r] = 1.0 - absent
     return prior.astype(np.float32)
 
 
 def lookalike_matrix() -> np.ndarray:
-    """(G_goal, C) bool: may the segmenter confuse goal g with category c."""
-    m = np.zeros((len(GOAL_CATEGORIES), len(CATEGORIES)), bool)
-    for g, goal in enumerate(GOAL_CATEGORIES):
-        for other in LOOKALIKES[goal]:
-            m[g, CATEGORIES.index(other)] = True
+    """(C, C) bool: may the segmenter prompted with category g return category c."""
+    m = np.zeros((len(CATEGORIES), len(CATEGORIES)), bool)
+    for goal, others in LOOKALIKES.items():
+        for other in others:
+            m[CATEGORIES.index(goal), CATEGORIES.index(other)] = True
     return m
 
 
@@ -84,6 +102,9 @@ class EpisodeTruth:
       goal: () int32 goal category index (into CATEGORIES).
       vlm_kind: () int32 index into VLM_KINDS of the simulated VLM answering this episode
         (traced, so one compiled program runs a backend comparison side by side).
+      mesh: None for a procedural house (the camera sees ``house``'s boxes); for a mesh scene
+        (``sims.mesh_scene``) the TriMesh the camera sees, while ``house`` holds its collision
+        boxes, rooms and objects. Its presence is static: it picks the renderer at trace time.
     """
 
     house: House
@@ -91,6 +112,7 @@ class EpisodeTruth:
     grid_origin: jax.Array
     goal: jax.Array
     vlm_kind: jax.Array
+    mesh: TriMesh | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,6 +127,7 @@ class SimVLM:
       presence_error: probability that the presence answer is flipped (all kinds).
       presence_pixels: fraction of the image a goal instance must cover to count as present.
       grid_res: m per cell of ``goal_field``.
+      split: whose room priors the semantic backend believes (``room_category_prior``).
     """
 
     progress_scale: float = 0.5
@@ -113,6 +136,7 @@ class SimVLM:
     presence_error: float = 0.0
     presence_pixels: float = 0.002
     grid_res: float = 0.1
+    split: str = "hm3d-like"
 
     def frontier_probs(self, key, truth: EpisodeTruth, robot_xy, pos, heading, valid):
         """Probability per frontier slot that moving there leads to the goal.
@@ -135,7 +159,7 @@ class SimVLM:
     def _semantic(self, key, truth: EpisodeTruth, pos, heading):
         ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
         room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
-        prior = jnp.asarray(room_category_prior())[truth.house.room_type[room], truth.goal]
+        prior = jnp.asarray(room_category_prior(self.split))[truth.house.room_type[room], truth.goal]
         logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
         noise = self.noise_logit * jax.random.normal(key, logit.shape)
         return jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)
@@ -176,7 +200,7 @@ class SimSegmenter:
         n_obj = house.obj_category.shape[0]
         visible = jnp.zeros(n_obj + 1, bool).at[inst].set(True)[1:] & house.obj_valid
         is_goal = house.obj_category == truth.goal
-        looks = jnp.asarray(lookalike_matrix())[jnp.minimum(truth.goal, len(GOAL_CATEGORIES) - 1)]
+        looks = jnp.asarray(lookalike_matrix())[truth.goal]
         looks = looks[house.obj_category]
         k_miss, k_conf = jax.random.split(key)
         keep = jax.random.uniform(k_miss, (n_obj,)) >= self.p_miss

@@ -8,6 +8,7 @@ import os
 import sys
 
 from experiments.backends import VLM_KINDS
+from sims import splits
 
 
 class UsageError(Exception):
@@ -54,20 +55,30 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"simulated VLM: one of {', '.join(VLM_KINDS)}, or several "
                           "comma-separated to run the same episodes under each side by side")
     run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
-    run.add_argument("--split", default="hm3d-like")
+    run.add_argument("--split", default="hm3d-like", choices=splits.available(),
+                     help="benchmark-like split (sims/splits/*.json)")
     run.add_argument("--categories", default="", help="comma-separated goal categories")
     run.add_argument("--batch", type=_positive, default=None,
                      help="episodes per device batch (default: all at once, at most 1024)")
     run.add_argument("--max-steps", type=_positive, default=500)
     run.add_argument("--plots", type=int, default=4, help="trajectory pictures to write")
     run.add_argument("--no-progress", action="store_true")
+    run.add_argument("--scene", default="",
+                     help="a mesh scene (GLB / glTF / OBJ, habitat's y-up frame) to run the "
+                          "episodes of --episodes-file on instead of procedural houses "
+                          "(--split is then unused, --episodes caps the count)")
+    run.add_argument("--semantics", default="",
+                     help="the scene's object annotation JSON (format: sims/mesh_scene.py)")
+    run.add_argument("--episodes-file", default="",
+                     help="habitat ObjectNav episodes (.json.gz) for --scene")
 
-    world = sub.add_parser("world", help="export or render one procedural house")
+    world = sub.add_parser("world", help="export or render a procedural house; split gallery "
+                                         "and statistics")
     wsub = world.add_subparsers(dest="world_command", required=True)
     exp = wsub.add_parser("export", help="scene.xml, world.json, navgrid.npz, episodes")
     exp.add_argument("--seed", type=int, required=True)
     exp.add_argument("--out", required=True)
-    exp.add_argument("--split", default="hm3d-like",
+    exp.add_argument("--split", default="hm3d-like", choices=splits.available(),
                      help="the house is house 0 of (split, seed), as in `ofjax run`")
     ren = wsub.add_parser("render", help="depth.npy, rgb.png, semantic.npy at a pose")
     ren.add_argument("--seed", type=int, required=True)
@@ -75,7 +86,18 @@ def build_parser() -> argparse.ArgumentParser:
     ren.add_argument("--out", required=True)
     ren.add_argument("--resolution", default="640x480")
     ren.add_argument("--hfov", type=float, default=79.0)
-    ren.add_argument("--split", default="hm3d-like")
+    ren.add_argument("--split", default="hm3d-like", choices=splits.available())
+    gal = wsub.add_parser("gallery", help="rooms.png and objects.png: a view per room type "
+                                          "and per object category")
+    gal.add_argument("--out", required=True)
+    gal.add_argument("--split", default="hm3d-like", choices=splits.available())
+    gal.add_argument("--resolution", default="320x240", help="WxH of each tile")
+    gal.add_argument("--max-houses", type=_positive, default=40)
+    st = wsub.add_parser("stats", help="a split's houses and episodes: geodesic distances, "
+                                       "rooms, categories")
+    st.add_argument("--split", default="hm3d-like", choices=splits.available())
+    st.add_argument("--houses", type=_positive, default=16)
+    st.add_argument("--seed", type=int, default=0)
 
     bench = sub.add_parser("bench", help="throughput benchmarks")
     bsub = bench.add_subparsers(dest="bench_command", required=True)
@@ -97,10 +119,13 @@ def _cmd_run(args):
                                vlm=args.vlm, width=width, height=height, split=args.split,
                                categories=categories, batch=args.batch,
                                max_steps=args.max_steps, plots=args.plots,
-                               progress=not args.no_progress)
+                               progress=not args.no_progress, scene=args.scene,
+                               semantics=args.semantics, episodes_file=args.episodes_file)
+        # a bad scene, annotation or episode file is bad input: fail before compiling
+        inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:
         raise UsageError(str(e)) from None
-    runner.run(cfg)
+    runner.run(cfg, inputs)
 
 
 def _cmd_world(args):
@@ -108,6 +133,18 @@ def _cmd_world(args):
         from sims.export import export_world
         for path in export_world(args.seed, args.out, split=args.split).values():
             print(path)
+        return
+    if args.world_command == "stats":
+        from experiments.split_stats import format_stats, split_stats
+        print(format_stats(split_stats(args.split, args.houses, args.seed)))
+        return
+    if args.world_command == "gallery":
+        from experiments.gallery import gallery
+        width, height = parse_resolution(args.resolution)
+        found = gallery(args.out, width, height, args.split, max_houses=args.max_houses)
+        missing = [n for n, v in found.items() if v == 0]
+        print(f"wrote {args.out}/rooms.png and {args.out}/objects.png"
+              + (f"; no view found of: {', '.join(missing)}" if missing else ""))
         return
     from experiments.world_render import render_to_files
     width, height = parse_resolution(args.resolution)

@@ -4,11 +4,10 @@ The views are what the agent's camera sees (same renderer, height and field of v
 automatically: among navigable poses, the one that shows the most of the subject (pixels of the
 object's instance id, or of the room's furniture from inside the room).
 
-    python -m experiments.gallery --out docs/gallery
+    ofjax world gallery --out docs/gallery [--split mp3d-like]
 """
 from __future__ import annotations
 
-import argparse
 import os
 
 import cv2
@@ -18,9 +17,11 @@ import numpy as np
 
 from sims import navgrid
 from sims.episodes import house_seed
+from sims.furniture import group_categories
 from sims.generator import generate_house
 from sims.house import CATEGORIES, ROOM_TYPES, House
 from sims.render import Camera, render
+from sims.splits import load_split
 
 CANDIDATES = 48  # poses scored per subject (fixed, so one compiled renderer serves all)
 YAWS = 8  # room views: headings tried at each position
@@ -80,13 +81,18 @@ def _sheet(tiles: list[np.ndarray], cols: int) -> np.ndarray:
 
 def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3d-like",
             seed: int = 0, max_houses: int = 40) -> dict[str, int]:
-    """Writes rooms.png (a tile per room type) and objects.png (a tile per category) to out_dir.
+    """Writes rooms.png (a tile per room type) and objects.png (a tile per category the split's
+    houses can hold) to out_dir.
 
     Houses of (split, seed) are visited in order until every room type and category has a view
     (or ``max_houses`` were tried). Returns {subject: pixels of it in its tile} (0 = not found).
     """
     cam = Camera(width=width, height=height)
     cfg = navgrid.NavGridConfig()
+    # the categories this split's houses can hold
+    yields = {c for groups in load_split(split).room_priors.values() for g, _, _ in groups
+              for c in group_categories(g)}
+    categories = tuple(c for c in CATEGORIES if c in yields)
     shoot = jax.jit(jax.vmap(lambda h, p: render(h, p, cam), in_axes=(None, 0)))
     nav_fn = jax.jit(lambda h: navgrid.navigable(h, cfg))
     rng = np.random.default_rng(seed)
@@ -100,7 +106,8 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
             best[name] = (int(scores[i]), np.asarray(frames.rgb[i]))
 
     for index in range(max_houses):
-        house = jax.tree.map(jnp.asarray, generate_house(house_seed(split, seed, index)))
+        house = jax.tree.map(jnp.asarray,
+                             generate_house(house_seed(split, seed, index), split=split))
         xy = _grid_xy(house, np.asarray(nav_fn(house)), cfg)
         host = jax.tree.map(np.asarray, house)
         for k in np.nonzero(host.obj_valid)[0]:
@@ -119,29 +126,12 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
             consider(ROOM_TYPES[host.room_type[r]], house, poses,
                      lambda inst, depth, f=furniture: jnp.minimum(jnp.sum(f[inst]), n // 4)
                      + jnp.minimum(jnp.sum(depth > 2.0), n // 2))
-        if all(n in best for n in ROOM_TYPES + CATEGORIES):
+        if all(n in best for n in ROOM_TYPES + categories):
             break
 
     os.makedirs(out_dir, exist_ok=True)
     blank = np.full((height, width, 3), 255, np.uint8)
-    for fname, names in (("rooms.png", ROOM_TYPES), ("objects.png", CATEGORIES)):
+    for fname, names in (("rooms.png", ROOM_TYPES), ("objects.png", categories)):
         tiles = [_tile(best[n][1] if n in best else blank, n.replace("_", " ")) for n in names]
         cv2.imwrite(os.path.join(out_dir, fname), _sheet(tiles, 4))
-    return {n: best.get(n, (0, None))[0] for n in ROOM_TYPES + CATEGORIES}
-
-
-def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="docs/gallery")
-    parser.add_argument("--resolution", default="320x240", help="WxH of each tile")
-    parser.add_argument("--max-houses", type=int, default=40)
-    args = parser.parse_args(argv)
-    w, h = (int(v) for v in args.resolution.lower().split("x"))
-    found = gallery(args.out, w, h, max_houses=args.max_houses)
-    missing = [n for n, v in found.items() if v == 0]
-    print(f"wrote {args.out}/rooms.png and objects.png" +
-          (f"; not found: {', '.join(missing)}" if missing else ""))
-
-
-if __name__ == "__main__":
-    main()
+    return {n: best.get(n, (0, None))[0] for n in ROOM_TYPES + categories}

@@ -27,6 +27,7 @@ from sims import metrics as nav_metrics
 from sims import world as sim_world
 from sims.navgrid import distance_at
 from sims.render import Camera, camera_pose, intrinsics, render
+from sims.trirender import render_mesh
 
 STOP = 0
 
@@ -112,7 +113,8 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
     cam = cfg.camera
     K = jnp.asarray(intrinsics(cam))
     T_wc = camera_pose(s.pose, cam)
-    frame = render(truth.house, s.pose, cam)
+    frame = (render(truth.house, s.pose, cam) if truth.mesh is None
+             else render_mesh(truth.mesh, s.pose, cam))
     key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
 
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, params)

@@ -16,7 +16,9 @@ from experiments import loop, plots, report
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from ofjax.manager import default_params
 from sims import episodes as ep_lib
-from sims.house import GOAL_CATEGORIES
+from sims import habitat_episodes, mesh_scene, navgrid
+from sims.house import HouseSpec
+from sims.splits import load_split
 from sims.render import Camera
 from sims.world import World
 
@@ -40,6 +42,9 @@ class RunConfig:
     max_steps: int = 500
     plots: int = 4
     progress: bool = True
+    scene: str = ""  # mesh file: run the habitat episodes of episodes_file on it
+    semantics: str = ""  # the scene's annotation file (sims/mesh_scene.py)
+    episodes_file: str = ""  # habitat ObjectNav .json.gz
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
@@ -47,22 +52,27 @@ class RunConfig:
         bad = [v for v in self.vlm if v not in VLM_KINDS] or ([] if self.vlm else [""])
         if bad:
             raise ValueError(f"unknown --vlm {bad[0]!r}; choose from {', '.join(VLM_KINDS)}")
-        bad = [c for c in self.categories if c not in GOAL_CATEGORIES]
+        goals = load_split(self.split).goal_categories  # ValueError naming the known splits
+        bad = [c for c in self.categories if c not in goals]
         if bad:
-            raise ValueError(f"unknown category {bad[0]!r}; goal categories are "
-                             f"{', '.join(GOAL_CATEGORIES)}")
+            raise ValueError(f"unknown category {bad[0]!r}; goal categories of {self.split} are "
+                             f"{', '.join(goals)}")
         if self.episodes <= 0 or self.max_steps <= 0:
             raise ValueError("--episodes and --max-steps must be positive")
+        given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
+        if any(given) and not all(given):
+            raise ValueError("--scene, --semantics and --episodes-file go together")
 
     def loop_config(self) -> loop.LoopConfig:
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
-                               vlm=SimVLM(), max_steps=self.max_steps)
+                               vlm=SimVLM(split=self.split), max_steps=self.max_steps)
 
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
     """The first ``cfg.episodes`` feasible episodes of the split (in house order) whose category
     is wanted. Returns (Episodes of the houses drawn, chosen row indices, infeasible count)."""
-    wanted = {GOAL_CATEGORIES.index(c) for c in cfg.categories} or set(range(len(GOAL_CATEGORIES)))
+    goals = load_split(cfg.split).goal_categories
+    wanted = {goals.index(c) for c in cfg.categories} or set(range(len(goals)))
     per_round = max(1, -(-cfg.episodes // ep_cfg.episodes_per_house))
     houses, rows, excluded, start = [], [], 0, 0
     while len(rows) < cfg.episodes:
@@ -86,9 +96,9 @@ def episode_inputs(chunks, rows):
     house = jax.tree.map(lambda *xs: np.stack(xs), *[
         jax.tree.map(lambda v, c=c, i=i: v[chunks[c].house_index[i]], chunks[c].houses)
         for c, i in rows])
-    cat = np.array([chunks[c].category[i] for c, i in rows], np.int32)
+    cat = np.array([chunks[c].object_category[i] for c, i in rows], np.int32)
     fields = np.stack([chunks[c].goal_fields[chunks[c].house_index[i], chunks[c].category[i]]
-                       for c, i in rows])
+                       for c, i in rows])  # category: the split's task id, goal_fields' index
     truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2],
                          goal=cat, vlm_kind=np.zeros_like(cat))
     start = np.stack([chunks[c].start_pose[i] for c, i in rows])
@@ -96,6 +106,34 @@ def episode_inputs(chunks, rows):
                  object_category=chunks[c].goal_text[i],
                  geodesic_distance=float(chunks[c].d0[i])) for c, i in rows]
     return truth, start, meta
+
+
+def scene_inputs(cfg: RunConfig):
+    """Device inputs of a mesh-scene run: the first ``cfg.episodes`` episodes of the file whose
+    category is wanted and whose goal is reachable from the start on the scene's navigable grid.
+
+    Returns (EpisodeTruth batch, start poses (N, 3), metadata list, excluded count). Raises
+    ValueError (naming the file) on a bad scene, annotation or episode file.
+    """
+    scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(cfg.scene, cfg.semantics))
+    nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
+    eps = habitat_episodes.load_habitat_episodes(cfg.episodes_file, nav, scene.house.bounds[:2])
+    wanted = set(cfg.categories) or set(load_split(cfg.split).goal_categories)
+    reachable = np.isfinite(eps.d0)
+    rows = [i for i in range(len(eps.d0)) if reachable[i] and eps.goal_text[i] in wanted]
+    rows = rows[: cfg.episodes]
+    if not rows:
+        raise ValueError(f"{cfg.episodes_file}: no reachable episode of the wanted categories")
+    tile = lambda v: np.repeat(np.asarray(v)[None], len(rows), 0)  # noqa: E731
+    house = jax.tree.map(tile, scene.house)
+    cat = eps.category[rows]
+    truth = EpisodeTruth(house=house, goal_field=eps.goal_field[rows],
+                         grid_origin=house.bounds[:, :2], goal=cat,
+                         vlm_kind=np.zeros_like(cat), mesh=jax.tree.map(tile, scene.mesh))
+    meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
+                 object_category=eps.goal_text[i], geodesic_distance=float(eps.d0[i]))
+            for i in rows]
+    return truth, eps.start_pose[rows], meta, int((~reachable).sum())
 
 
 def _slice(tree, lo, hi, pad_to):
@@ -114,7 +152,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
     lcfg = cfg.loop_config()
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
-    world = World()
+    world = World(HouseSpec(max_boxes=truth.house.box_pos.shape[-2]))
     params = default_params()
     outs, trajs, mgrs = [], [], []
     timing, compile_s = [], 0.0
@@ -209,15 +247,20 @@ def with_backends(truth: EpisodeTruth, start, meta, vlms):
     return truth, tile(start), meta
 
 
-def run(cfg: RunConfig) -> dict:
+def run(cfg: RunConfig, inputs=None) -> dict:
     """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
-    folder. Returns the summary."""
+    folder. ``inputs``: ``scene_inputs(cfg)`` when already loaded. Returns the summary."""
     t_start = time.perf_counter()
-    chunks, rows, excluded = select_episodes(cfg, ep_lib.EpisodeConfig())
-    truth, start, meta = with_backends(*episode_inputs(chunks, rows), cfg.vlm)
+    if cfg.scene:
+        truth, start, meta, excluded = scene_inputs(cfg) if inputs is None else inputs
+    else:
+        chunks, rows, excluded = select_episodes(cfg, ep_lib.EpisodeConfig())
+        truth, start, meta = episode_inputs(chunks, rows)
+    n_eps = len(meta)
+    truth, start, meta = with_backends(truth, start, meta, cfg.vlm)
     # Episode i draws the same backend noise under every VLM kind.
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
-        jnp.arange(len(meta)) % len(rows)))
+        jnp.arange(len(meta)) % n_eps))
     fin, trajs, mgrs, timing, compile_s = run_batches(truth, start, keys, cfg, cfg.progress)
     loop_s = sum(b["loop_seconds"] for b in timing)
     rows_out = records(fin, trajs, meta)

@@ -20,7 +20,8 @@ def render_to_files(seed: int, pose, out_dir: str, width: int = 640, height: int
     semantic.npy (int32 (H, W) instance ids of world.json, 0 for structure). Returns the paths.
     """
     cam = Camera(width=width, height=height, hfov_deg=hfov_deg)
-    frame = render(generate_house(house_seed(split, seed, 0)), jnp.asarray(pose, jnp.float32), cam)
+    house = generate_house(house_seed(split, seed, 0), split=split)
+    frame = render(house, jnp.asarray(pose, jnp.float32), cam)
     os.makedirs(out_dir, exist_ok=True)
     paths = [os.path.join(out_dir, n) for n in ("depth.npy", "rgb.png", "semantic.npy")]
     np.save(paths[0], np.asarray(frame.depth, np.float32))

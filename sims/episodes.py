@@ -4,8 +4,8 @@ House k of a split is ``generate_house(house_seed(split, seed, k))``. Per house,
 batched over houses with vmap: the navigable grid, the view points of every object and one
 DistanceToGoal field per goal category. Then, on the host with a NumPy generator seeded from the
 same triple, each episode draws
-  * a goal category uniformly among the GOAL categories present in the house (a valid object of
-    that category with at least one view point);
+  * a goal category uniformly among the split's goal categories present in the house (a valid
+    object of that category with at least one view point);
   * a start: a uniformly random navigable cell centre whose geodesic distance to the category's
     view points is finite and >= ``min_start_distance``, resampled up to ``max_tries`` times,
     and a uniform yaw in [-pi, pi).
@@ -28,9 +28,8 @@ import numpy as np
 
 from sims import navgrid
 from sims.generator import generate_house
-from sims.house import GOAL_CATEGORIES, House, HouseSpec, stack_houses
-
-NUM_GOALS = len(GOAL_CATEGORIES)
+from sims.house import CATEGORIES, House, HouseSpec, stack_houses
+from sims.splits import load_split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,7 +60,11 @@ class Episodes:
 
     Attributes:
       house_index: (N,) int32 row of the episode's house in ``houses``.
-      category: (N,) int32 index into GOAL_CATEGORIES (= CATEGORIES), -1 without a category.
+      category: (N,) int32 task category id: index into the split's goal categories (and into
+        ``goal_fields``), -1 without a category.
+      object_category: (N,) int32 the same category as an index into ``CATEGORIES`` (what
+        ``House.obj_category`` holds), -1 without a category. Equal to ``category`` for
+        hm3d-like, whose goals are the first CATEGORIES.
       start_pose: (N, 3) float32 (x, y, yaw), m and rad; zeros when infeasible.
       d0: (N,) float32 geodesic start-to-goal distance (DistanceToGoal at reset), m; inf when
         infeasible.
@@ -69,13 +72,16 @@ class Episodes:
       closest_object: (N,) int32 object index of the closest goal instance, -1 when infeasible.
       feasible: (N,) bool.
       episode_id, scene_id, goal_text: N strings each ("12", "val/house_00003", "chair").
+      split: the split's name.
       houses: House with a leading axis B.  house_ids: (B,) int64 the house indices k.
       nav: (B, Hg, Wg) bool navigable cells.  view_points: (B, O, Hg, Wg) bool.
-      goal_fields: (B, NUM_GOALS, Hg, Wg) float32 DistanceToGoal field per category, m.
+      goal_fields: (B, C, Hg, Wg) float32 DistanceToGoal field per goal category (C of the
+        split), m.
     """
 
     house_index: np.ndarray
     category: np.ndarray
+    object_category: np.ndarray
     start_pose: np.ndarray
     d0: np.ndarray
     euclidean: np.ndarray
@@ -84,6 +90,7 @@ class Episodes:
     episode_id: list
     scene_id: list
     goal_text: list
+    split: str
     houses: House
     house_ids: np.ndarray
     nav: np.ndarray
@@ -125,14 +132,15 @@ def goal_field(nav, vp_mask_of_category, res):
     return navgrid.geodesic(nav, vp_mask_of_category, res)
 
 
-@functools.partial(jax.jit, static_argnums=1)
-def _house_fields(houses: House, cfg: navgrid.NavGridConfig):
-    """nav (B, Hg, Wg), view points (B, O, Hg, Wg), goal fields (B, NUM_GOALS, Hg, Wg)."""
+@functools.partial(jax.jit, static_argnums=(1, 2))
+def _house_fields(houses: House, cfg: navgrid.NavGridConfig, goal_ids: tuple[int, ...]):
+    """nav (B, Hg, Wg), view points (B, O, Hg, Wg), goal fields (B, C, Hg, Wg) for the
+    CATEGORIES indices ``goal_ids`` (C,)."""
     def one(house):
         nav = navgrid.navigable(house, cfg)
         vp = navgrid.view_points(house, nav, cfg)
         masks = jax.vmap(category_view_mask, in_axes=(None, None, None, 0))(
-            vp, house.obj_category, house.obj_valid, jnp.arange(NUM_GOALS))
+            vp, house.obj_category, house.obj_valid, jnp.asarray(goal_ids))
         fields = jax.vmap(goal_field, in_axes=(None, 0, None))(nav, masks, cfg.resolution)
         return nav, vp, fields
 
@@ -164,10 +172,10 @@ def _chunked(fn, args, size):
     return jax.tree.map(lambda *o: np.concatenate(o)[:n], *outs)
 
 
-def _present(house: House, vp) -> list[int]:
-    """Goal categories with a valid instance that has at least one view point."""
+def _present(house: House, vp, goal_ids) -> list[int]:
+    """Task ids of the goal categories with a valid instance that has at least one view point."""
     has_vp = vp.any(axis=(1, 2)) & house.obj_valid
-    return [c for c in range(NUM_GOALS) if (has_vp & (house.obj_category == c)).any()]
+    return [k for k, c in enumerate(goal_ids) if (has_vp & (house.obj_category == c)).any()]
 
 
 def _draw(rng, present, nav, fields, cfg: EpisodeConfig):
@@ -208,7 +216,8 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     """Episodes of the given houses of a split; the same arguments give identical episodes.
 
     Args:
-      split: split name (part of every seed and scene id).  seed: int.
+      split: split name (``sims/splits``: its goal categories and room priors; part of every
+        seed and scene id).  seed: int.
       house_indices: sequence of house indices k.
       cfg: EpisodeConfig.
       houses: the houses themselves (one per index); None generates house k from
@@ -216,11 +225,13 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     Returns:
       Episodes with N = len(house_indices) * cfg.episodes_per_house rows.
     """
+    goal_ids = load_split(split).goal_ids
     ks = [int(k) for k in house_indices]
     if houses is None:
-        houses = [generate_house(house_seed(split, seed, k), cfg.house) for k in ks]
+        houses = [generate_house(house_seed(split, seed, k), cfg.house, split) for k in ks]
     batch = stack_houses(houses)
-    nav, vp, fields = _chunked(lambda h: _house_fields(h, cfg.nav), (batch,), cfg.house_batch)
+    nav, vp, fields = _chunked(lambda h: _house_fields(h, cfg.nav, goal_ids), (batch,),
+                               cfg.house_batch)
     res, wg, e = cfg.nav.resolution, cfg.nav.shape[1], cfg.episodes_per_house
 
     rows = []  # (house row, category, flat cell, yaw, feasible)
@@ -228,7 +239,7 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
         # stream 1 of the house's seed triple: episodes never share draws with the house itself
         rng = np.random.default_rng(np.random.SeedSequence(
             [zlib.crc32(split.encode()), seed, k, 1]))
-        present = _present(houses[b], vp[b])
+        present = _present(houses[b], vp[b], goal_ids)
         rows += [(b, *_draw(rng, present, nav[b], fields[b], cfg)) for _ in range(e)]
     row, cat, cell, yaw, ok = (np.array(x) for x in zip(*rows))
     ij = np.stack([np.maximum(cell, 0) // wg, np.maximum(cell, 0) % wg], -1).astype(np.int32)
@@ -236,14 +247,16 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     start = np.where(ok[:, None], np.concatenate([xy, yaw[:, None]], -1), 0.0)
     d0 = np.where(ok, fields[row, np.maximum(cat, 0), ij[:, 0], ij[:, 1]], np.inf)
 
-    closest, euclid = _closest_goals(batch, nav, vp, row, cat, ij, xy, ok, cfg)
+    obj_cat = np.where(cat >= 0, np.asarray(goal_ids)[np.maximum(cat, 0)], -1)
+    closest, euclid = _closest_goals(batch, nav, vp, row, obj_cat, ij, xy, ok, cfg)
     n = len(row)
     return Episodes(
         house_index=row.astype(np.int32), category=cat.astype(np.int32),
+        object_category=obj_cat.astype(np.int32),
         start_pose=start.astype(np.float32), d0=d0.astype(np.float32),
         euclidean=euclid, closest_object=closest, feasible=ok.astype(bool),
         episode_id=[str(ks[row[i]] * e + i % e) for i in range(n)],
         scene_id=[scene_id(split, ks[row[i]]) for i in range(n)],
-        goal_text=[GOAL_CATEGORIES[c] if c >= 0 else "" for c in cat],
+        goal_text=[CATEGORIES[c] if c >= 0 else "" for c in obj_cat], split=split,
         houses=batch, house_ids=np.asarray(ks, np.int64), nav=nav, view_points=vp,
         goal_fields=fields)

@@ -28,7 +28,8 @@ import jax
 import numpy as np
 
 from sims import episodes as ep_lib
-from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, House
+from sims.house import CATEGORIES, ROOM_TYPES, House
+from sims.splits import load_split
 from sims.mjcf import house_to_mjcf
 
 MAX_VIEW_POINTS = 50  # per goal instance in the json.gz, to keep files small
@@ -101,12 +102,12 @@ def _view_point_records(house: House, vp_o, cfg, centre_xy):
     return out
 
 
-def _goals(house: House, vp, scene_base: str, cfg) -> dict:
-    """goals_by_category: every valid goal instance with at least one view point."""
+def _goals(house: House, vp, scene_base: str, goals, cfg) -> dict:
+    """goals_by_category: every valid instance of a goal category with at least one view point."""
     out = {}
     for o in np.flatnonzero(house.obj_valid & vp.any(axis=(1, 2))):
         cat = CATEGORIES[int(house.obj_category[o])]
-        if cat not in GOAL_CATEGORIES:
+        if cat not in goals:
             continue
         a = house.obj_aabb[o]
         centre = 0.5 * (a[:3] + a[3:])
@@ -131,6 +132,7 @@ def _start_room(house: House, xy):
 def habitat_dataset(eps: ep_lib.Episodes, b: int, cfg) -> dict:
     """Habitat ObjectNav dataset dict of the feasible episodes of house row b."""
     house = _row(eps.houses, b)
+    goals = load_split(eps.split).goal_categories
     rows = [n for n in np.flatnonzero(eps.feasible) if eps.house_index[n] == b]
     base = ep_lib.scene_name(int(eps.house_ids[b]))  # = basename(scene_id)
     episodes = []
@@ -147,9 +149,9 @@ def habitat_dataset(eps: ep_lib.Episodes, b: int, cfg) -> dict:
             object_category=eps.goal_text[n]))
     return dict(
         episodes=episodes,
-        category_to_task_category_id={c: i for i, c in enumerate(GOAL_CATEGORIES)},
-        category_to_scene_annotation_category_id={c: CATEGORIES.index(c) for c in GOAL_CATEGORIES},
-        goals_by_category=_goals(house, eps.view_points[b], base, cfg))
+        category_to_task_category_id={c: i for i, c in enumerate(goals)},
+        category_to_scene_annotation_category_id={c: CATEGORIES.index(c) for c in goals},
+        goals_by_category=_goals(house, eps.view_points[b], base, goals, cfg))
 
 
 def _row(houses: House, b: int) -> House:

@@ -27,6 +27,19 @@ PART_RGB = {
     "counter": {"base": (0.90, 0.87, 0.80), "top": (0.24, 0.24, 0.26), "upper": (0.86, 0.84, 0.78)},
     "shelf": {"side": (0.48, 0.34, 0.21), "board": (0.56, 0.40, 0.26)},
     "desk": {"top": (0.34, 0.30, 0.28), "leg": (0.24, 0.22, 0.20)},
+    "picture": {"frame": (0.30, 0.22, 0.12), "canvas": (0.78, 0.52, 0.30)},
+    "cushion": {"pad": (0.85, 0.55, 0.25)},
+    "chest_of_drawers": {"body": (0.55, 0.36, 0.22), "drawer": (0.64, 0.44, 0.28),
+                         "top": (0.42, 0.28, 0.17)},
+    "stool": {"seat": (0.20, 0.20, 0.22), "leg": (0.62, 0.62, 0.64)},
+    "towel": {"rail": (0.75, 0.75, 0.78), "cloth": (0.96, 0.62, 0.64)},
+    "shower": {"tray": (0.93, 0.93, 0.93), "glass": (0.72, 0.86, 0.90), "head": (0.60, 0.60, 0.62)},
+    "fireplace": {"surround": (0.70, 0.66, 0.60), "mantel": (0.50, 0.44, 0.38),
+                  "firebox": (0.08, 0.06, 0.05)},
+    "gym_equipment": {"deck": (0.12, 0.12, 0.13), "upright": (0.55, 0.56, 0.58),
+                      "console": (0.20, 0.30, 0.45)},
+    "seating": {"seat": (0.46, 0.24, 0.24), "leg": (0.25, 0.18, 0.12)},
+    "clothes": {"pole": (0.30, 0.30, 0.32), "garment": (0.25, 0.45, 0.60)},
 }
 
 
@@ -145,6 +158,87 @@ def _desk(rng):
             _p("leg", w / 2 - 0.05, 0, 0, w / 2, d, 0.72)]
 
 
+def _picture(rng):
+    """A framed picture on the wall, bottom edge 1.1-1.5 m up (above the agent: never blocks)."""
+    w, h, z0 = rng.uniform(0.5, 1.2), rng.uniform(0.4, 0.8), rng.uniform(1.1, 1.5)
+    return [_p("frame", -w / 2, 0, z0, w / 2, 0.03, z0 + h),
+            _p("canvas", -w / 2 + 0.05, 0.03, z0 + 0.05, w / 2 - 0.05, 0.04, z0 + h - 0.05)]
+
+
+def _cushion(rng, u, v, z0):
+    """A cushion lying at (u, v) on a surface at height z0."""
+    c = rng.uniform(0.35, 0.45)
+    return [_p("pad", u - c / 2, v, z0, u + c / 2, v + 0.15, z0 + c)]
+
+
+def _chest(rng):
+    w, d, h = rng.uniform(0.8, 1.2), rng.uniform(0.45, 0.55), rng.uniform(0.8, 1.1)
+    parts = [_p("body", -w / 2, 0, 0, w / 2, d, h), _p("top", -w / 2, 0, h, w / 2, d + 0.02, h + 0.03)]
+    n = 3 if h < 0.95 else 4
+    dh = (h - 0.1) / n
+    for k in range(n):  # drawer fronts stand 1 cm proud of the body: visible bands
+        z = 0.08 + k * dh
+        parts.append(_p("drawer", -w / 2 + 0.04, d, z, w / 2 - 0.04, d + 0.01, z + dh - 0.03))
+    return parts
+
+
+def _stool(rng):
+    s, h = rng.uniform(0.32, 0.4), rng.uniform(0.45, 0.75)
+    return [_p("seat", -s / 2, 0, h - 0.05, s / 2, s, h),
+            _p("leg", -0.03, s / 2 - 0.03, 0, 0.03, s / 2 + 0.03, h - 0.05)]
+
+
+def _towel(rng):
+    w, z = rng.uniform(0.4, 0.7), rng.uniform(1.0, 1.3)
+    return [_p("rail", -w / 2 - 0.05, 0, z, w / 2 + 0.05, 0.06, z + 0.03),
+            _p("cloth", -w / 2, 0.04, z - rng.uniform(0.45, 0.6), w / 2, 0.07, z + 0.03)]
+
+
+def _shower(rng):
+    s = rng.uniform(0.8, 1.0)
+    return [_p("tray", -s / 2, 0, 0, s / 2, s, 0.08),
+            _p("glass", -s / 2, s - 0.02, 0.08, s / 2, s, 2.0),
+            _p("glass", -s / 2, 0, 0.08, -s / 2 + 0.02, s - 0.02, 2.0),
+            _p("head", -0.1, 0, 1.9, 0.1, 0.25, 1.95)]
+
+
+def _fireplace(rng):
+    w, h = rng.uniform(1.2, 1.6), rng.uniform(1.0, 1.2)
+    return [_p("surround", -w / 2, 0, 0, -w / 2 + 0.3, 0.35, h),
+            _p("surround", w / 2 - 0.3, 0, 0, w / 2, 0.35, h),
+            _p("surround", -w / 2 + 0.3, 0, h - 0.3, w / 2 - 0.3, 0.35, h),
+            _p("firebox", -w / 2 + 0.3, 0, 0, w / 2 - 0.3, 0.1, h - 0.3),
+            _p("mantel", -w / 2 - 0.1, 0, h, w / 2 + 0.1, 0.45, h + 0.06)]
+
+
+def _treadmill(rng):
+    w, d = rng.uniform(0.7, 0.85), rng.uniform(1.6, 1.9)
+    return [_p("deck", -w / 2, 0.25, 0, w / 2, d, 0.22),
+            _p("upright", -w / 2, 0.2, 0, -w / 2 + 0.06, 0.3, 1.3),
+            _p("upright", w / 2 - 0.06, 0.2, 0, w / 2, 0.3, 1.3),
+            _p("console", -w / 2, 0.1, 1.3, w / 2, 0.45, 1.4)]
+
+
+def _bench(rng):
+    w = rng.uniform(1.0, 1.6)
+    return [_p("seat", -w / 2, 0, 0.4, w / 2, 0.4, 0.47),
+            _p("leg", -w / 2 + 0.05, 0, 0, -w / 2 + 0.12, 0.4, 0.4),
+            _p("leg", w / 2 - 0.12, 0, 0, w / 2 - 0.05, 0.4, 0.4)]
+
+
+def _clothes_rack(rng):
+    w = rng.uniform(0.9, 1.4)
+    parts = [_p("pole", -w / 2, 0.2, 0, -w / 2 + 0.04, 0.3, 1.6),
+             _p("pole", w / 2 - 0.04, 0.2, 0, w / 2, 0.3, 1.6),
+             _p("pole", -w / 2, 0.22, 1.6, w / 2, 0.28, 1.64)]
+    n = int(rng.integers(2, 5))
+    gw = (w - 0.1) / n
+    for k in range(n):  # garments hanging from the bar
+        u0 = -w / 2 + 0.05 + k * gw
+        parts.append(_p("garment", u0 + 0.02, 0.1, rng.uniform(0.7, 1.0), u0 + gw - 0.02, 0.4, 1.55))
+    return parts
+
+
 def turn(parts, k, du=0.0, dv=0.0):
     """Parts rotated by k quarter turns counter-clockwise about z, then shifted by (du, dv)."""
     c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
@@ -205,10 +299,30 @@ def _group_sofa(rng):
     return group
 
 
+def _group_sofa_cushions(rng):
+    """A sofa with one or two cushions leaning on its back (the mp3d-like split's sofa)."""
+    group = _group_sofa(rng)
+    sofa = group[0][1]
+    w = sofa[0][2][0] * 2
+    for u in rng.choice([-0.3, 0.0, 0.3], int(rng.integers(1, 3)), replace=False):
+        group.append(("cushion", _cushion(rng, u * w, 0.2, 0.45)))
+    return group
+
+
 GROUPS = {
     "bed": _group_bed, "desk": _group_desk, "dining": _group_dining, "sofa": _group_sofa,
+    "sofa_cushions": _group_sofa_cushions,
     "tv": lambda rng: [("tv_monitor", _tv(rng))],
     **{c: (lambda rng, c=c, f=f: [(c, f(rng))]) for c, f in (
         ("chair", _chair), ("plant", _plant), ("toilet", _toilet), ("cabinet", _cabinet),
-        ("sink", _sink), ("bathtub", _bathtub), ("counter", _counter), ("shelf", _shelf))},
+        ("sink", _sink), ("bathtub", _bathtub), ("counter", _counter), ("shelf", _shelf),
+        ("picture", _picture), ("chest_of_drawers", _chest), ("stool", _stool),
+        ("towel", _towel), ("shower", _shower), ("fireplace", _fireplace),
+        ("gym_equipment", _treadmill), ("seating", _bench), ("clothes", _clothes_rack))},
 }
+
+
+def group_categories(group: str, samples: int = 32) -> set[str]:
+    """The categories a group can yield (optional members included), found by sampling it."""
+    rng = np.random.default_rng(0)
+    return {c for _ in range(samples) for c, _ in GROUPS[group](rng)}

@@ -9,7 +9,7 @@ Layout conventions (on top of ``sims/house.py``):
   thickness on the outer walls), so the two faces of an interior wall can differ in colour.
 - Doors are gaps in both slabs with a lintel box from 2.0 m up to the ceiling.
 - Objects are furniture groups from ``sims/furniture.py`` (``GROUPS``, re-exported here), drawn
-  per room from ``ROOM_PRIORS`` and placed against a wall or free-standing so that the room stays
+  per room from the split's room priors (``sims/splits``) and placed against a wall or free-standing so that the room stays
   navigable.
 
 Everything is drawn from ``np.random.default_rng((seed, attempt))``: same seed, same house.
@@ -19,7 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from sims.furniture import GROUPS, PART_RGB, turn
-from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, House, HouseSpec, empty_house
+from sims.house import CATEGORIES, ROOM_TYPES, House, HouseSpec, empty_house
+from sims.splits import Split, load_split
 from sims.textures import TEXTURES
 
 AGENT_CLEAR = 0.2  # m: agent radius 0.18 plus a margin, for the navigability check
@@ -54,25 +55,6 @@ ROOM_TEXTURES = {
     "hallway": ("carpet", "plain"),
 }
 
-# Per room type: (group, probability, placement) in placement priority order; "wall" groups
-# stand against a wall, "free" groups (a dining table with chairs) stand in the middle.
-ROOM_PRIORS = {
-    "bedroom": (("bed", 1.0, "wall"), ("cabinet", 0.6, "wall"), ("desk", 0.3, "wall"),
-                ("plant", 0.35, "wall"), ("tv", 0.2, "wall"), ("shelf", 0.25, "wall"),
-                ("chair", 0.2, "wall")),
-    "bathroom": (("toilet", 0.97, "wall"), ("sink", 0.9, "wall"), ("bathtub", 0.6, "wall"),
-                 ("cabinet", 0.2, "wall"), ("plant", 0.15, "wall")),
-    "kitchen": (("counter", 1.0, "wall"), ("sink", 0.5, "wall"), ("dining", 0.4, "free"),
-                ("cabinet", 0.5, "wall"), ("chair", 0.3, "wall"), ("plant", 0.3, "wall")),
-    "living_room": (("sofa", 0.95, "wall"), ("tv", 0.8, "wall"), ("chair", 0.6, "wall"),
-                    ("plant", 0.55, "wall"), ("shelf", 0.4, "wall"), ("cabinet", 0.3, "wall"),
-                    ("chair", 0.3, "wall")),
-    "dining_room": (("dining", 1.0, "free"), ("cabinet", 0.4, "wall"), ("plant", 0.45, "wall"),
-                    ("shelf", 0.2, "wall")),
-    "office": (("desk", 1.0, "wall"), ("shelf", 0.6, "wall"), ("cabinet", 0.4, "wall"),
-               ("plant", 0.4, "wall"), ("sofa", 0.15, "wall"), ("chair", 0.3, "wall")),
-    "hallway": (("plant", 0.35, "wall"), ("cabinet", 0.3, "wall"), ("shelf", 0.2, "wall")),
-}
 
 
 # ----------------------------------------------------------------------------- layout
@@ -332,15 +314,15 @@ def _door_geometry(i, rect, doors, t):
     return rects, np.array(pts)
 
 
-def _furnish(rng, spec, rects, types, doors, n_boxes):
-    """Objects by room priors: [(category, room, parts in world frame)].
+def _furnish(rng, spec, priors, rects, types, doors, n_boxes):
+    """Objects by the split's room priors: [(category, room, parts in world frame)].
 
     Every room's first-priority group is tried before any room's second, so the box and object
     capacities (whichever fills first) cut clutter, not beds and toilets.
     """
     t = spec.wall_thickness
     jobs = [(rank, i, name, p, mode) for i, ty in enumerate(types)
-            for rank, (name, p, mode) in enumerate(ROOM_PRIORS[ROOM_TYPES[ty]])]
+            for rank, (name, p, mode) in enumerate(priors[ROOM_TYPES[ty]])]
     placed = [[] for _ in rects]
     objects = []
     for _, i, name, p, mode in sorted(jobs, key=lambda j: j[:2]):
@@ -390,7 +372,7 @@ def _pack(rng, spec, structure, objects, rects, types, bounds):
 
 # ----------------------------------------------------------------------------- public
 
-def _attempt(rng, spec):
+def _attempt(rng, spec, definition: Split):
     """One try at a house; None when this draw breaks a rule (then the next draw is used)."""
     w, d = rng.uniform(8.0, 14.0), rng.uniform(6.0, 11.0)
     if rng.random() < 0.5:
@@ -405,22 +387,25 @@ def _attempt(rng, spec):
         return None
     types = _room_types(rng, rects, [h for _, h in split])
     structure = _structure(rng, rects, types, doors, w, d, spec)
-    objects = _furnish(rng, spec, rects, types, doors, len(structure))
-    if len({c for c, _, _ in objects} & set(GOAL_CATEGORIES)) < 3:
+    objects = _furnish(rng, spec, definition.room_priors, rects, types, doors, len(structure))
+    goals = {c for c, _, _ in objects} & set(definition.goal_categories)
+    if len(goals) < definition.min_goal_categories:
         return None
     return _pack(rng, spec, structure, objects, rects, types, (0.0, 0.0, w, d))
 
 
-def generate_house(seed: int, spec: HouseSpec = HouseSpec()) -> House:
-    """A procedural house, fully determined by ``seed`` (NumPy arrays of ``spec``'s capacities).
+def generate_house(seed: int, spec: HouseSpec = HouseSpec(), split: str = "hm3d-like") -> House:
+    """A procedural house, fully determined by ``seed`` and the split's definition (NumPy arrays
+    of ``spec``'s capacities).
 
-    4-8 rooms in a house of 8-14 m by 6-11 m, every room reachable through doors, at least
-    three distinct goal categories among the objects.
+    4-8 rooms in a house of 8-14 m by 6-11 m, every room reachable through doors, furnished from
+    the split's room priors, with at least its ``min_goal_categories`` distinct goal categories.
     """
     if spec.max_rooms < 4:
         raise ValueError("generate_house needs spec.max_rooms >= 4")
+    definition = load_split(split)
     for attempt in range(200):
-        house = _attempt(np.random.default_rng((seed, attempt)), spec)
+        house = _attempt(np.random.default_rng((seed, attempt)), spec, definition)
         if house is not None:
             return house
     raise RuntimeError(f"no valid house for seed {seed} with {spec}")

@@ -18,7 +18,11 @@ from flax import struct
 GOAL_CATEGORIES = ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
 # Furniture that is never a goal in the hm3d-like split: clutter and look-alikes.
 DISTRACTOR_CATEGORIES = ("table", "cabinet", "sink", "bathtub", "counter", "shelf", "desk")
-CATEGORIES = GOAL_CATEGORIES + DISTRACTOR_CATEGORIES
+# Further object classes (the rest of MP3D's 21 ObjectNav categories); appended so that the
+# indices above never change.
+MORE_CATEGORIES = ("picture", "cushion", "chest_of_drawers", "stool", "towel", "shower",
+                   "fireplace", "gym_equipment", "seating", "clothes")
+CATEGORIES = GOAL_CATEGORIES + DISTRACTOR_CATEGORIES + MORE_CATEGORIES
 ROOM_TYPES = ("bedroom", "bathroom", "kitchen", "living_room", "dining_room", "office", "hallway")
 
 PARK_Z = -50.0  # where unused box slots live: far below the floor

@@ -9,12 +9,13 @@ from experiments.backends import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
                                   room_category_prior)
 from sims import episodes as ep_lib
 from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES
+from sims import splits
 from sims.navgrid import distance_at
 
 
 @pytest.fixture(scope="module")
 def episode():
-    eps = ep_lib.make_episodes("test", 3, [0], ep_lib.EpisodeConfig(episodes_per_house=1))
+    eps = ep_lib.make_episodes("hm3d-like", 3, [0], ep_lib.EpisodeConfig(episodes_per_house=1))
     i = int(np.flatnonzero(eps.feasible)[0])
     house = jax.tree.map(lambda v: jnp.asarray(v[eps.house_index[i]]), eps.houses)
     cat = int(eps.category[i])
@@ -116,6 +117,9 @@ def test_presence_and_segmenter_follow_the_semantic_channel(episode):
 
 def test_confusions_only_with_lookalikes():
     m = lookalike_matrix()
-    assert m.shape == (len(GOAL_CATEGORIES), len(CATEGORIES))
-    assert not m[np.arange(len(GOAL_CATEGORIES)), np.arange(len(GOAL_CATEGORIES))].any()
-    assert m[GOAL_CATEGORIES.index("toilet"), CATEGORIES.index("sink")]
+    assert m.shape == (len(CATEGORIES), len(CATEGORIES))
+    assert not m[np.arange(len(CATEGORIES)), np.arange(len(CATEGORIES))].any()
+    assert m[CATEGORIES.index("toilet"), CATEGORIES.index("sink")]
+    # every goal of every split has a look-alike, so false positives can happen for all
+    for name in splits.available():
+        assert m[list(splits.load_split(name).goal_ids)].any(axis=1).all(), name

@@ -147,6 +147,8 @@ ERROR_CASES = {
     "resolution_zero": (["run", "--resolution", "0x0"], "0x0"),
     "unknown_vlm": (["run", "--vlm", "gpt"], "gpt"),
     "unknown_vlm_in_list": (["run", "--vlm", "oracle,gpt"], "gpt"),
+    "unknown_split": (["run", "--split", "nope-like"], "nope-like"),
+    "category_not_in_split": (["run", "--split", "hm3d-like", "--categories", "towel"], "towel"),
     "unknown_flag": (["run", "--frobnicate", "3"], "--frobnicate"),
     "negative_episodes": (["run", "--episodes", "-3"], "-3"),
     "pose_without_yaw": (["world", "render", "--seed", "0", "--pose", "1,2"], "1,2"),

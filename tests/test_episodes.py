@@ -17,11 +17,11 @@ HOUSE_SEED_VAL_0_0 = 4138658922
 
 @pytest.fixture(scope="module")
 def eps():
-    return episodes.make_episodes("val", 7, [0, 3], CFG)
+    return episodes.make_episodes("hm3d-like", 7, [0, 3], CFG)
 
 
 def test_same_arguments_same_episodes(eps):
-    again = episodes.make_episodes("val", 7, [0, 3], CFG)
+    again = episodes.make_episodes("hm3d-like", 7, [0, 3], CFG)
     for f in dataclasses.fields(episodes.Episodes):
         a, b = getattr(eps, f.name), getattr(again, f.name)
         if f.name == "houses":
@@ -43,7 +43,7 @@ def test_record_layout(eps):
     n = 2 * CFG.episodes_per_house
     assert eps.start_pose.shape == (n, 3) and eps.d0.shape == (n,)
     assert list(eps.house_ids) == [0, 3]
-    assert eps.scene_id[:4] == ["val/house_00000"] * 4 and eps.scene_id[4] == "val/house_00003"
+    assert eps.scene_id[:4] == ["hm3d-like/house_00000"] * 4 and eps.scene_id[4] == "hm3d-like/house_00003"
     assert len(set(eps.episode_id)) == n and eps.episode_id[4] == "12"
     assert eps.goal_fields.shape == (2, len(GOAL_CATEGORIES)) + CFG.nav.shape
     assert eps.view_points.shape == (2, CFG.house.max_objects) + CFG.nav.shape
@@ -90,7 +90,7 @@ def test_infeasible_episodes_are_counted():
     bare = dataclasses.replace(toy, obj_valid=np.zeros_like(toy.obj_valid))
     e = CFG.episodes_per_house
     far = dataclasses.replace(CFG, min_start_distance=100.0)
-    out = episodes.make_episodes("val", 0, [0, 1], far, houses=[toy, bare])
+    out = episodes.make_episodes("hm3d-like", 0, [0, 1], far, houses=[toy, bare])
     assert out.num_infeasible == 2 * e and not out.feasible.any()
     assert np.all(out.category[:e] >= 0) and out.goal_text[:e] != [""] * e
     assert np.all(out.category[e:] == -1) and out.goal_text[e:] == [""] * e

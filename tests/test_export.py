@@ -21,12 +21,12 @@ GOAL_KEYS = {"position", "radius", "object_id", "object_name", "object_name_id",
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("world")
-    return export.export_world(7, out, split="val", index=3, cfg=CFG), out
+    return export.export_world(7, out, split="hm3d-like", index=3, cfg=CFG), out
 
 
 @pytest.fixture(scope="module")
 def eps():
-    return episodes.make_episodes("val", 7, [3], CFG)
+    return episodes.make_episodes("hm3d-like", 7, [3], CFG)
 
 
 def test_position_and_rotation_round_trip():
@@ -93,7 +93,7 @@ def test_habitat_episodes_schema_and_frames(exported, eps):
     assert len(data["episodes"]) == len(rows) > 0
     for e, n in zip(data["episodes"], rows):
         assert set(e) == EPISODE_KEYS and isinstance(e["episode_id"], str)
-        assert e["goals"] == [] and e["scene_id"] == "val/house_00003"
+        assert e["goals"] == [] and e["scene_id"] == "hm3d-like/house_00003"
         p = export.habitat_to_mujoco(e["start_position"])
         np.testing.assert_allclose(p, [*eps.start_pose[n, :2], 0.0], atol=1e-6)
         yaw = export.habitat_quat_to_yaw(e["start_rotation"])

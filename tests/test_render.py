@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from poses import free_poses
 from sims.generator import generate_house
 from sims.house import House, HouseSpec, empty_house, stack_houses
 from sims.mjcf import house_to_mjcf
@@ -21,21 +22,6 @@ CAM = Camera(width=40, height=30)
 
 def _render(cam):
     return jax.jit(lambda h, p: render(h, p, cam, chunk=16))
-
-
-def _free_poses(house: House, n: int, seed: int) -> np.ndarray:
-    """(n, 3) random poses inside rooms with no box within 0.3 m of the camera point."""
-    rng = np.random.default_rng(seed)
-    lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
-    rects = house.room_rect[house.room_valid]
-    out = []
-    while len(out) < n:
-        r = rects[rng.integers(len(rects))]
-        p = np.array([rng.uniform(r[0], r[2]), rng.uniform(r[1], r[3]), 0.88])
-        near = np.all((lo - 0.3 < p) & (p < hi + 0.3), axis=1) & house.box_valid
-        if not near.any():
-            out.append([p[0], p[1], rng.uniform(-np.pi, np.pi)])
-    return np.array(out, np.float32)
 
 
 def _mj_ray_frame(house: House, pose, cam):
@@ -89,7 +75,7 @@ def test_matches_mj_ray(houses):
     """Depth within 1 mm and identical instance ids on every pixel (no edge pixels skipped)."""
     fn = _render(CAM)
     for i, house in enumerate(houses):
-        for pose in _free_poses(house, 3, seed=i):
+        for pose in free_poses(house, 3, seed=i):
             frame = fn(house, jnp.asarray(pose))
             depth, inst = _mj_ray_frame(house, pose, CAM)
             np.testing.assert_allclose(np.asarray(frame.depth), depth, atol=1e-3)
@@ -104,7 +90,7 @@ def test_matches_mjx_reference(houses):
     md = mjx.kinematics(mm, mjx.make_data(mm))
     ref = jax.jit(lambda p: render_mjx_reference(mm, md, p, cam, jnp.asarray(house.box_inst)))
     fast = _render(cam)
-    for pose in _free_poses(house, 2, seed=7):
+    for pose in free_poses(house, 2, seed=7):
         a, b = fast(house, jnp.asarray(pose)), ref(jnp.asarray(pose))
         np.testing.assert_allclose(np.asarray(a.depth), np.asarray(b.depth), atol=1e-3)
         np.testing.assert_array_equal(np.asarray(a.inst), np.asarray(b.inst))
@@ -148,7 +134,7 @@ def test_shading_by_face():
 
 def test_matches_reference_primitive(houses):
     """The separable slab test equals sims/raycast.cast_rays on the same (x, y, 1) rays."""
-    house, pose = houses[1], jnp.asarray(_free_poses(houses[1], 1, seed=3)[0])
+    house, pose = houses[1], jnp.asarray(free_poses(houses[1], 1, seed=3)[0])
     frame = _render(CAM)(house, pose)
     t_wc = camera_pose(pose, CAM)
     dirs = jnp.asarray(ray_directions(CAM)).reshape(-1, 3) @ t_wc[:3, :3].T
@@ -170,7 +156,7 @@ def test_vmap_over_houses_compiles_once(houses):
 
     fn = jax.jit(jax.vmap(one))
     batch = stack_houses(houses)
-    poses = np.stack([_free_poses(h, 1, seed=5)[0] for h in houses])
+    poses = np.stack([free_poses(h, 1, seed=5)[0] for h in houses])
     frames = fn(batch, jnp.asarray(poses))
     fn(stack_houses(houses[::-1]), jnp.asarray(poses[::-1]))
     assert len(traces) == 1

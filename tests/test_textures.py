@@ -97,7 +97,9 @@ def test_gallery_shows_every_object_of_the_house(tmp_path):
     present = {CATEGORIES[c] for c in house.obj_category[house.obj_valid]}
     assert all(found[c] > 0 for c in present), found
     assert all(found[ROOM_TYPES[t]] > 0 for t in house.room_type[house.room_valid])
-    for name, n in (("rooms.png", len(ROOM_TYPES)), ("objects.png", len(CATEGORIES))):
+    holdable = [c for c in found if c not in ROOM_TYPES]  # categories hm3d-like houses hold
+    assert set(present) <= set(holdable) and "towel" not in holdable
+    for name, n in (("rooms.png", len(ROOM_TYPES)), ("objects.png", len(holdable))):
         img = cv2.imread(str(tmp_path / name))
         rows = -(-n // 4)
         assert img.shape == (36 * rows, 48 * 4, 3)

@@ -1,0 +1,126 @@
+"""Habitat ObjectNav episode files (``.json.gz``, docs: FACTS section 2) in the MuJoCo frame.
+
+``load_habitat_episodes(path, nav, origin, res)`` reads a dataset file (as habitat or
+``sims.export`` writes it) for one scene: starts and headings mapped with ``sims.export``'s
+convention ((x, y, z)_habitat = (x, z, -y)_mujoco, rotations about +y by yaw - pi/2) and, per
+episode, the DistanceToGoal field: the geodesic distance on the scene's navigable grid to the
+cells of the view points of its goals (``goals_by_category["{basename(scene_id)}_{category}"]``,
+or the episode's own ``goals`` when a file fills them in).
+"""
+from __future__ import annotations
+
+import dataclasses
+import gzip
+import json
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+
+from sims.export import habitat_quat_to_yaw, habitat_to_mujoco
+from sims.house import CATEGORIES
+from sims.mesh_scene import file_error, require_field
+from sims.navgrid import distance_at, geodesic, world_to_cell
+
+
+@dataclasses.dataclass(frozen=True)
+class HabitatEpisodes:
+    """Episodes of a habitat ObjectNav file in the MuJoCo frame (NumPy, N rows).
+
+    Attributes:
+      start_pose: (N, 3) float32 (x m, y m, yaw rad).
+      category: (N,) int32 index into CATEGORIES of ``object_category``.
+      goal_field: (N, Hg, Wg) float32 DistanceToGoal field: geodesic distance (m) on the given
+        navigable grid to the nearest view point of any goal of the episode; inf unreachable.
+      d0: (N,) float32 the field at the start (``sims.navgrid.distance_at``), m.
+      file_d0: (N,) float32 the file's ``info.geodesic_distance`` (nan when absent), m.
+      episode_id, scene_id, goal_text: N strings each.
+    """
+
+    start_pose: np.ndarray
+    category: np.ndarray
+    goal_field: np.ndarray
+    d0: np.ndarray
+    file_d0: np.ndarray
+    episode_id: list
+    scene_id: list
+    goal_text: list
+
+
+def _episode_goals(path, doc, ep):
+    """The goal records of one episode: its own ``goals`` or goals_by_category's entry."""
+    if ep.get("goals"):
+        return ep["goals"]
+    key = f"{Path(ep['scene_id']).name}_{ep['object_category']}"
+    goals = doc.get("goals_by_category", {}).get(key)
+    if not goals:
+        file_error(path, f"episode {ep.get('episode_id')!r}: "
+                         f"no goals under goals_by_category[{key!r}]")
+    return goals
+
+
+def load_habitat_episodes(path, nav, origin, resolution: float = 0.1) -> HabitatEpisodes:
+    """Reads a habitat ObjectNav ``.json.gz`` (docs: FACTS section 2) into the MuJoCo frame.
+
+    Positions map as (x, y, z)_habitat -> (x, -z)_mujoco on the floor (habitat's y is the
+    height, not used) and rotations about +y to yaw, as in ``sims.export``. An episode's
+    DistanceToGoal field is the geodesic distance to the cells of its goals' view points
+    (habitat's definition; a file that lists only some view points, as ``sims.export`` does,
+    gives distances >= those over all of them).
+
+    Args:
+      path: the episode file.  nav: (Hg, Wg) bool navigable grid.
+      origin: (2,) world (x, y) of the grid corner, m.  resolution: cell side, m.
+    Raises:
+      ValueError naming the file on a missing file, bad JSON, a missing field, an unknown
+      category or an episode without goals.
+    """
+    path = Path(path)
+    if not path.is_file():
+        file_error(path, "episode file not found")
+    try:
+        with gzip.open(path, "rt") as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        file_error(path, f"not a gzipped JSON episode file ({e})")
+    episodes = require_field(path, doc, "episodes", list, "top level")
+    if not episodes:
+        file_error(path, "no episodes")
+    nav = np.asarray(nav, bool)
+    origin = np.asarray(origin, np.float32)
+    fields, rows = {}, []
+    for k, ep in enumerate(episodes):
+        where = f"episodes[{k}]"
+        for key in ("episode_id", "scene_id", "start_position", "start_rotation",
+                    "object_category"):
+            if key not in ep:
+                file_error(path, f"{where}: missing field {key!r}")
+        cat = ep["object_category"]
+        if cat not in CATEGORIES:
+            file_error(path, f"{where}: unknown object_category {cat!r}")
+        goals = _episode_goals(path, doc, ep)
+        points = [vp["agent_state"]["position"] for g in goals for vp in g.get("view_points", [])]
+        key = (Path(ep["scene_id"]).name, cat) if not ep.get("goals") else (where,)
+        if key not in fields:
+            xy = habitat_to_mujoco(np.reshape(points, (-1, 3)))[:, :2].astype(np.float32)
+            ij = np.asarray(world_to_cell(xy, origin, resolution))
+            inside = np.all((ij >= 0) & (ij < nav.shape), axis=1)
+            src = np.zeros(nav.shape, bool)
+            src[ij[inside, 0], ij[inside, 1]] = True
+            fields[key] = np.asarray(geodesic(jnp.asarray(nav), jnp.asarray(src), resolution))
+        start = habitat_to_mujoco(ep["start_position"])
+        yaw = habitat_quat_to_yaw(ep["start_rotation"])
+        pose = np.array([start[0], start[1], yaw], np.float32)
+        d0 = float(distance_at(jnp.asarray(fields[key]), jnp.asarray(pose[:2]),
+                               jnp.asarray(origin), resolution))
+        rows.append((pose, CATEGORIES.index(cat), key, d0,
+                     (ep.get("info") or {}).get("geodesic_distance", np.nan),
+                     str(ep["episode_id"]), ep["scene_id"], cat))
+    return HabitatEpisodes(
+        start_pose=np.stack([r[0] for r in rows]).reshape(-1, 3),
+        category=np.array([r[1] for r in rows], np.int32),
+        goal_field=np.stack([fields[r[2]] for r in rows]).astype(np.float32),
+        d0=np.array([r[3] for r in rows], np.float32),
+        file_d0=np.array([np.nan if r[4] is None else r[4] for r in rows], np.float32),
+        episode_id=[r[5] for r in rows], scene_id=[r[6] for r in rows],
+        goal_text=[r[7] for r in rows])
