@@ -39,7 +39,7 @@ import numpy as np
 from sims import occupancy
 from sims.export import habitat_to_mujoco, mujoco_to_habitat
 from sims.house import CATEGORIES, ROOM_TYPES, House, HouseSpec, empty_house
-from sims.mjcf import _agent, _box_geoms, _fmt
+from sims.mjcf import agent_body, box_geoms, fmt
 from sims.navgrid import NavGridConfig
 from sims.trirender import MAX_TRIANGLES, TriMesh
 
@@ -341,13 +341,13 @@ def scene_to_mjcf(scene: MeshScene, camera_hfov_deg: float = 79.0, width: int = 
         faces = np.arange(len(tris)).reshape(-1, 3)
         rgb = mesh.rgb[sel].mean(0)
         # shell inertia: open surfaces (a single wall plane) have no volume
-        assets.append(f'    <mesh name="mesh{inst}" inertia="shell" vertex="{_fmt(tris.ravel())}" '
+        assets.append(f'    <mesh name="mesh{inst}" inertia="shell" vertex="{fmt(tris.ravel())}" '
                       f'face="{" ".join(str(int(f)) for f in faces.ravel())}"/>')
         geoms.append(f'    <geom name="m{inst}" type="mesh" mesh="mesh{inst}" '
-                     f'rgba="{_fmt(rgb)} 1" contype="0" conaffinity="0" group="1"/>')
+                     f'rgba="{fmt(rgb)} 1" contype="0" conaffinity="0" group="1"/>')
     hidden = np.zeros_like(house.box_rgba)  # collision proxies: never seen
     b = house.bounds
-    centre = _fmt([(b[0] + b[2]) / 2, (b[1] + b[3]) / 2])
+    centre = fmt([(b[0] + b[2]) / 2, (b[1] + b[3]) / 2])
     return "\n".join([
         '<mujoco model="ofjax_mesh_scene">',
         '  <compiler angle="radian"/>',
@@ -360,8 +360,8 @@ def scene_to_mjcf(scene: MeshScene, camera_hfov_deg: float = 79.0, width: int = 
         '  <worldbody>',
         f'    <light name="sun" directional="true" pos="{centre} 10" dir="0.2 0.3 -1"/>',
         *geoms,
-        *_box_geoms(house.box_pos, house.box_half, hidden, house.box_valid),
-        *_agent(camera_hfov_deg, width, height),
+        *box_geoms(house.box_pos, house.box_half, hidden, house.box_valid),
+        *agent_body(camera_hfov_deg, width, height),
         '  </worldbody>',
         '</mujoco>',
     ])

@@ -28,23 +28,25 @@ def fovy_deg(hfov_deg: float, width: int, height: int) -> float:
     return math.degrees(2 * math.atan(math.tan(math.radians(hfov_deg) / 2) * height / width))
 
 
-def _fmt(v) -> str:
+def fmt(v) -> str:
+    """Numbers as an MJCF attribute value ("1 2.5 0")."""
     return " ".join(f"{float(x):.6g}" for x in v)
 
 
-def _box_geoms(box_pos, box_half, box_rgba, box_valid) -> list[str]:
+def box_geoms(box_pos, box_half, box_rgba, box_valid) -> list[str]:
+    """One static box geom line per slot (G,), named ``g{i}``; invalid slots get alpha 0."""
     lines = []
     for i in range(box_pos.shape[0]):
         rgba = np.array(box_rgba[i], np.float64)
         if not box_valid[i]:
             rgba[3] = 0.0  # mjx.ray and renderers skip alpha-0 geoms
-        lines.append(f'    <geom name="g{i}" type="box" pos="{_fmt(box_pos[i])}" '
-                     f'size="{_fmt(box_half[i])}" rgba="{_fmt(rgba)}" '
+        lines.append(f'    <geom name="g{i}" type="box" pos="{fmt(box_pos[i])}" '
+                     f'size="{fmt(box_half[i])}" rgba="{fmt(rgba)}" '
                      'contype="1" conaffinity="0"/>')
     return lines
 
 
-def _agent(hfov_deg: float, width: int, height: int) -> list[str]:
+def agent_body(hfov_deg: float, width: int, height: int) -> list[str]:
     """Agent body: slide x, slide y, hinge yaw; capsule from 0.05 m to 0.88 m; level camera.
 
     MuJoCo cameras look along their -z with +y up in the image; xyaxes (0 -1 0, 0 0 1) puts the
@@ -76,9 +78,9 @@ def _xml(box_pos, box_half, box_rgba, box_valid, centre, hfov_deg, width, height
         # the boxes do not use it, so their own rgba (alpha 0 for parked slots) decides.
         '  <asset><material name="agent" rgba="0.9 0.5 0.1 1"/></asset>',
         '  <worldbody>',
-        f'    <light name="sun" directional="true" pos="{_fmt(centre)} 10" dir="0.2 0.3 -1"/>',
-        *_box_geoms(box_pos, box_half, box_rgba, box_valid),
-        *_agent(hfov_deg, width, height),
+        f'    <light name="sun" directional="true" pos="{fmt(centre)} 10" dir="0.2 0.3 -1"/>',
+        *box_geoms(box_pos, box_half, box_rgba, box_valid),
+        *agent_body(hfov_deg, width, height),
         '  </worldbody>',
         '</mujoco>',
     ]

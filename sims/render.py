@@ -25,7 +25,7 @@ from sims import textures
 from sims.house import House
 
 _EPS = 1e-9  # same guard against axis-parallel rays as sims/raycast.py
-_LIGHT = np.array([0.35, 0.55, 0.76], np.float32)  # unit vector towards the light, world frame
+LIGHT = np.array([0.35, 0.55, 0.76], np.float32)  # unit vector towards the light, world frame
 _AMBIENT = 0.45  # share of the colour that does not depend on the face orientation
 _FALLOFF = 0.06  # 1 / (1 + _FALLOFF * depth): far surfaces a little darker, m^-1
 _BACKGROUND = np.array([0.62, 0.62, 0.62], np.float32)  # no hit within max_depth
@@ -190,10 +190,16 @@ def _shade(house: House, pose_xyyaw, cam: Camera, t, box, face, dirs, hit):
     comp = jnp.stack([jnp.broadcast_to(dx[None, :], (h, w)), jnp.broadcast_to(dy[None, :], (h, w)),
                       jnp.broadcast_to(dz[:, None], (h, w))])
     d_face = jnp.take_along_axis(comp, face[None], axis=0)[0]
-    lambert = jnp.maximum(-jnp.sign(d_face) * jnp.asarray(_LIGHT)[face], 0.0)
-    shade = texture * (_AMBIENT + (1.0 - _AMBIENT) * lambert) / (1.0 + _FALLOFF * th)
-    colour = house.box_rgba[box, :3] * shade[..., None]
-    colour = jnp.where(hit[..., None], colour, jnp.asarray(_BACKGROUND))
+    lambert = jnp.maximum(-jnp.sign(d_face) * jnp.asarray(LIGHT)[face], 0.0)
+    return shade(house.box_rgba[box, :3] * texture[..., None], lambert, t, hit)
+
+
+def shade(base_rgb, lambert, depth, hit):
+    """The shading every renderer shares: (H, W, 3) uint8 from base colours (H, W, 3) in [0, 1],
+    the Lambert term max(n . LIGHT, 0) (H, W), depth (H, W) m and the hit mask (H, W): ambient
+    plus diffuse, a slight distance falloff, the background colour where nothing is hit."""
+    k = (_AMBIENT + (1.0 - _AMBIENT) * lambert) / (1.0 + _FALLOFF * jnp.where(hit, depth, 0.0))
+    colour = jnp.where(hit[..., None], base_rgb * k[..., None], jnp.asarray(_BACKGROUND))
     return jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
 
 

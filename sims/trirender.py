@@ -24,8 +24,7 @@ from flax import struct
 
 # The box renderer's shading constants, shared so that a box rendered as 12 triangles gets the
 # box's own colour.
-from sims.render import _AMBIENT, _BACKGROUND, _FALLOFF, _LIGHT
-from sims.render import Camera, Frame, camera_pose, ray_directions
+from sims.render import LIGHT, Camera, Frame, camera_pose, ray_directions, shade
 _EDGE_TOL = 1e-6  # relative widening of the barycentric inside test (watertight shared edges)
 _KEY_BITS = 31  # bits of a non-negative int32 key: depth bin in the high bits, index in the low
 DEFAULT_CHUNK = 4  # image columns per lax.map step: chunk * H * T elements per working array
@@ -145,11 +144,8 @@ def _shade(mesh: TriMesh, t, tri, dirs, normals, hit):
     nrm = normals[tri]
     nrm = nrm / jnp.maximum(jnp.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
     facing = jnp.where(jnp.sum(nrm * dirs, axis=-1, keepdims=True) > 0.0, -nrm, nrm)
-    lambert = jnp.maximum(facing @ jnp.asarray(_LIGHT), 0.0)
-    shade = (_AMBIENT + (1.0 - _AMBIENT) * lambert) / (1.0 + _FALLOFF * jnp.where(hit, t, 0.0))
-    colour = mesh.rgb[tri] * shade[..., None]
-    colour = jnp.where(hit[..., None], colour, jnp.asarray(_BACKGROUND))
-    return jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
+    lambert = jnp.maximum(facing @ jnp.asarray(LIGHT), 0.0)
+    return shade(mesh.rgb[tri], lambert, t, hit)
 
 
 def render_mesh(mesh: TriMesh, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK) -> Frame:
