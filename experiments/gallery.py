@@ -62,6 +62,14 @@ def room_poses(house: House, r: int, xy: np.ndarray, rng) -> np.ndarray | None:
     return _pick(poses, rng)
 
 
+def _object_score(mine):
+    """Score of a view whose pixels ``mine`` (H, W) show the object: big, but whole: a view
+    filled by one panel of it (it crosses the image border) says little about what it is."""
+    border = jnp.sum(mine[0]) + jnp.sum(mine[-1]) + jnp.sum(mine[:, 0]) + jnp.sum(mine[:, -1])
+    n = jnp.sum(mine)
+    return jnp.where(n > 0, jnp.maximum(jnp.minimum(n, mine.size // 3) - 4 * border, 0) + 1, 0)
+
+
 def _tile(rgb: np.ndarray, label: str) -> np.ndarray:
     img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     scale = img.shape[1] / 320
@@ -85,7 +93,7 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
     houses can hold) to out_dir.
 
     Houses of (split, seed) are visited in order until every room type and category has a view
-    (or ``max_houses`` were tried). Returns {subject: pixels of it in its tile} (0 = not found).
+    (or ``max_houses`` were tried). Returns {subject: its view's score}, 0 = never seen.
     """
     cam = Camera(width=width, height=height)
     cfg = navgrid.NavGridConfig()
@@ -114,7 +122,7 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
             poses = object_poses(host, k, xy, rng)
             if poses is not None:
                 consider(CATEGORIES[host.obj_category[k]], house, poses,
-                         lambda inst, depth, k=k: jnp.sum(inst == k + 1))
+                         lambda inst, depth, k=k: _object_score(inst == k + 1))
         for r in np.nonzero(host.room_valid)[0]:
             poses = room_poses(host, r, xy, rng)
             if poses is None:

@@ -106,3 +106,29 @@ def test_mp3d_export_carries_the_splits_category_ids(tmp_path):
         assert all(g["object_category"] in MP3D_IDS for g in goals)
         assert {key} == {f"house_00000_{g['object_category']}" for g in goals}
     assert all(e["object_category"] in MP3D_IDS for e in data["episodes"])
+
+
+def test_runner_inputs_match_goal_objects_and_fields_on_mp3d():
+    from experiments import runner
+    cfg = runner.RunConfig(split="mp3d-like", episodes=4)
+    chunks, rows, _ = runner.select_episodes(cfg, ep_lib.EpisodeConfig())
+    truth, start, meta = runner.episode_inputs(chunks, rows)
+    for n, (c, i) in enumerate(rows):
+        eps = chunks[c]
+        assert CATEGORIES[truth.goal[n]] == meta[n]["object_category"] == eps.goal_text[i]
+        np.testing.assert_array_equal(truth.goal_field[n],
+                                      eps.goal_fields[eps.house_index[i], eps.category[i]])
+        assert (truth.house.obj_category[n][truth.house.obj_valid[n]] == truth.goal[n]).any()
+
+
+def test_split_stats_agree_with_the_episodes():
+    from experiments.split_stats import format_stats, split_stats
+    s = split_stats("hm3d-like", houses=2, seed=3)
+    eps = ep_lib.make_episodes("hm3d-like", 3, range(2))
+    d0 = eps.d0[eps.feasible]
+    assert s["episodes"] == len(eps.feasible) and s["feasible"] == len(d0)
+    assert s["geodesic_median"] == pytest.approx(float(np.median(d0)))
+    assert s["rooms_mean"] == pytest.approx(float(eps.houses.room_valid.sum(1).mean()))
+    assert sum(s["categories"].values()) == len(d0)
+    assert sum(s["room_types"].values()) == int(eps.houses.room_valid.sum())
+    assert "hm3d-like v1" in format_stats(s)
