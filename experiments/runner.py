@@ -146,9 +146,22 @@ def _slice(tree, lo, hi, pad_to):
     return jax.tree.map(one, tree)
 
 
+def program_memory(compiled, slots: int) -> dict | None:
+    """XLA's memory plan of a compiled chunk program on its device: argument, output and
+    temporary bytes, and their sum per episode slot. None where the backend gives no plan."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return None
+    plan = dict(argument_bytes=int(m.argument_size_in_bytes),
+                output_bytes=int(m.output_size_in_bytes), temp_bytes=int(m.temp_size_in_bytes))
+    plan["per_episode_bytes"] = sum(plan.values()) / slots
+    return plan
+
+
 def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
     """Runs all episodes in device batches. Returns (final metrics dict of (N,) arrays,
-    poses (N, T + 1, 3), manager states (N, ...), per-batch timing rows, compile seconds)."""
+    poses (N, T + 1, 3), manager states (N, ...), per-batch timing rows, compile seconds,
+    the compiled program's memory plan)."""
     lcfg = cfg.loop_config()
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
@@ -170,6 +183,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
             t0 = time.perf_counter()
             compiled = chunk_fn.lower(model, tr, s, params).compile()
             compile_s = time.perf_counter() - t0
+            memory = program_memory(compiled, bsz)
         t0 = time.perf_counter()
         poses = [np.asarray(s.pose)[:, None]]
         done_steps = 0
@@ -195,7 +209,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
         mgrs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
     bar.close()
     cat = lambda xs: jax.tree.map(lambda *v: np.concatenate(v), *xs)  # noqa: E731
-    return cat(outs), cat(trajs), cat(mgrs), timing, compile_s
+    return cat(outs), cat(trajs), cat(mgrs), timing, compile_s, memory
 
 
 def records(fin, trajs, meta) -> list[dict]:
@@ -261,7 +275,8 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     # Episode i draws the same backend noise under every VLM kind.
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
         jnp.arange(len(meta)) % n_eps))
-    fin, trajs, mgrs, timing, compile_s = run_batches(truth, start, keys, cfg, cfg.progress)
+    fin, trajs, mgrs, timing, compile_s, memory = run_batches(truth, start, keys, cfg,
+                                                              cfg.progress)
     loop_s = sum(b["loop_seconds"] for b in timing)
     rows_out = records(fin, trajs, meta)
     os.makedirs(cfg.out, exist_ok=True)
@@ -279,6 +294,7 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     summary["episodes_total"] = len(rows_out)
     summary["loop_seconds"] = loop_s
     summary["compile_seconds"] = compile_s
+    summary["program_memory"] = memory
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
     # A full batch's own rate is the throughput figure; a padded last batch dilutes the total.
     summary["batches"] = [dict(b, agent_steps_per_second=b["agent_steps"] / b["loop_seconds"])

@@ -430,6 +430,10 @@ def test_summary_agrees_with_rows(run_out):
     if "batches" in s:  # the top-level summary of a run (not a per-VLM part)
         assert sum(b["episodes"] for b in s["batches"]) == s["episodes_total"] == len(rows)
         assert sum(b["agent_steps"] for b in s["batches"]) == s["agent_steps"]
+        plan = s["program_memory"]  # XLA's memory plan of the compiled chunk (CPU gives one)
+        total = plan["argument_bytes"] + plan["output_bytes"] + plan["temp_bytes"]
+        assert total > 0 and plan["per_episode_bytes"] == pytest.approx(
+            total / s["batches"][0]["slots"])
 
 
 def _values(tree, key):
