@@ -33,6 +33,16 @@ def parse_pose(text: str) -> tuple[float, float, float]:
     return x, y, yaw
 
 
+def _episode_count(text: str):
+    """A positive count, or "benchmark" (resolved against --split by ``episode_count``)."""
+    return text if text == "benchmark" else _positive(text)
+
+
+def episode_count(value, split: str) -> int:
+    """--episodes as a number: "benchmark" is the split's validation size."""
+    return splits.load_split(split).default_episodes if value == "benchmark" else value
+
+
 def _positive(text: str) -> int:
     try:
         v = int(text)
@@ -48,7 +58,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="evaluate OpenFrontier on procedural houses")
-    run.add_argument("--episodes", type=_positive, default=16)
+    run.add_argument("--episodes", type=_episode_count, default=16,
+                     help="a count, or 'benchmark': the split's validation size (hm3d-like "
+                          "2,000, mp3d-like 2,195)")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--out", default="runs/default")
     run.add_argument("--vlm", default="oracle",
@@ -115,7 +127,8 @@ def _cmd_run(args):
     width, height = parse_resolution(args.resolution)
     categories = tuple(c for c in args.categories.split(",") if c)
     try:
-        cfg = runner.RunConfig(episodes=args.episodes, seed=args.seed, out=args.out,
+        cfg = runner.RunConfig(episodes=episode_count(args.episodes, args.split), seed=args.seed,
+                               out=args.out,
                                vlm=args.vlm, width=width, height=height, split=args.split,
                                categories=categories, batch=args.batch,
                                max_steps=args.max_steps, plots=args.plots,

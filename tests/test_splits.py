@@ -132,3 +132,13 @@ def test_split_stats_agree_with_the_episodes():
     assert sum(s["categories"].values()) == len(d0)
     assert sum(s["room_types"].values()) == int(eps.houses.room_valid.sum())
     assert "hm3d-like v1" in format_stats(s)
+
+
+def test_benchmark_episode_count_comes_from_the_split():
+    from experiments.cli import build_parser, episode_count
+    args = build_parser().parse_args(["run", "--episodes", "benchmark", "--split", "mp3d-like"])
+    assert episode_count(args.episodes, args.split) == 2195
+    args = build_parser().parse_args(["run", "--episodes", "benchmark"])
+    assert episode_count(args.episodes, args.split) == 2000
+    assert episode_count(build_parser().parse_args(["run", "--episodes", "7"]).episodes,
+                         "hm3d-like") == 7
