@@ -22,6 +22,9 @@ from sims.render import DEFAULT_CHUNK, Camera, render, render_mjx_reference
 from sims.world import World, step_pose
 
 
+MEMORY_BUDGET = 80e9  # bytes: an H100's memory, for the largest-batch estimate
+
+
 def _median_seconds(fn, args, repeats: int) -> float:
     """Median wall time of ``fn(*args)`` after one warm-up (compile) call, s."""
     jax.block_until_ready(fn(*args))
@@ -70,8 +73,11 @@ def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int 
               spec: HouseSpec = HouseSpec()) -> list[dict]:
     """One row per batch size: steps/s (step + render) and rays/s (render alone) of each path.
 
-    Keys: device, batch, width, height, boxes, fast_steps_per_s, fast_rays_per_s and, with the
-    reference, ref_steps_per_s, ref_rays_per_s, speedup_steps, speedup_rays.
+    Keys: device, batch, width, height, boxes, fast_steps_per_s, fast_rays_per_s,
+    fast_bytes_per_env (XLA's memory plan of the compiled step program: arguments + outputs +
+    temporaries, over the batch), fast_max_batch (how many envs that plan fits in
+    ``MEMORY_BUDGET`` bytes, extrapolated linearly: an estimate, not a tried batch) and, with
+    the reference, the same for ``ref_`` plus speedup_steps, speedup_rays.
     """
     cam = Camera(width=width, height=height)
     world = World(spec)
@@ -87,10 +93,17 @@ def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int 
                    boxes=spec.max_boxes)
         for name, frame_fn in paths.items():
             step, render_only = _programs(frame_fn, in_axes, cam, chunk)
+            step = step.lower(model, house, pose, action).compile()
             row[f"{name}_steps_per_s"] = b / _median_seconds(step, (model, house, pose, action),
                                                              repeats)
             row[f"{name}_rays_per_s"] = b * width * height / _median_seconds(
                 render_only, (model, house, pose), repeats)
+            plan = step.memory_analysis()
+            if plan is not None:
+                per_env = (plan.argument_size_in_bytes + plan.output_size_in_bytes
+                           + plan.temp_size_in_bytes) / b
+                row[f"{name}_bytes_per_env"] = per_env
+                row[f"{name}_max_batch"] = int(MEMORY_BUDGET // per_env)
         if with_reference:
             row["speedup_steps"] = row["fast_steps_per_s"] / row["ref_steps_per_s"]
             row["speedup_rays"] = row["fast_rays_per_s"] / row["ref_rays_per_s"]
@@ -102,7 +115,8 @@ def format_table(rows: list[dict]) -> str:
     """Fixed-width text table of ``bench_sim`` rows."""
     cols = [("batch", "{:d}"), ("fast_steps_per_s", "{:.4g}"), ("fast_rays_per_s", "{:.4g}"),
             ("ref_steps_per_s", "{:.4g}"), ("ref_rays_per_s", "{:.4g}"),
-            ("speedup_steps", "{:.1f}x"), ("speedup_rays", "{:.1f}x")]
+            ("speedup_steps", "{:.1f}x"), ("speedup_rays", "{:.1f}x"),
+            ("fast_bytes_per_env", "{:.3g}"), ("fast_max_batch", "{:d}")]
     cols = [(k, f) for k, f in cols if k in rows[0]]
     head = (f"device: {rows[0]['device']}  image {rows[0]['width']}x{rows[0]['height']}  "
             f"{rows[0]['boxes']} box slots  (steps = step_pose + render RGB/depth/inst)")
