@@ -22,9 +22,9 @@ import numpy as np
 from flax import struct
 
 from sims.furniture import GROUPS
-from sims.splits import load_split
 from sims.house import CATEGORIES, ROOM_TYPES, House
 from sims.navgrid import distance_at
+from sims.splits import load_split
 from sims.trirender import TriMesh
 
 VLM_KINDS = ("oracle", "semantic", "constant")
@@ -159,7 +159,8 @@ class SimVLM:
     def _semantic(self, key, truth: EpisodeTruth, pos, heading):
         ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
         room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
-        prior = jnp.asarray(room_category_prior(self.split))[truth.house.room_type[room], truth.goal]
+        prior = jnp.asarray(room_category_prior(self.split))
+        prior = prior[truth.house.room_type[room], truth.goal]
         logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
         noise = self.noise_logit * jax.random.normal(key, logit.shape)
         return jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)

@@ -127,7 +127,8 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
             poses = room_poses(host, r, xy, rng)
             if poses is None:
                 continue
-            furniture = jnp.asarray(np.concatenate([[False], host.obj_valid & (host.obj_room == r)]))
+            in_room = host.obj_valid & (host.obj_room == r)
+            furniture = jnp.asarray(np.concatenate([[False], in_room]))
             # the room's furniture and an open view (not a wall at arm's length), neither
             # allowed to win alone
             n = width * height

@@ -173,7 +173,8 @@ def _cushion(rng, u, v, z0):
 
 def _chest(rng):
     w, d, h = rng.uniform(0.8, 1.2), rng.uniform(0.45, 0.55), rng.uniform(0.8, 1.1)
-    parts = [_p("body", -w / 2, 0, 0, w / 2, d, h), _p("top", -w / 2, 0, h, w / 2, d + 0.02, h + 0.03)]
+    parts = [_p("body", -w / 2, 0, 0, w / 2, d, h),
+             _p("top", -w / 2, 0, h, w / 2, d + 0.02, h + 0.03)]
     n = 3 if h < 0.95 else 4
     dh = (h - 0.1) / n
     for k in range(n):  # drawer fronts stand 1 cm proud of the body: visible bands
@@ -235,7 +236,8 @@ def _clothes_rack(rng):
     gw = (w - 0.1) / n
     for k in range(n):  # garments hanging from the bar
         u0 = -w / 2 + 0.05 + k * gw
-        parts.append(_p("garment", u0 + 0.02, 0.1, rng.uniform(0.7, 1.0), u0 + gw - 0.02, 0.4, 1.55))
+        z0 = rng.uniform(0.7, 1.0)
+        parts.append(_p("garment", u0 + 0.02, 0.1, z0, u0 + gw - 0.02, 0.4, 1.55))
     return parts
 
 

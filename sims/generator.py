@@ -9,8 +9,8 @@ Layout conventions (on top of ``sims/house.py``):
   thickness on the outer walls), so the two faces of an interior wall can differ in colour.
 - Doors are gaps in both slabs with a lintel box from 2.0 m up to the ceiling.
 - Objects are furniture groups from ``sims/furniture.py`` (``GROUPS``, re-exported here), drawn
-  per room from the split's room priors (``sims/splits``) and placed against a wall or free-standing so that the room stays
-  navigable.
+  per room from the split's room priors (``sims/splits``) and placed against a wall or
+  free-standing so that the room stays navigable.
 
 Everything is drawn from ``np.random.default_rng((seed, attempt))``: same seed, same house.
 """

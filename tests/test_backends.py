@@ -8,7 +8,7 @@ from experiments.backends import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
                                   instance_categories, lookalike_matrix, room_at,
                                   room_category_prior)
 from sims import episodes as ep_lib
-from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES
+from sims.house import CATEGORIES, ROOM_TYPES
 from sims import splits
 from sims.navgrid import distance_at
 

@@ -43,7 +43,8 @@ def test_record_layout(eps):
     n = 2 * CFG.episodes_per_house
     assert eps.start_pose.shape == (n, 3) and eps.d0.shape == (n,)
     assert list(eps.house_ids) == [0, 3]
-    assert eps.scene_id[:4] == ["hm3d-like/house_00000"] * 4 and eps.scene_id[4] == "hm3d-like/house_00003"
+    assert eps.scene_id[:4] == ["hm3d-like/house_00000"] * 4
+    assert eps.scene_id[4] == "hm3d-like/house_00003"
     assert len(set(eps.episode_id)) == n and eps.episode_id[4] == "12"
     assert eps.goal_fields.shape == (2, len(GOAL_CATEGORIES)) + CFG.nav.shape
     assert eps.view_points.shape == (2, CFG.house.max_objects) + CFG.nav.shape

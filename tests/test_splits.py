@@ -13,8 +13,9 @@ from sims.generator import generate_house
 from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES
 
 # FACTS section 9: MP3D ObjectNav task category ids
-MP3D_IDS = ("chair table picture cabinet cushion sofa bed chest_of_drawers plant sink toilet stool "
-            "towel tv_monitor shower bathtub counter fireplace gym_equipment seating clothes").split()
+MP3D_IDS = ("chair table picture cabinet cushion sofa bed chest_of_drawers plant sink toilet "
+            "stool towel tv_monitor shower bathtub counter fireplace gym_equipment seating "
+            "clothes").split()
 
 
 def test_the_benchmark_splits_are_defined():

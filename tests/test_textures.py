@@ -87,8 +87,8 @@ def test_textures_change_colour_only(two_renders):
     textured, plain, house = two_renders
     np.testing.assert_array_equal(np.asarray(textured.depth), np.asarray(plain.depth))
     np.testing.assert_array_equal(np.asarray(textured.inst), np.asarray(plain.inst))
-    textured_px = np.asarray(house.box_tex).max() > 0
-    assert textured_px and (np.asarray(textured.rgb) != np.asarray(plain.rgb)).any()
+    assert np.asarray(house.box_tex).max() > 0  # the house has textured surfaces
+    assert (np.asarray(textured.rgb) != np.asarray(plain.rgb)).any()
 
 
 def test_gallery_shows_every_object_of_the_house(tmp_path):
