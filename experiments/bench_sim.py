@@ -1,14 +1,14 @@
 """`ofjax bench sim`: env-steps/s of physics + RGB-D-instance rendering, fast path vs mjx.ray.
 
-For each batch size B: B procedural houses (distinct seeds) in one batched MJX model, one jitted
-vmapped call per measurement. "step" = ``sims.world.step_pose`` (MJX collision checks) followed by
-a render of the new pose; "render" = the renderer alone. The fast path is ``sims.render.render``,
-the reference ``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel). Both are
-timed in the same run, so the speed-up ratio compares like with like on one device.
+For each batch size B: B procedural houses in one batched MJX model, one jitted vmapped call per
+measurement. "step" = ``sims.world.step_pose`` (MJX collision checks) followed by a render of the
+new pose; "render" = the renderer alone. Paths: "cand" is ``sims.render.render`` on each column's
+candidate boxes (the default), "all" the same renderer testing every box at every pixel, "ref"
+``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel). All are timed in the
+same run, so the speed-up ratios compare like with like on one device.
 """
 from __future__ import annotations
 
-import argparse
 import time
 
 import jax
@@ -16,9 +16,9 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from sims.generator import generate_house
+from sims.generator import generate_houses
 from sims.house import HouseSpec, stack_houses
-from sims.render import DEFAULT_CHUNK, Camera, render, render_mjx_reference
+from sims.render import DEFAULT_BLOCK, Camera, render, render_mjx_reference
 from sims.world import World, step_pose
 
 
@@ -44,101 +44,107 @@ def _start_poses(houses, seed: int) -> np.ndarray:
                     axis=1).astype(np.float32)
 
 
-def _fast_frame(model, house, pose, cam, chunk):
-    del model  # same signature as the reference: the fast path reads the House arrays only
-    return render(house, pose, cam, chunk)
+def _frame_fn(path: str, block: int):
+    """frame(model, house, pose, cam) of a path: "cand" (``render`` on each column's candidate
+    boxes), "all" (``render`` testing every box) or "ref" (vmapped ``mjx.ray``)."""
+    if path == "ref":
+        def frame(model, house, pose, cam):
+            data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=pose))
+            return render_mjx_reference(model, data, pose, cam, house.box_inst)
+        return frame
+    blk = {"cand": block, "all": None}[path]
+    return lambda model, house, pose, cam: render(house, pose, cam, block=blk)
 
 
-def _reference_frame(model, house, pose, cam, chunk):
-    del chunk
-    data = mjx.kinematics(model, mjx.make_data(model).replace(qpos=pose))
-    return render_mjx_reference(model, data, pose, cam, house.box_inst)
-
-
-def _programs(frame_fn, in_axes, cam: Camera, chunk: int):
+def _programs(frame_fn, in_axes, cam: Camera):
     """(step, render) jitted batched programs for one renderer."""
     def step_and_render(model, house, pose, action):
         new_pose, _ = step_pose(model, pose, action)
-        return new_pose, frame_fn(model, house, new_pose, cam, chunk)
+        return new_pose, frame_fn(model, house, new_pose, cam)
 
     def render_only(model, house, pose):
-        return frame_fn(model, house, pose, cam, chunk)
+        return frame_fn(model, house, pose, cam)
 
     return (jax.jit(jax.vmap(step_and_render, in_axes=(in_axes, 0, 0, 0))),
             jax.jit(jax.vmap(render_only, in_axes=(in_axes, 0, 0))))
 
 
-def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int = 5,
-              with_reference: bool = True, chunk: int = DEFAULT_CHUNK,
-              spec: HouseSpec = HouseSpec()) -> list[dict]:
-    """One row per batch size: steps/s (step + render) and rays/s (render alone) of each path.
+PATHS = ("cand", "all", "ref")
 
-    Keys: device, batch, width, height, boxes, fast_steps_per_s, fast_rays_per_s,
-    fast_bytes_per_env (XLA's memory plan of the compiled step program: arguments + outputs +
-    temporaries, over the batch), fast_max_batch (how many envs that plan fits in
-    ``MEMORY_BUDGET`` bytes, extrapolated linearly: an estimate, not a tried batch) and, with
-    the reference, the same for ``ref_`` plus speedup_steps, speedup_rays.
+
+def _is_oom(err: Exception) -> bool:
+    return "RESOURCE_EXHAUSTED" in str(err) or "out of memory" in str(err).lower()
+
+
+def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int = 5,
+              paths=PATHS, block: int = DEFAULT_BLOCK, distinct: int = 4096,
+              spec: HouseSpec = HouseSpec()) -> list[dict]:
+    """One row per (batch size, path): steps/s (step + render) and rays/s (render alone).
+
+    Keys: device, batch, width, height, boxes, path, steps_per_s, rays_per_s, bytes_per_env
+    (XLA's memory plan of the compiled step program: arguments + outputs + temporaries, over
+    the batch), max_batch (how many envs that plan fits in ``MEMORY_BUDGET`` bytes, extrapolated
+    linearly: an estimate; a batch actually tried is a row of its own), and, where "ref" ran at
+    that batch, speedup_steps and speedup_rays over it. A path that runs out of device memory
+    gives a row with error="out of memory" and no figures, and larger batches skip it.
+    Houses: min(batch, distinct) distinct seeds, repeated to fill larger batches.
     """
     cam = Camera(width=width, height=height)
     world = World(spec)
-    paths = {"fast": _fast_frame} | ({"ref": _reference_frame} if with_reference else {})
-    rows = []
+    rows, exhausted = [], set()
+    pool = generate_houses(range(min(max(batch_sizes), distinct)), spec)
     for b in batch_sizes:
-        houses = stack_houses([generate_house(seed, spec) for seed in range(b)])
+        houses = stack_houses([pool[i % distinct] for i in range(b)])
         model, in_axes = world.batched_model(houses)
         house = jax.tree_util.tree_map(jnp.asarray, houses)
         pose = jnp.asarray(_start_poses(houses, seed=b))
         action = jnp.asarray(np.random.default_rng(b).integers(1, 4, b), jnp.int32)
-        row = dict(device=jax.devices()[0].device_kind, batch=b, width=width, height=height,
-                   boxes=spec.max_boxes)
-        for name, frame_fn in paths.items():
-            step, render_only = _programs(frame_fn, in_axes, cam, chunk)
-            step = step.lower(model, house, pose, action).compile()
-            row[f"{name}_steps_per_s"] = b / _median_seconds(step, (model, house, pose, action),
-                                                             repeats)
-            row[f"{name}_rays_per_s"] = b * width * height / _median_seconds(
-                render_only, (model, house, pose), repeats)
+        base = dict(device=jax.devices()[0].device_kind, batch=b, width=width, height=height,
+                    boxes=spec.max_boxes)
+        batch_rows = {}
+        for path in paths:
+            if path in exhausted:
+                continue
+            row = base | dict(path=path)
+            step, render_only = _programs(_frame_fn(path, block), in_axes, cam)
+            try:
+                step = step.lower(model, house, pose, action).compile()
+                row["steps_per_s"] = b / _median_seconds(step, (model, house, pose, action),
+                                                         repeats)
+                row["rays_per_s"] = b * width * height / _median_seconds(
+                    render_only, (model, house, pose), repeats)
+            except Exception as err:  # noqa: BLE001 - only device OOM is a result; rest re-raised
+                if not _is_oom(err):
+                    raise
+                exhausted.add(path)
+                rows.append(row | dict(error="out of memory"))
+                continue
             plan = step.memory_analysis()
             if plan is not None:
-                per_env = (plan.argument_size_in_bytes + plan.output_size_in_bytes
-                           + plan.temp_size_in_bytes) / b
-                row[f"{name}_bytes_per_env"] = per_env
-                row[f"{name}_max_batch"] = int(MEMORY_BUDGET // per_env)
-        if with_reference:
-            row["speedup_steps"] = row["fast_steps_per_s"] / row["ref_steps_per_s"]
-            row["speedup_rays"] = row["fast_rays_per_s"] / row["ref_rays_per_s"]
-        rows.append(row)
+                row["bytes_per_env"] = (plan.argument_size_in_bytes + plan.output_size_in_bytes
+                                        + plan.temp_size_in_bytes) / b
+                row["max_batch"] = int(MEMORY_BUDGET // row["bytes_per_env"])
+            batch_rows[path] = row
+        ref = batch_rows.get("ref")
+        for row in batch_rows.values():
+            if ref is not None:
+                row["speedup_steps"] = row["steps_per_s"] / ref["steps_per_s"]
+                row["speedup_rays"] = row["rays_per_s"] / ref["rays_per_s"]
+            rows.append(row)
+        del model, house
     return rows
 
 
 def format_table(rows: list[dict]) -> str:
     """Fixed-width text table of ``bench_sim`` rows."""
-    cols = [("batch", "{:d}"), ("fast_steps_per_s", "{:.4g}"), ("fast_rays_per_s", "{:.4g}"),
-            ("ref_steps_per_s", "{:.4g}"), ("ref_rays_per_s", "{:.4g}"),
-            ("speedup_steps", "{:.1f}x"), ("speedup_rays", "{:.1f}x"),
-            ("fast_bytes_per_env", "{:.3g}"), ("fast_max_batch", "{:d}")]
-    cols = [(k, f) for k, f in cols if k in rows[0]]
+    cols = [("batch", "{:d}"), ("path", "{}"), ("steps_per_s", "{:.4g}"),
+            ("rays_per_s", "{:.4g}"), ("speedup_steps", "{:.1f}x"), ("speedup_rays", "{:.1f}x"),
+            ("bytes_per_env", "{:.3g}"), ("max_batch", "{:d}"), ("error", "{}")]
+    cols = [(k, f) for k, f in cols if any(k in r for r in rows)]
     head = (f"device: {rows[0]['device']}  image {rows[0]['width']}x{rows[0]['height']}  "
-            f"{rows[0]['boxes']} box slots  (steps = step_pose + render RGB/depth/inst)")
-    lines = [head, "  ".join(f"{k:>16}" for k, _ in cols)]
-    lines += ["  ".join(f"{f.format(r[k]):>16}" for k, f in cols) for r in rows]
+            f"{rows[0]['boxes']} box slots  (steps = step_pose + render RGB/depth/inst; "
+            "cand/all = fast renderer on candidate / all boxes, ref = mjx.ray)")
+    lines = [head, "  ".join(f"{k:>14}" for k, _ in cols)]
+    lines += ["  ".join(f"{f.format(r[k]) if k in r else '-':>14}" for k, f in cols)
+              for r in rows]
     return "\n".join(lines)
-
-
-def main(argv=None) -> list[dict]:
-    parser = argparse.ArgumentParser(prog="ofjax bench sim", description=__doc__.splitlines()[0])
-    parser.add_argument("--batch", type=int, nargs="+", default=[4])
-    parser.add_argument("--width", type=int, default=64)
-    parser.add_argument("--height", type=int, default=48)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--chunk", type=int, default=DEFAULT_CHUNK, help="columns per map step")
-    parser.add_argument("--no-reference", action="store_true", help="skip the mjx.ray path")
-    args = parser.parse_args(argv)
-    rows = bench_sim(tuple(args.batch), args.width, args.height, args.repeats,
-                     with_reference=not args.no_reference, chunk=args.chunk)
-    print(format_table(rows))
-    return rows
-
-
-if __name__ == "__main__":
-    main()

@@ -117,7 +117,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--batch-sizes", default="1,4,16")
     sim.add_argument("--resolution", default="160x120")
     sim.add_argument("--repeats", type=_positive, default=5)
-    sim.add_argument("--no-reference", action="store_true")
+    sim.add_argument("--paths", default="cand,all,ref",
+                     help="renderers to time: cand (candidate boxes), all (every box), ref (mjx.ray)")
+    sim.add_argument("--block", type=_positive, default=16, help="candidates per loop step")
+    sim.add_argument("--distinct", type=_positive, default=4096,
+                     help="distinct houses; larger batches repeat them")
     return p
 
 
@@ -174,9 +178,14 @@ def _cmd_bench(args):
         sizes = tuple(int(v) for v in args.batch_sizes.split(","))
     except ValueError:
         raise UsageError(f"bad --batch-sizes {args.batch_sizes!r}: expected e.g. 1,16,256")
+    paths = tuple(p for p in args.paths.split(",") if p)
+    if not paths or set(paths) - set(bench_sim.PATHS):
+        raise UsageError(f"bad --paths {args.paths!r}: expected names from "
+                         f"{','.join(bench_sim.PATHS)}")
     width, height = parse_resolution(args.resolution)
-    print(bench_sim.format_table(bench_sim.bench_sim(sizes, width, height, args.repeats,
-                                                     with_reference=not args.no_reference)))
+    rows = bench_sim.bench_sim(sizes, width, height, args.repeats, paths=paths, block=args.block,
+                               distinct=args.distinct)
+    print(bench_sim.format_table(rows))
 
 
 def main(argv=None) -> int:

@@ -96,7 +96,7 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
     (or ``max_houses`` were tried). Returns {subject: its view's score}, 0 = never seen.
     """
     cam = Camera(width=width, height=height)
-    cfg = navgrid.NavGridConfig()
+    cfg = load_split(split).layout.nav
     # the categories this split's houses can hold
     yields = {c for groups in load_split(split).room_priors.values() for g, _, _ in groups
               for c in group_categories(g)}

@@ -234,7 +234,7 @@ def records(fin, trajs, meta) -> list[dict]:
 
 def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
     os.makedirs(os.path.join(out_dir, "trajectories"), exist_ok=True)
-    res = ep_lib.EpisodeConfig().nav.resolution
+    res = navgrid.NavGridConfig.resolution
     for i in range(min(count, len(rows))):
         house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
         m = jax.tree.map(lambda v: v[i], mgrs)

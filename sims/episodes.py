@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sims import navgrid
-from sims.generator import generate_house
+from sims.generator import generate_houses
 from sims.house import CATEGORIES, House, HouseSpec, stack_houses
 from sims.splits import load_split
 
@@ -43,15 +43,21 @@ class EpisodeConfig:
       house_batch: houses per device call (the last call is padded): one compilation for any
         number of houses, and bounded device memory (the view-point rays of a house hold
         ~0.2 GB of hit distances).
-      nav: grid settings.  house: house capacities.
+      nav: grid settings.  house: house capacities. None (the default) takes each from the
+        split's layout (``for_split``): a split's houses decide the grid and the capacities.
     """
 
     episodes_per_house: int = 4
     min_start_distance: float = 1.0
     max_tries: int = 64
     house_batch: int = 8
-    nav: navgrid.NavGridConfig = navgrid.NavGridConfig()
-    house: HouseSpec = HouseSpec()
+    nav: navgrid.NavGridConfig | None = None
+    house: HouseSpec | None = None
+
+    def for_split(self, split: str) -> EpisodeConfig:
+        """This config with ``nav`` and ``house`` filled in from the split's layout where None."""
+        lay = load_split(split).layout
+        return dataclasses.replace(self, nav=self.nav or lay.nav, house=self.house or lay.spec)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -226,9 +232,10 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
       Episodes with N = len(house_indices) * cfg.episodes_per_house rows.
     """
     goal_ids = load_split(split).goal_ids
+    cfg = cfg.for_split(split)
     ks = [int(k) for k in house_indices]
     if houses is None:
-        houses = [generate_house(house_seed(split, seed, k), cfg.house, split) for k in ks]
+        houses = generate_houses([house_seed(split, seed, k) for k in ks], cfg.house, split)
     batch = stack_houses(houses)
     nav, vp, fields = _chunked(lambda h: _house_fields(h, cfg.nav, goal_ids), (batch,),
                                cfg.house_batch)

@@ -172,6 +172,7 @@ def export_world(seed: int, out_dir, split: str = "hm3d-like", index: int = 0,
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    cfg = cfg.for_split(split)
     eps = ep_lib.make_episodes(split, seed, [index], cfg,
                                houses=None if house is None else [house])
     one = _row(eps.houses, 0)

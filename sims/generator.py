@@ -16,6 +16,10 @@ Everything is drawn from ``np.random.default_rng((seed, attempt))``: same seed, 
 """
 from __future__ import annotations
 
+import concurrent.futures
+import multiprocessing
+import os
+
 import numpy as np
 
 from sims.furniture import GROUPS, PART_RGB, turn
@@ -374,10 +378,12 @@ def _pack(rng, spec, structure, objects, rects, types, bounds):
 
 def _attempt(rng, spec, definition: Split):
     """One try at a house; None when this draw breaks a rule (then the next draw is used)."""
-    w, d = rng.uniform(8.0, 14.0), rng.uniform(6.0, 11.0)
+    lay = definition.layout
+    w, d = rng.uniform(*lay.width_m), rng.uniform(*lay.depth_m)
     if rng.random() < 0.5:
         w, d = d, w
-    n_rooms = int(np.clip(round(w * d / 17 + rng.uniform(-1, 1)), 4, min(8, spec.max_rooms)))
+    n_rooms = int(np.clip(round(w * d / lay.m2_per_room + rng.uniform(-1, 1)), lay.rooms[0],
+                          min(lay.rooms[1], spec.max_rooms)))
     split = _split_rooms(rng, w, d, spec.wall_thickness, n_rooms)
     if len(split) < 4:
         return None
@@ -394,21 +400,45 @@ def _attempt(rng, spec, definition: Split):
     return _pack(rng, spec, structure, objects, rects, types, (0.0, 0.0, w, d))
 
 
-def generate_house(seed: int, spec: HouseSpec = HouseSpec(), split: str = "hm3d-like") -> House:
+def generate_house(seed: int, spec: HouseSpec | None = None, split: str = "hm3d-like") -> House:
     """A procedural house, fully determined by ``seed`` and the split's definition (NumPy arrays
-    of ``spec``'s capacities).
+    of ``spec``'s capacities; None: the split's ``layout.spec``).
 
-    4-8 rooms in a house of 8-14 m by 6-11 m, every room reachable through doors, furnished from
-    the split's room priors, with at least its ``min_goal_categories`` distinct goal categories.
+    Size and room count from the split's layout (hm3d-like: 8-14 rooms in 11-18 m by 9-14 m),
+    every room reachable through doors, furnished from the split's room priors, with at least
+    its ``min_goal_categories`` distinct goal categories.
     """
+    definition = load_split(split)
+    spec = spec or definition.layout.spec
     if spec.max_rooms < 4:
         raise ValueError("generate_house needs spec.max_rooms >= 4")
-    definition = load_split(split)
     for attempt in range(200):
         house = _attempt(np.random.default_rng((seed, attempt)), spec, definition)
         if house is not None:
             return house
     raise RuntimeError(f"no valid house for seed {seed} with {spec}")
+
+
+def _generate_one(args) -> House:
+    return generate_house(*args)
+
+
+def generate_houses(seeds, spec: HouseSpec | None = None, split: str = "hm3d-like",
+                    workers: int | None = None) -> list[House]:
+    """``[generate_house(s, spec, split) for s in seeds]``, in worker processes for large lists.
+
+    A house takes ~20 ms of Python, so 4,096 of them would idle a GPU for over a minute; each
+    house depends on its seed only, so the result is the same with any number of workers.
+    workers: processes (None: one per CPU; lists under 256 houses stay in this process).
+    """
+    jobs = [(int(s), spec, split) for s in seeds]
+    workers = workers or os.cpu_count() or 1
+    if len(jobs) < 256 or workers == 1:
+        return [_generate_one(j) for j in jobs]
+    # spawn, not fork: the parent usually has JAX's threads running
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        return list(pool.map(_generate_one, jobs, chunksize=max(len(jobs) // (4 * workers), 1)))
 
 
 def toy_house(spec: HouseSpec = HouseSpec()) -> House:

@@ -30,6 +30,7 @@ _AMBIENT = 0.45  # share of the colour that does not depend on the face orientat
 _FALLOFF = 0.06  # 1 / (1 + _FALLOFF * depth): far surfaces a little darker, m^-1
 _BACKGROUND = np.array([0.62, 0.62, 0.62], np.float32)  # no hit within max_depth
 DEFAULT_CHUNK = 32  # image columns per lax.map step: fastest of 4..640 on CPU at 160x120 and 640x480
+DEFAULT_BLOCK = 16  # candidate boxes per loop step of the candidate path
 _INF_BITS = 0x7F800000  # bit pattern of float32 +inf: packed keys at or above it are misses
 
 
@@ -147,9 +148,11 @@ def _index_bits(num_boxes: int) -> int:
     return max((num_boxes - 1).bit_length(), 1)
 
 
-def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int):
-    """Per-pixel nearest hit: t (H, W) z-depth (inf on miss), box (H, W) int32, face (H, W) int32
-    axis of the entered face (0 x, 1 y, 2 z), and the world ray components (dx, dy, dz)."""
+def _column_slabs(house: House, pose_xyyaw, cam: Camera):
+    """The separable slab intervals of every box: xy_near, xy_far (W, G) per column with xy_near
+    inf for boxes the column cannot hit within max_depth (missed in x/y, behind the camera,
+    beyond max_depth, or an empty slot); nx, ny (W, G) per-axis entries; z_near, z_far (H, G)
+    per row; and the world ray components (dx, dy, dz)."""
     lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
     dx, dy, dz = _world_directions(pose_xyyaw, cam)
     nx, fx = _slab(pose_xyyaw[0], dx, lo[:, 0], hi[:, 0])
@@ -157,23 +160,92 @@ def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int):
     z_near, z_far = _slab(cam.height_m, dz, lo[:, 2], hi[:, 2])
     xy_near, xy_far = jnp.maximum(nx, ny), jnp.minimum(fx, fy)
     # Folding the per-column tests in here keeps the (pixel, box) loop to a max, a min and a test.
-    keep = (xy_far >= xy_near) & (xy_far > 0.0) & house.box_valid[None, :]
-    xy_near = jnp.where(keep, xy_near, jnp.inf)
+    # A box entered beyond max_depth would only ever give a miss, so it is dropped here too.
+    keep = ((xy_far >= xy_near) & (xy_far > 0.0) & (xy_near <= cam.max_depth)
+            & house.box_valid[None, :])
+    return jnp.where(keep, xy_near, jnp.inf), xy_far, nx, ny, z_near, z_far, (dx, dy, dz)
 
+
+def _keys_all_boxes(xy_near, xy_far, z_near, z_far, chunk: int):
+    """(H, W) packed nearest-box key, every box tested at every pixel (lax.map over columns)."""
     w, g = xy_near.shape
     n = -(-w // chunk)
     pad = lambda a: jnp.pad(a, ((0, n * chunk - w), (0, 0)), constant_values=jnp.inf)
     key = jax.lax.map(lambda cols: _nearest_in_columns(cols[0], cols[1], z_near, z_far),
                       (pad(xy_near).reshape(n, chunk, g), pad(xy_far).reshape(n, chunk, g)))
-    key = key.reshape(n * chunk, -1)[:w].T  # (H, W)
-    box = key & ((1 << _index_bits(g)) - 1)
+    return key.reshape(n * chunk, -1)[:w].T
 
-    rows, cols = jnp.arange(key.shape[0])[:, None], jnp.arange(w)[None, :]
+
+def _keys_candidates(xy_near, xy_far, z_rel, inv_dz, block: int):
+    """(H, W) bool hit and (H, W) int32 nearest box, testing only each column's candidates.
+
+    A column's candidates are the boxes its horizontal ray enters within max_depth (finite
+    xy_near): in these houses at most ~20 of ~100 valid boxes. Each column packs its candidates
+    to the front (a cumulative sum and a scatter; a sort costs more than the tests it saves
+    on CPU) and the loop tests ``block`` of them per step until every column's list is done.
+    Exact like ``_keys_all_boxes``, up to its near-tie rule (ties of relative 2^-15 resolve by
+    list position instead of box index).
+
+    Args:
+      xy_near, xy_far: (W, G) horizontal slab interval per column (``_column_slabs``).
+      z_rel: (2, G) box bottom and top minus the camera height, m.
+      inv_dz: (H,) 1 / vertical ray component per row (guarded against 0).
+      block: candidates per loop step (static).
+    """
+    w, g = xy_near.shape
+    cand = jnp.isfinite(xy_near)
+    count = jnp.sum(cand, axis=1)
+    slot = jnp.where(cand, jnp.cumsum(cand, axis=1) - 1, g)  # g: a dropped, out-of-range slot
+    cols = jnp.arange(w)[:, None]
+    order = jnp.zeros((w, g), jnp.int32).at[cols, slot].set(
+        jnp.broadcast_to(jnp.arange(g, dtype=jnp.int32), (w, g)), mode="drop")
+    steps = -(-g // block)
+    live = jnp.arange(steps * block)[None, :] < count[:, None]
+    pad = lambda a: jnp.pad(a, ((0, 0), (0, steps * block - g)))
+    order = pad(order)
+    c_near = jnp.where(live, xy_near[cols, order], jnp.inf)
+    c_far, c_lo, c_hi = xy_far[cols, order], z_rel[0][order], z_rel[1][order]
+    low = (1 << _index_bits(steps * block)) - 1
+
+    def body(carry):
+        k, best = carry
+        sl = lambda a: jax.lax.dynamic_slice_in_dim(a, k * block, block, axis=1)[:, None, :]
+        t0, t1 = sl(c_lo) * inv_dz[None, :, None], sl(c_hi) * inv_dz[None, :, None]
+        near = jnp.maximum(sl(c_near), jnp.minimum(t0, t1))  # (W, H, block)
+        far = jnp.minimum(sl(c_far), jnp.maximum(t0, t1))
+        t = jnp.where((far >= near) & (near > 0.0), near, jnp.inf)
+        key = jax.lax.bitcast_convert_type(t, jnp.int32) & ~low
+        pos = k * block + jax.lax.broadcasted_iota(jnp.int32, t.shape, 2)
+        return k + 1, jnp.minimum(best, jnp.min(key | pos, axis=-1))
+
+    n_steps = -(-jnp.max(count) // block)
+    best0 = jnp.full((w, inv_dz.shape[0]), _INF_BITS, jnp.int32)
+    _, best = jax.lax.while_loop(lambda c: c[0] < n_steps, body, (jnp.int32(0), best0))
+    box = jnp.take_along_axis(order, best & low, axis=1)
+    return (best < _INF_BITS).T, box.T
+
+
+def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int, block: int | None):
+    """Per-pixel nearest hit: t (H, W) z-depth (inf on miss), box (H, W) int32, face (H, W) int32
+    axis of the entered face (0 x, 1 y, 2 z), and the world ray components (dx, dy, dz)."""
+    xy_near, xy_far, nx, ny, z_near, z_far, dirs = _column_slabs(house, pose_xyyaw, cam)
+    g = xy_near.shape[1]
+    if block is None:
+        key = _keys_all_boxes(xy_near, xy_far, z_near, z_far, chunk)
+        hit, box = key < _INF_BITS, key & ((1 << _index_bits(g)) - 1)
+    else:
+        lo_z = house.box_pos[:, 2] - house.box_half[:, 2] - cam.height_m
+        hi_z = house.box_pos[:, 2] + house.box_half[:, 2] - cam.height_m
+        dz = dirs[2]
+        inv_dz = 1.0 / jnp.where(jnp.abs(dz) < _EPS, _EPS, dz)
+        hit, box = _keys_candidates(xy_near, xy_far, jnp.stack([lo_z, hi_z]), inv_dz, block)
+
+    rows, cols = jnp.arange(box.shape[0])[:, None], jnp.arange(box.shape[1])[None, :]
     tz = z_near[rows, box]
-    t = jnp.where(key < _INF_BITS, jnp.maximum(xy_near[cols, box], tz), jnp.inf)
+    t = jnp.where(hit, jnp.maximum(xy_near[cols, box], tz), jnp.inf)
     # The entered face: z if the vertical slab was entered last, else the later of x and y.
     face = jnp.where(tz >= t, 2, jnp.where(ny[cols, box] >= nx[cols, box], 1, 0))
-    return t, box, face, (dx, dy, dz)
+    return t, box, face, dirs
 
 
 def _shade(house: House, pose_xyyaw, cam: Camera, t, box, face, dirs, hit):
@@ -203,7 +275,8 @@ def shade(base_rgb, lambert, depth, hit):
     return jnp.clip(jnp.round(colour * 255.0), 0, 255).astype(jnp.uint8)
 
 
-def render(house: House, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK) -> Frame:
+def render(house: House, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK,
+           block: int | None = DEFAULT_BLOCK) -> Frame:
     """Renders one env's RGB, z-depth and instance ids (vmap outside over envs and houses).
 
     Args:
@@ -211,11 +284,13 @@ def render(house: House, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK) ->
       pose_xyyaw: (3,) agent pose [x m, y m, yaw rad].
       cam: static camera config.
       chunk: image columns per lax.map step (static): bounds the (pixels x boxes) working set to
-        chunk * H * G elements per env.
+        chunk * H * G elements per env (all-boxes path only).
+      block: None tests every box at every pixel; an int tests only each column's candidate
+        boxes, ``block`` at a time (``_keys_candidates``).
     Returns:
       Frame with rgb (H, W, 3) uint8, depth (H, W) float32 m, inst (H, W) int32.
     """
-    t, box, face, dirs = _cast(house, pose_xyyaw, cam, chunk)
+    t, box, face, dirs = _cast(house, pose_xyyaw, cam, chunk, block)
     hit = t <= cam.max_depth
     return Frame(rgb=_shade(house, pose_xyyaw, cam, t, box, face, dirs, hit),
                  depth=jnp.where(hit, t, 0.0).astype(jnp.float32),

@@ -14,10 +14,42 @@ import json
 from pathlib import Path
 
 from sims.furniture import GROUPS
-from sims.house import CATEGORIES, ROOM_TYPES
+from sims.house import CATEGORIES, ROOM_TYPES, HouseSpec
+from sims.navgrid import NavGridConfig
 
 SPLIT_DIR = Path(__file__).with_name("splits")
 PLACEMENTS = ("wall", "free")
+
+
+@dataclasses.dataclass(frozen=True)
+class Layout:
+    """How big a split's houses are (the ``house`` block of its file).
+
+    Attributes:
+      width_m, depth_m: (lo, hi) outer size drawn uniformly (then swapped with probability 1/2), m.
+      rooms: (lo, hi) room count; the draw is area / m2_per_room +- 1, clipped to it.
+      m2_per_room: gross floor area per room, m^2.
+      max_boxes, max_rooms, max_objects: the HouseSpec capacities that fit these houses.
+      grid_cells: side of the square navigation grid at 0.1 m (covers the largest house).
+    """
+
+    width_m: tuple[float, float] = (8.0, 14.0)
+    depth_m: tuple[float, float] = (6.0, 11.0)
+    rooms: tuple[int, int] = (4, 8)
+    m2_per_room: float = 17.0
+    max_boxes: int = 160
+    max_rooms: int = 8
+    max_objects: int = 24
+    grid_cells: int = 160
+
+    @property
+    def spec(self) -> HouseSpec:
+        return HouseSpec(max_boxes=self.max_boxes, max_rooms=self.max_rooms,
+                         max_objects=self.max_objects)
+
+    @property
+    def nav(self) -> NavGridConfig:
+        return NavGridConfig(shape=(self.grid_cells, self.grid_cells))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,6 +62,7 @@ class Split:
       default_episodes: episodes of the benchmark's validation split.
       min_goal_categories: a house is redrawn until this many goal categories are in it.
       room_priors: {room type: ((group, probability, placement), ...)}.
+      layout: house size and the capacities that hold it.
     """
 
     name: str
@@ -39,6 +72,7 @@ class Split:
     default_episodes: int
     min_goal_categories: int
     room_priors: dict
+    layout: Layout = Layout()
 
     @property
     def goal_ids(self) -> tuple[int, ...]:
@@ -75,6 +109,10 @@ def _check(d: dict, path: Path) -> None:
     missing = [r for r in ROOM_TYPES if r not in d["room_priors"]]
     if missing:
         fail(f"no room priors for {missing}")
+    known = {f.name for f in dataclasses.fields(Layout)}
+    unknown = set(d.get("house", {})) - known
+    if unknown:
+        fail(f"unknown house field(s) {sorted(unknown)} (known: {sorted(known)})")
 
 
 @functools.lru_cache(maxsize=None)
@@ -90,4 +128,6 @@ def load_split(name: str) -> Split:
         goal_categories=tuple(d["goal_categories"]), default_episodes=int(d["default_episodes"]),
         min_goal_categories=int(d.get("min_goal_categories", 1)),
         room_priors={r: tuple((g, float(p), m) for g, p, m in v)
-                     for r, v in d["room_priors"].items()})
+                     for r, v in d["room_priors"].items()},
+        layout=Layout(**{k: tuple(v) if isinstance(v, list) else v
+                         for k, v in d.get("house", {}).items()}))

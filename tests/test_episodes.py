@@ -11,7 +11,7 @@ from sims.generator import toy_house
 from sims.house import GOAL_CATEGORIES
 
 # two houses per device call: one compilation serves every test of the session
-CFG = episodes.EpisodeConfig(episodes_per_house=4, house_batch=2)
+CFG = episodes.EpisodeConfig(episodes_per_house=4, house_batch=2).for_split("hm3d-like")
 HOUSE_SEED_VAL_0_0 = 4138658922
 
 

@@ -10,7 +10,7 @@ from sims import episodes, export
 from sims.house import GOAL_CATEGORIES
 
 # two houses per device call: one compilation serves every test of the session
-CFG = episodes.EpisodeConfig(episodes_per_house=4, house_batch=2)
+CFG = episodes.EpisodeConfig(episodes_per_house=4, house_batch=2).for_split("hm3d-like")
 EPISODE_KEYS = {"episode_id", "scene_id", "scene_dataset_config", "additional_obj_config_paths",
                 "start_position", "start_rotation", "info", "goals", "start_room",
                 "shortest_paths", "object_category"}
