@@ -22,6 +22,6 @@ ofjax() { python3 -m experiments.cli "$@"; }
   for f in summary.json results.jsonl config.json; do cp "/tmp/cmp/$f" "$out/$f"; done
   cp "$(ls /tmp/cmp/trajectories/*.png | head -1)" "$out/trajectory.png"
   echo "== bench sim"
-  timeout ${BENCH_TIMEOUT:-80} ofjax bench sim --batch-sizes ${BENCH_SIZES:-1,64,1024} --resolution 160x120 --repeats 3
+  timeout ${BENCH_TIMEOUT:-150} ofjax bench sim --batch-sizes ${BENCH_SIZES:-1,64,1024} --resolution 160x120 --repeats 3
 } 2>&1 | tee "$log"
 exit 0
