@@ -99,7 +99,10 @@ class EpisodeTruth:
       house: the episode's House (unbatched).
       goal_field: (Hg, Wg) float32 geodesic distance to the nearest goal view point, m.
       grid_origin: (2,) world (x, y) of the grid corner, m.
-      goal: () int32 goal category index (into CATEGORIES).
+      goal: () int32 goal category index (into CATEGORIES): the noun the segmenter is given.
+      goal_mask: (O,) bool the instances that satisfy the goal (``sims.goals``): all of the
+        category's for a plain goal, e.g. only those in a bathroom for "plant in the bathroom".
+      goal_room: () int32 the ROOM_TYPES index an in_room goal names, -1 otherwise.
       vlm_kind: () int32 index into VLM_KINDS of the simulated VLM answering this episode
         (traced, so one compiled program runs a backend comparison side by side).
       mesh: None for a procedural house (the camera sees ``house``'s boxes); for a mesh scene
@@ -111,6 +114,8 @@ class EpisodeTruth:
     goal_field: jax.Array
     grid_origin: jax.Array
     goal: jax.Array
+    goal_mask: jax.Array
+    goal_room: jax.Array
     vlm_kind: jax.Array
     mesh: TriMesh | None = None
 
@@ -128,6 +133,7 @@ class SimVLM:
       presence_pixels: fraction of the image a goal instance must cover to count as present.
       grid_res: m per cell of ``goal_field``.
       split: whose room priors the semantic backend believes (``room_category_prior``).
+      other_room_prior: semantic's belief that an in_room goal lies in a room of another type.
     """
 
     progress_scale: float = 0.5
@@ -137,6 +143,7 @@ class SimVLM:
     presence_pixels: float = 0.002
     grid_res: float = 0.1
     split: str = "hm3d-like"
+    other_room_prior: float = 0.02
 
     def frontier_probs(self, key, truth: EpisodeTruth, robot_xy, pos, heading, valid):
         """Probability per frontier slot that moving there leads to the goal.
@@ -160,19 +167,25 @@ class SimVLM:
         ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
         room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
         prior = jnp.asarray(room_category_prior(self.split))
-        prior = prior[truth.house.room_type[room], truth.goal]
+        room_type = truth.house.room_type[room]
+        prior = prior[room_type, truth.goal]
+        # "plant in the bathroom": a reader of the goal text believes only bathrooms hold it
+        named = (truth.goal_room < 0) | (room_type == truth.goal_room)
+        prior = jnp.where(named, prior, self.other_room_prior)
         logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
         noise = self.noise_logit * jax.random.normal(key, logit.shape)
         return jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)
 
     def presence(self, key, truth: EpisodeTruth, inst, depth):
-        """Probability that a goal instance is in view within 5 m (the verification query).
+        """Probability that a goal instance is in view within 5 m (the verification query): an
+        instance of the category that breaks the goal's relation (a plant in the kitchen when
+        the goal is "plant in the bathroom") does not count.
 
         Args: inst (H, W) int32 instance ids; depth (H, W) m.
         Returns: () float32, near 1 when present, near 0 when absent.
         """
-        cat = instance_categories(truth.house)[inst]
-        hit = (cat == truth.goal) & (depth > 0.0) & (depth <= 5.0)
+        is_goal = jnp.concatenate([jnp.zeros(1, bool), truth.goal_mask & truth.house.obj_valid])
+        hit = is_goal[inst] & (depth > 0.0) & (depth <= 5.0)
         present = jnp.mean(hit) >= self.presence_pixels
         flip = jax.random.uniform(key) < self.presence_error
         return jnp.where(present != flip, 0.95, 0.05).astype(jnp.float32)
@@ -211,12 +224,6 @@ class SimSegmenter:
         rank = jnp.where(rank <= self.max_masks, rank, 0)
         table = jnp.concatenate([jnp.zeros(1, jnp.int32), rank.astype(jnp.int32)])
         return table[inst]
-
-
-def instance_categories(house: House):
-    """(O + 1,) int32 category of each instance id, -1 for id 0 (structure)."""
-    return jnp.concatenate([jnp.full(1, -1, jnp.int32),
-                            jnp.where(house.obj_valid, house.obj_category, -1).astype(jnp.int32)])
 
 
 def room_at(house: House, xy):

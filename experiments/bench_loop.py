@@ -197,7 +197,7 @@ def _programs(cfg: loop.LoopConfig, model_axes):
 
 
 def _episodes(run_cfg: RunConfig):
-    chunks, rows, _ = select_episodes(run_cfg, ep_lib.EpisodeConfig())
+    chunks, rows, _ = select_episodes(run_cfg, ep_lib.EpisodeConfig(context=run_cfg.goal_context))
     truth, start, _ = episode_inputs(chunks, rows)
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(
         jax.random.PRNGKey(run_cfg.seed), i))(jnp.arange(len(rows))))
@@ -242,7 +242,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
     truth_all, start_all, keys_all = _episodes(run_cfg)
     if verbose:
         print(f"episodes: {time.perf_counter() - t0:.1f} s", flush=True)
-    world = World()
+    world = World.for_houses(truth_all.house)
     rows = []
     for b in batch_sizes:
         truth = _slice(truth_all, 0, b, b)

@@ -17,10 +17,10 @@ import numpy as np
 from mujoco import mjx
 
 from sims.generator import generate_houses
-from sims.house import HouseSpec, stack_houses
+from sims.house import stack_houses
 from sims.render import DEFAULT_BLOCK, Camera, render, render_mjx_reference
+from sims.splits import load_split
 from sims.world import World, step_pose
-
 
 MEMORY_BUDGET = 80e9  # bytes: an H100's memory, for the largest-batch estimate
 
@@ -78,7 +78,7 @@ def _is_oom(err: Exception) -> bool:
 
 def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int = 5,
               paths=PATHS, block: int = DEFAULT_BLOCK, distinct: int = 4096,
-              spec: HouseSpec = HouseSpec()) -> list[dict]:
+              split: str = "hm3d-like") -> list[dict]:
     """One row per (batch size, path): steps/s (step + render) and rays/s (render alone).
 
     Keys: device, batch, width, height, boxes, path, steps_per_s, rays_per_s, bytes_per_env
@@ -87,12 +87,13 @@ def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int 
     linearly: an estimate; a batch actually tried is a row of its own), and, where "ref" ran at
     that batch, speedup_steps and speedup_rays over it. A path that runs out of device memory
     gives a row with error="out of memory" and no figures, and larger batches skip it.
-    Houses: min(batch, distinct) distinct seeds, repeated to fill larger batches.
+    Houses: the split's, min(batch, distinct) distinct seeds, repeated to fill larger batches.
     """
+    spec = load_split(split).layout.spec
     cam = Camera(width=width, height=height)
     world = World(spec)
     rows, exhausted = [], set()
-    pool = generate_houses(range(min(max(batch_sizes), distinct)), spec)
+    pool = generate_houses(range(min(max(batch_sizes), distinct)), spec, split)
     for b in batch_sizes:
         houses = stack_houses([pool[i % distinct] for i in range(b)])
         model, in_axes = world.batched_model(houses)

@@ -70,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--split", default="hm3d-like", choices=splits.available(),
                      help="benchmark-like split (sims/splits/*.json)")
     run.add_argument("--categories", default="", help="comma-separated goal categories")
+    run.add_argument("--goal-context", type=float, default=0.0,
+                     help="share of goals with a relation: 'plant in the bathroom', 'chair near "
+                          "a tv monitor', 'the red sofa' (success counts only those instances)")
     run.add_argument("--batch", type=_positive, default=None,
                      help="episodes per device batch (default: all at once, at most 1024)")
     run.add_argument("--max-steps", type=_positive, default=500)
@@ -118,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--resolution", default="160x120")
     sim.add_argument("--repeats", type=_positive, default=5)
     sim.add_argument("--paths", default="cand,all,ref",
-                     help="renderers to time: cand (candidate boxes), all (every box), ref (mjx.ray)")
+                     help="renderers to time: cand (candidate boxes), all (every box), "
+                          "ref (mjx.ray)")
     sim.add_argument("--block", type=_positive, default=16, help="candidates per loop step")
     sim.add_argument("--distinct", type=_positive, default=4096,
                      help="distinct houses; larger batches repeat them")
@@ -134,7 +138,8 @@ def _cmd_run(args):
         cfg = runner.RunConfig(episodes=episode_count(args.episodes, args.split), seed=args.seed,
                                out=args.out,
                                vlm=args.vlm, width=width, height=height, split=args.split,
-                               categories=categories, batch=args.batch,
+                               categories=categories, goal_context=args.goal_context,
+                               batch=args.batch,
                                max_steps=args.max_steps, plots=args.plots,
                                progress=not args.no_progress, scene=args.scene,
                                semantics=args.semantics, episodes_file=args.episodes_file)

@@ -136,8 +136,8 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
     metrics = nav_metrics.update(s.metrics, pose[:2], dtg, stop)
     house = truth.house
     visible = jnp.zeros(house.obj_valid.shape[0] + 1, bool).at[frame.inst].set(True)[1:]
-    goal_mask = house.obj_valid & (house.obj_category == truth.goal)
-    paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb, goal_mask, visible)
+    paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb,
+                                      truth.goal_mask & house.obj_valid, visible)
     t = s.t + 1
     new = EpisodeState(
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,

@@ -43,14 +43,14 @@ class _Canvas:
         cv2.rectangle(self.img, self.px(lo), self.px(hi), colour, thickness)
 
 
-def draw_episode(house, poses, goal_category: int, view_mask, grid_origin, grid_res,
+def draw_episode(house, poses, goal_mask, view_mask, grid_origin, grid_res,
                  frontiers=None, cleared=None, target=None, title: str = "") -> np.ndarray:
     """A top-down plot of one episode.
 
     Args:
       house: one House of NumPy arrays.
       poses: (T + 1, 3) agent poses from the start to the end, (x, y, yaw).
-      goal_category: index into CATEGORIES.
+      goal_mask: (O,) bool the goal instances (those that satisfy the goal's relation).
       view_mask: (Hg, Wg) bool goal view-point cells (the success region).
       grid_origin: (2,) world (x, y) of the grid corner; grid_res: m per cell.
       frontiers: optional (F, 3) positions of frontiers left in the manager at the end.
@@ -80,7 +80,7 @@ def draw_episode(house, poses, goal_category: int, view_mask, grid_origin, grid_
             c.rect(lo[g, :2], hi[g, :2], _bgr(house.box_rgba[g]))
     for o in np.flatnonzero(house.obj_valid):
         a = house.obj_aabb[o]
-        is_goal = house.obj_category[o] == goal_category
+        is_goal = bool(goal_mask[o])
         c.rect(a[:2], a[3:5], (0, 160, 0) if is_goal else (90, 90, 90), 2 if is_goal else 1)
         if is_goal:
             cv2.putText(c.img, CATEGORIES[house.obj_category[o]], c.px((a[0], a[4] + 0.1)),

@@ -17,7 +17,7 @@ from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from ofjax.manager import default_params
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid
-from sims.house import HouseSpec
+from sims.house import CATEGORIES
 from sims.splits import load_split
 from sims.render import Camera
 from sims.world import World
@@ -38,6 +38,7 @@ class RunConfig:
     height: int = 120
     split: str = "hm3d-like"
     categories: tuple = ()
+    goal_context: float = 0.0  # share of goals with a relation ("plant in the bathroom")
     batch: int | None = None
     max_steps: int = 500
     plots: int = 4
@@ -59,6 +60,8 @@ class RunConfig:
                              f"{', '.join(goals)}")
         if self.episodes <= 0 or self.max_steps <= 0:
             raise ValueError("--episodes and --max-steps must be positive")
+        if not 0.0 <= self.goal_context <= 1.0:
+            raise ValueError(f"--goal-context {self.goal_context} is not a probability in [0, 1]")
         given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
@@ -97,13 +100,16 @@ def episode_inputs(chunks, rows):
         jax.tree.map(lambda v, c=c, i=i: v[chunks[c].house_index[i]], chunks[c].houses)
         for c, i in rows])
     cat = np.array([chunks[c].object_category[i] for c, i in rows], np.int32)
-    fields = np.stack([chunks[c].goal_fields[chunks[c].house_index[i], chunks[c].category[i]]
-                       for c, i in rows])  # category: the split's task id, goal_fields' index
-    truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2],
-                         goal=cat, vlm_kind=np.zeros_like(cat))
+    goals = [chunks[c].goal[i] for c, i in rows]
+    room = np.array([g.arg if g.relation == "in_room" else -1 for g in goals], np.int32)
+    fields = np.stack([chunks[c].goal_field[i] for c, i in rows])
+    truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2], goal=cat,
+                         goal_mask=np.stack([chunks[c].goal_mask[i] for c, i in rows]),
+                         goal_room=room, vlm_kind=np.zeros_like(cat))
     start = np.stack([chunks[c].start_pose[i] for c, i in rows])
     meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
-                 object_category=chunks[c].goal_text[i],
+                 object_category=CATEGORIES[chunks[c].object_category[i]],
+                 goal_text=chunks[c].goal_text[i], relation=chunks[c].goal[i].relation,
                  geodesic_distance=float(chunks[c].d0[i])) for c, i in rows]
     return truth, start, meta
 
@@ -127,11 +133,14 @@ def scene_inputs(cfg: RunConfig):
     tile = lambda v: np.repeat(np.asarray(v)[None], len(rows), 0)  # noqa: E731
     house = jax.tree.map(tile, scene.house)
     cat = eps.category[rows]
+    goal_mask = house.obj_valid & (house.obj_category == cat[:, None])
     truth = EpisodeTruth(house=house, goal_field=eps.goal_field[rows],
-                         grid_origin=house.bounds[:, :2], goal=cat,
+                         grid_origin=house.bounds[:, :2], goal=cat, goal_mask=goal_mask,
+                         goal_room=np.full_like(cat, -1),
                          vlm_kind=np.zeros_like(cat), mesh=jax.tree.map(tile, scene.mesh))
     meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
-                 object_category=eps.goal_text[i], geodesic_distance=float(eps.d0[i]))
+                 object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
+                 geodesic_distance=float(eps.d0[i]))
             for i in rows]
     return truth, eps.start_pose[rows], meta, int((~reachable).sum())
 
@@ -165,7 +174,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
     lcfg = cfg.loop_config()
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
-    world = World(HouseSpec(max_boxes=truth.house.box_pos.shape[-2]))
+    world = World.for_houses(truth.house)
     params = default_params()
     outs, trajs, mgrs = [], [], []
     timing, compile_s = [], 0.0
@@ -239,12 +248,12 @@ def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
         house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
         m = jax.tree.map(lambda v: v[i], mgrs)
         r = rows[i]
-        title = (f"episode {r['episode_id']}  {r['scene_id']}  goal: {r['object_category']}  "
+        title = (f"episode {r['episode_id']}  {r['scene_id']}  goal: {r['goal_text']}  "
                  f"vlm: {r['vlm']}\n"
                  f"success {r['success']}  SPL {r['spl']:.2f}  steps {r['num_steps']}  "
                  f"({r['failure_mode']})")
         img = plots.draw_episode(
-            house, trajs[i][: r["num_steps"] + 1], int(truth.goal[i]),
+            house, trajs[i][: r["num_steps"] + 1], np.asarray(truth.goal_mask[i]),
             np.asarray(truth.goal_field[i]) == 0.0, np.asarray(truth.grid_origin[i]), res,
             frontiers=m.pos[m.valid], cleared=m.cleared_pos[m.cleared_valid],
             target=m.target if m.has_target else None, title=title)
@@ -268,7 +277,8 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     if cfg.scene:
         truth, start, meta, excluded = scene_inputs(cfg) if inputs is None else inputs
     else:
-        chunks, rows, excluded = select_episodes(cfg, ep_lib.EpisodeConfig())
+        ep_cfg = ep_lib.EpisodeConfig(context=cfg.goal_context)
+        chunks, rows, excluded = select_episodes(cfg, ep_cfg)
         truth, start, meta = episode_inputs(chunks, rows)
     n_eps = len(meta)
     truth, start, meta = with_backends(truth, start, meta, cfg.vlm)

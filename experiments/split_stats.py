@@ -7,7 +7,7 @@ import collections
 import numpy as np
 
 from sims import episodes as ep_lib
-from sims.house import ROOM_TYPES
+from sims.house import CATEGORIES, ROOM_TYPES
 from sims.splits import load_split
 
 
@@ -25,7 +25,7 @@ def split_stats(split: str, houses: int = 16, seed: int = 0) -> dict:
     rooms = eps.houses.room_valid.sum(axis=1)
     types = collections.Counter(ROOM_TYPES[t] for h in range(houses)
                                 for t in eps.houses.room_type[h][eps.houses.room_valid[h]])
-    cats = collections.Counter(eps.goal_text[i] for i in np.flatnonzero(ok))
+    cats = collections.Counter(CATEGORIES[eps.object_category[i]] for i in np.flatnonzero(ok))
     return dict(
         split=split, version=definition.version, houses=houses, episodes=len(ok),
         feasible=int(ok.sum()),

@@ -1,12 +1,14 @@
 """ObjectNav episodes, generated deterministically from (split, seed, house index).
 
 House k of a split is ``generate_house(house_seed(split, seed, k))``. Per house, on device and
-batched over houses with vmap: the navigable grid, the view points of every object and one
-DistanceToGoal field per goal category. Then, on the host with a NumPy generator seeded from the
-same triple, each episode draws
-  * a goal category uniformly among the split's goal categories present in the house (a valid
-    object of that category with at least one view point);
-  * a start: a uniformly random navigable cell centre whose geodesic distance to the category's
+batched over houses with vmap: the navigable grid and the view points of every object. Then,
+with a NumPy generator seeded from the same triple, each episode draws
+  * a goal: a category uniformly among the split's goal categories present in the house (a
+    valid object of that category with at least one view point), with probability
+    ``context`` given a relation ("plant in the bathroom", ``sims.goals``), which fixes the
+    goal instances;
+  * (on device, batched) the DistanceToGoal field to those instances' view points;
+  * a start: a uniformly random navigable cell centre whose geodesic distance to the goal's
     view points is finite and >= ``min_start_distance``, resampled up to ``max_tries`` times,
     and a uniform yaw in [-pi, pi).
 An episode with no category or no acceptable start is infeasible: it stays in the record with
@@ -26,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims import navgrid
+from sims import goals, navgrid
 from sims.generator import generate_houses
-from sims.house import CATEGORIES, House, HouseSpec, stack_houses
+from sims.house import House, HouseSpec, stack_houses
 from sims.splits import load_split
 
 
@@ -39,6 +41,8 @@ class EpisodeConfig:
     Attributes:
       episodes_per_house: E, episodes drawn per house.
       min_start_distance: m, smallest geodesic start-to-goal distance.
+      context: probability that an episode's goal carries a relation ("plant in the bathroom",
+        ``sims.goals``); 0 gives the benchmarks' category-only goals.
       max_tries: start cells drawn before an episode is declared infeasible.
       house_batch: houses per device call (the last call is padded): one compilation for any
         number of houses, and bounded device memory (the view-point rays of a house hold
@@ -49,6 +53,7 @@ class EpisodeConfig:
 
     episodes_per_house: int = 4
     min_start_distance: float = 1.0
+    context: float = 0.0
     max_tries: int = 64
     house_batch: int = 8
     nav: navgrid.NavGridConfig | None = None
@@ -71,18 +76,21 @@ class Episodes:
       object_category: (N,) int32 the same category as an index into ``CATEGORIES`` (what
         ``House.obj_category`` holds), -1 without a category. Equal to ``category`` for
         hm3d-like, whose goals are the first CATEGORIES.
+      goal: N ``sims.goals.Goal`` (category + relation), None without a category.
+      goal_mask: (N, O) bool the instances that satisfy the goal and have a view point (all
+        False when infeasible): the ones success, d0 and the goal field count.
       start_pose: (N, 3) float32 (x, y, yaw), m and rad; zeros when infeasible.
       d0: (N,) float32 geodesic start-to-goal distance (DistanceToGoal at reset), m; inf when
         infeasible.
       euclidean: (N,) float32 start (z = 0) to the closest instance's box centre, m.
       closest_object: (N,) int32 object index of the closest goal instance, -1 when infeasible.
       feasible: (N,) bool.
-      episode_id, scene_id, goal_text: N strings each ("12", "val/house_00003", "chair").
+      episode_id, scene_id, goal_text: N strings each ("12", "val/house_00003", "chair" or
+        "plant in the bathroom").
       split: the split's name.
       houses: House with a leading axis B.  house_ids: (B,) int64 the house indices k.
       nav: (B, Hg, Wg) bool navigable cells.  view_points: (B, O, Hg, Wg) bool.
-      goal_fields: (B, C, Hg, Wg) float32 DistanceToGoal field per goal category (C of the
-        split), m.
+      goal_field: (N, Hg, Wg) float32 DistanceToGoal field of each episode's goal instances, m.
     """
 
     house_index: np.ndarray
@@ -96,12 +104,14 @@ class Episodes:
     episode_id: list
     scene_id: list
     goal_text: list
+    goal: list
+    goal_mask: np.ndarray
     split: str
     houses: House
     house_ids: np.ndarray
     nav: np.ndarray
     view_points: np.ndarray
-    goal_fields: np.ndarray
+    goal_field: np.ndarray
 
     @property
     def num_infeasible(self) -> int:
@@ -126,31 +136,33 @@ def scene_id(split: str, index: int) -> str:
     return f"{split}/{scene_name(index)}"
 
 
-def category_view_mask(vp, obj_category, obj_valid, category):
-    """(Hg, Wg) bool: view points of any valid instance of ``category``. vp: (O, Hg, Wg)."""
-    of_cat = (obj_category == category) & obj_valid
-    return jnp.any(vp & of_cat[:, None, None], axis=0)
+def goal_field(nav, goal_view_points, res):
+    """DistanceToGoal field: geodesic distance (m) to the nearest view point of any goal
+    instance (``goal_view_points`` (Hg, Wg) bool); (Hg, Wg) float32, inf where unreachable.
+    See ``navgrid.geodesic``."""
+    return navgrid.geodesic(nav, goal_view_points, res)
 
 
-def goal_field(nav, vp_mask_of_category, res):
-    """DistanceToGoal field: geodesic distance (m) to the nearest view point of any instance of
-    the category; (Hg, Wg) float32, inf where unreachable. See ``navgrid.geodesic``."""
-    return navgrid.geodesic(nav, vp_mask_of_category, res)
-
-
-@functools.partial(jax.jit, static_argnums=(1, 2))
-def _house_fields(houses: House, cfg: navgrid.NavGridConfig, goal_ids: tuple[int, ...]):
-    """nav (B, Hg, Wg), view points (B, O, Hg, Wg), goal fields (B, C, Hg, Wg) for the
-    CATEGORIES indices ``goal_ids`` (C,)."""
+@functools.partial(jax.jit, static_argnums=1)
+def _house_grids(houses: House, cfg: navgrid.NavGridConfig):
+    """nav (B, Hg, Wg) and view points (B, O, Hg, Wg) of a batch of houses."""
     def one(house):
         nav = navgrid.navigable(house, cfg)
-        vp = navgrid.view_points(house, nav, cfg)
-        masks = jax.vmap(category_view_mask, in_axes=(None, None, None, 0))(
-            vp, house.obj_category, house.obj_valid, jnp.asarray(goal_ids))
-        fields = jax.vmap(goal_field, in_axes=(None, 0, None))(nav, masks, cfg.resolution)
-        return nav, vp, fields
+        return nav, navgrid.view_points(house, nav, cfg)
 
     return jax.vmap(one)(jax.tree.map(jnp.asarray, houses))
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def _episode_fields(nav, vp, goal_mask, res):
+    """(N, Hg, Wg) DistanceToGoal field of each episode: to the view points of its goal instances.
+
+    nav: (N, Hg, Wg); vp: (N, O, Hg, Wg); goal_mask: (N, O) bool.
+    """
+    def one(nav, vp, mask):
+        return goal_field(nav, jnp.any(vp & mask[:, None, None], axis=0), res)
+
+    return jax.vmap(one)(nav, vp, goal_mask)
 
 
 @functools.partial(jax.jit, static_argnums=3)
@@ -178,27 +190,41 @@ def _chunked(fn, args, size):
     return jax.tree.map(lambda *o: np.concatenate(o)[:n], *outs)
 
 
-def _present(house: House, vp, goal_ids) -> list[int]:
-    """Task ids of the goal categories with a valid instance that has at least one view point."""
-    has_vp = vp.any(axis=(1, 2)) & house.obj_valid
-    return [k for k, c in enumerate(goal_ids) if (has_vp & (house.obj_category == c)).any()]
+def _draw_goal(rng, house: House, reachable, goal_ids, context: float):
+    """One episode's (task id, Goal, goal mask (O,)) for one house, or (-1, None, None).
 
-
-def _draw(rng, present, nav, fields, cfg: EpisodeConfig):
-    """One episode's (category, flat start cell, yaw, feasible) for one house."""
+    The category is uniform among the split's goal categories with a reachable instance (one
+    with a view point). With probability ``context`` the goal gets a relation: uniform among
+    those that pick a strict subset of the category's reachable instances (any that picks one
+    when none does)."""
+    present = [t for t, c in enumerate(goal_ids)
+               if (reachable & (house.obj_category == c)).any()]
     if not present:
-        return -1, -1, 0.0, False
-    c = int(rng.choice(present))
+        return -1, None, None
+    task = int(rng.choice(present))
+    goal = goals.Goal(goal_ids[task])
+    if rng.random() < context:
+        n_all = (goals.satisfies(house, goal) & reachable).sum()
+        options = goals.context_goals(house, goal.category, reachable)
+        strict = [g for g in options if (goals.satisfies(house, g) & reachable).sum() < n_all]
+        options = strict or options
+        if options:
+            goal = options[int(rng.integers(len(options)))]
+    return task, goal, goals.satisfies(house, goal) & reachable
+
+
+def _draw_start(rng, nav, field, cfg: EpisodeConfig):
+    """(flat start cell, yaw, feasible) of one episode from its goal field."""
     cells = np.flatnonzero(nav)
+    flat = field.ravel()
     for _ in range(cfg.max_tries):
         cell = int(rng.choice(cells))
-        d = fields[c].ravel()[cell]
-        if np.isfinite(d) and d >= cfg.min_start_distance:
-            return c, cell, float(rng.uniform(-np.pi, np.pi)), True
-    return c, -1, 0.0, False
+        if np.isfinite(flat[cell]) and flat[cell] >= cfg.min_start_distance:
+            return cell, float(rng.uniform(-np.pi, np.pi)), True
+    return -1, 0.0, False
 
 
-def _closest_goals(batch: House, nav, vp, row, cat, ij, xy, ok, cfg: EpisodeConfig):
+def _closest_goals(batch: House, nav, vp, row, goal_mask, ij, xy, ok, cfg: EpisodeConfig):
     """Per episode: the goal instance whose own view points are geodesically nearest to the
     start cell ij (N, 2), and the Euclidean distance from the start xy (N, 2) (on the floor,
     z = 0) to its box centre.
@@ -208,7 +234,7 @@ def _closest_goals(batch: House, nav, vp, row, cat, ij, xy, ok, cfg: EpisodeConf
     """
     inst_d = _chunked(lambda *a: _instance_distances(*a, cfg.nav.resolution),
                       (nav[row], vp[row], ij), cfg.house_batch * cfg.episodes_per_house)
-    goal = (batch.obj_category[row] == cat[:, None]) & batch.obj_valid[row] & ok[:, None]
+    goal = goal_mask & ok[:, None]
     closest = np.where(ok, np.argmin(np.where(goal, inst_d, np.inf), axis=1), -1)
     aabb = batch.obj_aabb[row, np.maximum(closest, 0)]
     centre = 0.5 * (aabb[:, :3] + aabb[:, 3:])
@@ -237,33 +263,38 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     if houses is None:
         houses = generate_houses([house_seed(split, seed, k) for k in ks], cfg.house, split)
     batch = stack_houses(houses)
-    nav, vp, fields = _chunked(lambda h: _house_fields(h, cfg.nav, goal_ids), (batch,),
-                               cfg.house_batch)
+    nav, vp = _chunked(lambda h: _house_grids(h, cfg.nav), (batch,), cfg.house_batch)
     res, wg, e = cfg.nav.resolution, cfg.nav.shape[1], cfg.episodes_per_house
 
-    rows = []  # (house row, category, flat cell, yaw, feasible)
-    for b, k in enumerate(ks):
-        # stream 1 of the house's seed triple: episodes never share draws with the house itself
-        rng = np.random.default_rng(np.random.SeedSequence(
-            [zlib.crc32(split.encode()), seed, k, 1]))
-        present = _present(houses[b], vp[b], goal_ids)
-        rows += [(b, *_draw(rng, present, nav[b], fields[b], cfg)) for _ in range(e)]
-    row, cat, cell, yaw, ok = (np.array(x) for x in zip(*rows))
+    # Stream 1 of each house's seed triple: episodes never share draws with the house itself.
+    rngs = [np.random.default_rng(np.random.SeedSequence([zlib.crc32(split.encode()), seed, k, 1]))
+            for k in ks]
+    row = np.repeat(np.arange(len(ks)), e)
+    drawn = [_draw_goal(rngs[b], houses[b], vp[b].any(axis=(1, 2)) & houses[b].obj_valid,
+                        goal_ids, cfg.context) for b in row]
+    task = np.array([t for t, _, _ in drawn], np.int32)
+    no_goal = np.zeros(batch.obj_valid.shape[1], bool)
+    mask = np.stack([m if m is not None else no_goal for _, _, m in drawn])
+    fields = _chunked(lambda *a: _episode_fields(*a, res), (nav[row], vp[row], mask),
+                      cfg.house_batch * e)
+    starts = [_draw_start(rngs[b], nav[b], fields[n], cfg) if task[n] >= 0 else (-1, 0.0, False)
+              for n, b in enumerate(row)]
+    cell, yaw, ok = (np.array(x) for x in zip(*starts))
     ij = np.stack([np.maximum(cell, 0) // wg, np.maximum(cell, 0) % wg], -1).astype(np.int32)
     xy = batch.bounds[row, :2] + (ij[:, ::-1] + 0.5) * res  # cell [i, j] -> (x, y)
     start = np.where(ok[:, None], np.concatenate([xy, yaw[:, None]], -1), 0.0)
-    d0 = np.where(ok, fields[row, np.maximum(cat, 0), ij[:, 0], ij[:, 1]], np.inf)
-
-    obj_cat = np.where(cat >= 0, np.asarray(goal_ids)[np.maximum(cat, 0)], -1)
-    closest, euclid = _closest_goals(batch, nav, vp, row, obj_cat, ij, xy, ok, cfg)
     n = len(row)
+    d0 = np.where(ok, fields[np.arange(n), ij[:, 0], ij[:, 1]], np.inf)
+
+    obj_cat = np.where(task >= 0, np.asarray(goal_ids)[np.maximum(task, 0)], -1)
+    closest, euclid = _closest_goals(batch, nav, vp, row, mask, ij, xy, ok, cfg)
     return Episodes(
-        house_index=row.astype(np.int32), category=cat.astype(np.int32),
-        object_category=obj_cat.astype(np.int32),
+        house_index=row.astype(np.int32), category=task, object_category=obj_cat.astype(np.int32),
         start_pose=start.astype(np.float32), d0=d0.astype(np.float32),
         euclidean=euclid, closest_object=closest, feasible=ok.astype(bool),
         episode_id=[str(ks[row[i]] * e + i % e) for i in range(n)],
         scene_id=[scene_id(split, ks[row[i]]) for i in range(n)],
-        goal_text=[CATEGORIES[c] if c >= 0 else "" for c in obj_cat], split=split,
+        goal_text=[g.text if g is not None else "" for _, g, _ in drawn],
+        goal=[g for _, g, _ in drawn], goal_mask=mask & ok[:, None], split=split,
         houses=batch, house_ids=np.asarray(ks, np.int64), nav=nav, view_points=vp,
-        goal_fields=fields)
+        goal_field=fields)

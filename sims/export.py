@@ -142,11 +142,15 @@ def habitat_dataset(eps: ep_lib.Episodes, b: int, cfg) -> dict:
             episode_id=eps.episode_id[n], scene_id=eps.scene_id[n], scene_dataset_config="default",
             additional_obj_config_paths=[], start_position=_floor_point((x, y)),
             start_rotation=[float(v) for v in yaw_to_habitat_quat(yaw)],
+            # info is habitat's free-form dict: the goal's wording and the instances it admits
+            # ride there, so that habitat still reads the episode as plain ObjectNav
             info=dict(geodesic_distance=float(eps.d0[n]),
                       euclidean_distance=float(eps.euclidean[n]),
-                      closest_goal_object_id=int(eps.closest_object[n]) + 1),
+                      closest_goal_object_id=int(eps.closest_object[n]) + 1,
+                      goal_text=eps.goal_text[n],
+                      goal_object_ids=[int(o) + 1 for o in np.flatnonzero(eps.goal_mask[n])]),
             goals=[], start_room=_start_room(house, (x, y)), shortest_paths=None,
-            object_category=eps.goal_text[n]))
+            object_category=CATEGORIES[int(eps.object_category[n])]))
     return dict(
         episodes=episodes,
         category_to_task_category_id={c: i for i, c in enumerate(goals)},

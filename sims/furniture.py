@@ -42,6 +42,14 @@ PART_RGB = {
     "clothes": {"pole": (0.30, 0.30, 0.32), "garment": (0.25, 0.45, 0.60)},
 }
 
+# The parts a paint colour (``sims.house.COLOURS``) replaces, per category that comes in colours.
+COLOURED_PARTS = {
+    "sofa": ("base", "back", "arm"), "chair": ("seat", "back"), "bed": ("frame", "head"),
+    "cushion": ("pad",), "seating": ("seat",), "towel": ("cloth",), "clothes": ("garment",),
+    "cabinet": ("body",), "chest_of_drawers": ("body", "drawer"), "stool": ("seat",),
+}
+PAINT_PROBABILITY = 0.7  # share of such objects painted a named colour (the rest keep PART_RGB)
+
 
 def _p(name, u0, v0, z0, u1, v1, z1):
     return name, np.array([u0, v0, z0]), np.array([u1, v1, z1])

@@ -22,8 +22,8 @@ import os
 
 import numpy as np
 
-from sims.furniture import GROUPS, PART_RGB, turn
-from sims.house import CATEGORIES, ROOM_TYPES, House, HouseSpec, empty_house
+from sims.furniture import COLOURED_PARTS, GROUPS, PAINT_PROBABILITY, PART_RGB, turn
+from sims.house import CATEGORIES, COLOURS, ROOM_TYPES, House, HouseSpec, empty_house
 from sims.splits import Split, load_split
 from sims.textures import TEXTURES
 
@@ -354,7 +354,13 @@ def _pack(rng, spec, structure, objects, rects, types, bounds):
     boxes = [(lo, hi, rgb, 0, tex) for lo, hi, rgb, tex in structure]
     for k, (cat, room, parts) in enumerate(objects):
         jitter = rng.normal(0, 0.04, 3)
-        boxes += [(lo, hi, np.clip(np.array(PART_RGB[cat][name]) + jitter, 0, 1), k + 1, 0)
+        rgb = dict(PART_RGB[cat])
+        if cat in COLOURED_PARTS and rng.random() < PAINT_PROBABILITY:
+            f["obj_colour"][k] = rng.integers(len(COLOURS))
+            # a little darker part by part, so a painted sofa's arms still read as separate
+            rgb |= {name: np.array(COLOURS[f["obj_colour"][k]][1]) * (1.0 - 0.08 * i)
+                    for i, name in enumerate(COLOURED_PARTS[cat])}
+        boxes += [(lo, hi, np.clip(np.array(rgb[name]) + jitter, 0, 1), k + 1, 0)
                   for name, lo, hi in parts]
         lo = np.min([p[1] for p in parts], axis=0)
         hi = np.max([p[2] for p in parts], axis=0)

@@ -25,6 +25,12 @@ MORE_CATEGORIES = ("picture", "cushion", "chest_of_drawers", "stool", "towel", "
 CATEGORIES = GOAL_CATEGORIES + DISTRACTOR_CATEGORIES + MORE_CATEGORIES
 ROOM_TYPES = ("bedroom", "bathroom", "kitchen", "living_room", "dining_room", "office", "hallway")
 
+# Named paint colours of "the red sofa" goals: (name, rgb). Furniture in COLOURED_PARTS gets one.
+COLOURS = (("red", (0.72, 0.14, 0.12)), ("blue", (0.16, 0.30, 0.68)),
+           ("green", (0.20, 0.52, 0.24)), ("yellow", (0.90, 0.76, 0.18)),
+           ("white", (0.93, 0.93, 0.91)), ("black", (0.09, 0.09, 0.10)),
+           ("grey", (0.52, 0.52, 0.54)), ("brown", (0.44, 0.28, 0.16)))
+
 PARK_Z = -50.0  # where unused box slots live: far below the floor
 
 
@@ -57,6 +63,7 @@ class House:
       obj_room: (O,) int32 room index of each object.
       obj_aabb: (O, 6) float32 [xmin, ymin, zmin, xmax, ymax, zmax], m.
       obj_valid: (O,) bool.
+      obj_colour: (O,) int32 paint colour, an index into ``COLOURS``; -1 unpainted.
       bounds: (4,) float32 [xmin, ymin, xmax, ymax] of the whole house, m.
     """
 
@@ -73,6 +80,7 @@ class House:
     obj_room: np.ndarray
     obj_aabb: np.ndarray
     obj_valid: np.ndarray
+    obj_colour: np.ndarray
     bounds: np.ndarray
 
 
@@ -95,6 +103,7 @@ def empty_house(spec: HouseSpec) -> dict[str, np.ndarray]:
         obj_room=np.zeros((o,), np.int32),
         obj_aabb=np.zeros((o, 6), np.float32),
         obj_valid=np.zeros((o,), bool),
+        obj_colour=np.full((o,), -1, np.int32),
         bounds=np.zeros((4,), np.float32),
     )
 

@@ -49,6 +49,12 @@ class World:
         self.mj_model = mujoco.MjModel.from_xml_string(template_xml(spec))
         self.model = mjx.put_model(self.mj_model)
 
+    @classmethod
+    def for_houses(cls, houses: House) -> World:
+        """The shell whose box slots match ``houses`` (G = box_pos.shape[-2]; only G shapes the
+        template)."""
+        return cls(HouseSpec(max_boxes=np.shape(houses.box_pos)[-2]))
+
     def house_fields(self, houses: House) -> dict[str, jax.Array]:
         """The HOUSE_FIELDS values for a house (G, ...) or a batch (B, G, ...) of houses.
 

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from experiments.backends import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
-                                  instance_categories, lookalike_matrix, room_at,
-                                  room_category_prior)
+                                  lookalike_matrix, room_at, room_category_prior)
 from sims import episodes as ep_lib
 from sims.house import CATEGORIES, ROOM_TYPES
 from sims import splits
@@ -19,8 +18,9 @@ def episode():
     i = int(np.flatnonzero(eps.feasible)[0])
     house = jax.tree.map(lambda v: jnp.asarray(v[eps.house_index[i]]), eps.houses)
     cat = int(eps.category[i])
-    truth = EpisodeTruth(house=house, goal_field=jnp.asarray(eps.goal_fields[0, cat]),
+    truth = EpisodeTruth(house=house, goal_field=jnp.asarray(eps.goal_field[i]),
                          grid_origin=house.bounds[:2], goal=jnp.int32(cat),
+                         goal_mask=jnp.asarray(eps.goal_mask[i]), goal_room=jnp.int32(-1),
                          vlm_kind=jnp.int32(0))
     return truth, eps.start_pose[i]
 
@@ -94,7 +94,7 @@ def test_presence_and_segmenter_follow_the_semantic_channel(episode):
     truth, _ = episode
     house = jax.tree.map(np.asarray, truth.house)
     goal = int(truth.goal)
-    goal_ids = [o + 1 for o in np.flatnonzero(house.obj_valid & (house.obj_category == goal))]
+    goal_ids = [o + 1 for o in np.flatnonzero(np.asarray(truth.goal_mask))]
     other = [o + 1 for o in np.flatnonzero(house.obj_valid & (house.obj_category != goal))]
     inst = np.zeros((30, 40), np.int32)
     inst[5:15, 5:15] = goal_ids[0]
@@ -111,8 +111,6 @@ def test_presence_and_segmenter_follow_the_semantic_channel(episode):
     assert (labels[5:15, 5:15] == 1).all() and (labels[inst != goal_ids[0]] == 0).all()
     assert (np.asarray(SimSegmenter(p_miss=1.0, p_confuse=0.0)(key, truth,
                                                                jnp.asarray(inst))) == 0).all()
-    cats = np.asarray(instance_categories(truth.house))
-    assert cats[0] == -1 and cats[goal_ids[0]] == goal
 
 
 def test_confusions_only_with_lookalikes():

@@ -46,7 +46,8 @@ def test_record_layout(eps):
     assert eps.scene_id[:4] == ["hm3d-like/house_00000"] * 4
     assert eps.scene_id[4] == "hm3d-like/house_00003"
     assert len(set(eps.episode_id)) == n and eps.episode_id[4] == "12"
-    assert eps.goal_fields.shape == (2, len(GOAL_CATEGORIES)) + CFG.nav.shape
+    assert eps.goal_field.shape == (n,) + CFG.nav.shape
+    assert eps.goal_mask.shape == (n, CFG.house.max_objects) and len(eps.goal) == n
     assert eps.view_points.shape == (2, CFG.house.max_objects) + CFG.nav.shape
 
 
@@ -62,7 +63,7 @@ def test_feasible_episodes_follow_the_rules(eps):
                                                 eps.houses.bounds[b, :2], res))
         assert eps.nav[b, i, j]
         # d0 is the DistanceToGoal lookup at the start ...
-        d = navgrid.distance_at(eps.goal_fields[b, c], eps.start_pose[n, :2],
+        d = navgrid.distance_at(eps.goal_field[n], eps.start_pose[n, :2],
                                 eps.houses.bounds[b, :2], res)
         assert float(d) == pytest.approx(eps.d0[n], rel=1e-5)
         # ... and the closest instance is of the goal category and has view points
@@ -75,13 +76,16 @@ def test_feasible_episodes_follow_the_rules(eps):
 
 
 def test_goal_field_is_geodesic_to_the_category_view_points(eps):
-    b, c = 0, int(eps.category[0])
+    b, c = 0, int(eps.object_category[0])
     h = eps.houses
-    mask = episodes.category_view_mask(eps.view_points[b], h.obj_category[b], h.obj_valid[b], c)
+    # a plain goal admits every valid instance of its category that has a view point
+    want = h.obj_valid[b] & (h.obj_category[b] == c) & eps.view_points[b].any(axis=(1, 2))
+    np.testing.assert_array_equal(eps.goal_mask[0], want)
+    mask = (eps.view_points[b] & want[:, None, None]).any(axis=0)
     field = np.asarray(jax.jit(episodes.goal_field, static_argnums=2)(
         jnp.asarray(eps.nav[b]), mask, CFG.nav.resolution))
-    np.testing.assert_allclose(field, eps.goal_fields[b, c], rtol=1e-6)
-    assert np.all(field[np.asarray(mask)] == 0.0)
+    np.testing.assert_allclose(field, eps.goal_field[0], rtol=1e-6)
+    assert np.all(field[mask] == 0.0)
 
 
 def test_infeasible_episodes_are_counted():

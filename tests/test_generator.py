@@ -8,8 +8,10 @@ from scipy import ndimage
 from sims.generator import generate_house, toy_house
 from sims.house import (CATEGORIES, GOAL_CATEGORIES, PARK_Z, ROOM_TYPES, House, HouseSpec,
                         box_bounds)
+from sims.splits import load_split
 
-SPEC = HouseSpec()
+LAYOUT = load_split("hm3d-like").layout
+SPEC = LAYOUT.spec  # what generate_house(seed) fills
 SEEDS = range(12)
 
 
@@ -33,13 +35,13 @@ def test_shapes_dtypes_and_capacities(houses):
     g, r, o = SPEC.max_boxes, SPEC.max_rooms, SPEC.max_objects
     shapes = dict(box_pos=(g, 3), box_half=(g, 3), box_rgba=(g, 4), box_inst=(g,), box_valid=(g,),
                   room_rect=(r, 4), room_type=(r,), room_valid=(r,), obj_category=(o,),
-                  obj_room=(o,), obj_aabb=(o, 6), obj_valid=(o,), bounds=(4,))
+                  obj_room=(o,), obj_aabb=(o, 6), obj_valid=(o,), obj_colour=(o,), bounds=(4,))
     for h in houses:
         for name, shape in shapes.items():
             x = getattr(h, name)
             assert x.shape == shape, name
             kind = {"valid": np.bool_, "inst": np.int32, "type": np.int32, "category": np.int32,
-                    "room": np.int32}.get(name.split("_")[-1], np.float32)
+                    "room": np.int32, "colour": np.int32}.get(name.split("_")[-1], np.float32)
             assert x.dtype == kind, name
         # Unused slots are parked far below the floor.
         assert np.all(h.box_pos[~h.box_valid, 2] == PARK_Z)
@@ -57,12 +59,15 @@ def test_rooms_tile_the_house(houses):
     t = SPEC.wall_thickness
     for h in houses:
         n = h.room_valid.sum()
-        assert 4 <= n <= 8 and h.room_valid[:n].all()
+        assert LAYOUT.rooms[0] <= n <= LAYOUT.rooms[1] and h.room_valid[:n].all()
         types = [ROOM_TYPES[k] for k in h.room_type[:n]]
         assert "bedroom" in types and "bathroom" in types
         x0, y0, x1, y1 = h.bounds
-        assert x0 >= 0 and y0 >= 0 and x1 - x0 <= 16 and y1 - y0 <= 16
-        assert max(x1, y1) >= 8 and min(x1, y1) >= 6
+        sides = sorted([x1 - x0, y1 - y0])
+        lo = sorted([LAYOUT.width_m[0], LAYOUT.depth_m[0]])
+        hi = sorted([LAYOUT.width_m[1], LAYOUT.depth_m[1]])
+        assert x0 == 0 and y0 == 0 and lo[0] <= sides[0] and sides[1] <= hi[1]
+        assert max(sides) <= LAYOUT.grid_cells * 0.1  # the split's navigation grid holds it
         rects = h.room_rect[:n]
         area = np.prod(rects[:, 2:] - rects[:, :2], axis=1).sum()
         np.testing.assert_allclose(area, (x1 - t) * (y1 - t), rtol=1e-4)

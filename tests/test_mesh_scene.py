@@ -428,7 +428,7 @@ def test_episodes_load_back_in_the_mujoco_frame(exported):
     # every view point is in the file, so the fields are the generator's own
     np.testing.assert_allclose(loaded.d0, eps.d0[ok], rtol=1e-6)
     np.testing.assert_allclose(loaded.file_d0, eps.d0[ok], rtol=1e-6)
-    np.testing.assert_allclose(loaded.goal_field, eps.goal_fields[0, eps.category[ok]], rtol=1e-6)
+    np.testing.assert_allclose(loaded.goal_field, eps.goal_field[ok], rtol=1e-6)
 
 
 def test_episodes_on_the_scene_grid(exported, scene):

@@ -86,7 +86,7 @@ def mp3d_episodes():
 def test_mp3d_episodes_use_the_splits_task_ids(mp3d_episodes):
     eps = mp3d_episodes
     goal_ids = np.asarray(splits.load_split("mp3d-like").goal_ids)
-    assert eps.goal_fields.shape[:2] == (2, len(MP3D_IDS))
+    assert eps.goal_field.shape[0] == len(eps.feasible)
     ok = eps.feasible
     assert ok.any()
     np.testing.assert_array_equal(eps.object_category[ok], goal_ids[eps.category[ok]])
@@ -117,8 +117,8 @@ def test_runner_inputs_match_goal_objects_and_fields_on_mp3d():
     for n, (c, i) in enumerate(rows):
         eps = chunks[c]
         assert CATEGORIES[truth.goal[n]] == meta[n]["object_category"] == eps.goal_text[i]
-        np.testing.assert_array_equal(truth.goal_field[n],
-                                      eps.goal_fields[eps.house_index[i], eps.category[i]])
+        np.testing.assert_array_equal(truth.goal_field[n], eps.goal_field[i])
+        np.testing.assert_array_equal(truth.goal_mask[n], eps.goal_mask[i])
         assert (truth.house.obj_category[n][truth.house.obj_valid[n]] == truth.goal[n]).any()
 
 
@@ -132,7 +132,7 @@ def test_split_stats_agree_with_the_episodes():
     assert s["rooms_mean"] == pytest.approx(float(eps.houses.room_valid.sum(1).mean()))
     assert sum(s["categories"].values()) == len(d0)
     assert sum(s["room_types"].values()) == int(eps.houses.room_valid.sum())
-    assert "hm3d-like v1" in format_stats(s)
+    assert f"hm3d-like v{splits.load_split('hm3d-like').version}" in format_stats(s)
 
 
 def test_benchmark_episode_count_comes_from_the_split():

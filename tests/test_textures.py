@@ -64,8 +64,10 @@ def test_every_floor_and_wall_carries_its_room_types_texture():
     floors = house.box_valid & (hi[:, 2] <= 1e-6)
     for r in np.nonzero(house.room_valid)[0]:
         x0, y0, x1, y1 = house.room_rect[r]
-        mine = floors & np.isclose(lo[:, 0], x0) & np.isclose(lo[:, 1], y0) \
-            & np.isclose(hi[:, 0], x1) & np.isclose(hi[:, 1], y1)
+        # centre +- half in float32 is off by ~1e-6 m at these coordinates
+        near = lambda a, b: np.isclose(a, b, atol=1e-5)  # noqa: E731
+        mine = floors & near(lo[:, 0], x0) & near(lo[:, 1], y0) & near(hi[:, 0], x1) \
+            & near(hi[:, 1], y1)
         assert mine.sum() == 1
         floor_tex = ROOM_TEXTURES[ROOM_TYPES[house.room_type[r]]][0]
         assert tx.TEXTURES[house.box_tex[mine][0]] == floor_tex
