@@ -214,7 +214,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
       width, height: camera resolution.
       repeats: timed calls per program (the median is reported).
       warm_chunks: real loop chunks run before measuring (populated maps and frontier sets).
-      chunk_keyframes: keyframe intervals per chunk (default: LoopConfig's, 10).
+      chunk_keyframes: keyframe intervals per chunk (default: LoopConfig's chunk_steps, 50).
       vlm: simulated VLM kind (``oracle``, ``semantic``, ``constant``).
       components: names of ``COMPONENTS`` to time (default all); "chunk" is always timed when
         a percentage is wanted and is cheap to keep.
@@ -232,16 +232,16 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
         raise ValueError(f"unknown components {unknown}; choose from {list(COMPONENTS)}")
     run_cfg = RunConfig(episodes=max(batch_sizes), width=width, height=height, vlm=vlm,
                         seed=seed, progress=False)
-    lcfg = run_cfg.loop_config()
-    if chunk_keyframes is not None:
-        lcfg = dataclasses.replace(lcfg, chunk_keyframes=chunk_keyframes)
-    interval = lcfg.agent.keyframe_interval
-    device = jax.devices()[0].device_kind
-    params = default_params()
     t0 = time.perf_counter()
     truth_all, start_all, keys_all = _episodes(run_cfg)
     if verbose:
         print(f"episodes: {time.perf_counter() - t0:.1f} s", flush=True)
+    lcfg = run_cfg.loop_config(truth_all.goal_field.shape[-2:])
+    interval = lcfg.agent.keyframe_interval
+    if chunk_keyframes is not None:
+        lcfg = dataclasses.replace(lcfg, chunk_steps=chunk_keyframes * interval)
+    device = jax.devices()[0].device_kind
+    params = default_params()
     world = World.for_houses(truth_all.house)
     rows = []
     for b in batch_sizes:

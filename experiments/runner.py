@@ -15,6 +15,7 @@ from tqdm import tqdm
 from experiments import loop, plots, report
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from ofjax.manager import default_params
+from policies import mapping_planner as planner
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid
 from sims.house import CATEGORIES
@@ -66,8 +67,14 @@ class RunConfig:
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
 
-    def loop_config(self) -> loop.LoopConfig:
+    def loop_config(self, grid_shape: tuple[int, int]) -> loop.LoopConfig:
+        """The loop settings for houses whose navigation grid is ``grid_shape`` (Hg, Wg) cells.
+
+        The controller's start-centred map gets twice the grid's longer side, so that it holds
+        the whole house from any start (a capacity, not knowledge the agent uses)."""
+        cells = 2 * max(grid_shape)
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
+                               planner=planner.PlannerConfig(map_size=cells),
                                vlm=SimVLM(split=self.split), max_steps=self.max_steps)
 
 
@@ -171,7 +178,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
     """Runs all episodes in device batches. Returns (final metrics dict of (N,) arrays,
     poses (N, T + 1, 3), manager states (N, ...), per-batch timing rows, compile seconds,
     the compiled program's memory plan)."""
-    lcfg = cfg.loop_config()
+    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
     world = World.for_houses(truth.house)
@@ -311,7 +318,8 @@ def run(cfg: RunConfig, inputs=None) -> dict:
                           for b in timing]
     with open(os.path.join(cfg.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
-    resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(cfg.loop_config()),
+    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
+    resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
                     manager_params={k: np.asarray(v).item() for k, v in
                                     dataclasses.asdict(default_params()).items()})
     with open(os.path.join(cfg.out, "config.json"), "w") as f:

@@ -75,7 +75,7 @@ def _split_rooms(rng, w, d, t, n_rooms):
         # A corridor along the long axis through the middle, rooms on both sides.
         ax = 1 if w >= d else 0  # split coordinate axis (1: corridor parallel to x)
         lo, hi = rects[0][0][ax], rects[0][0][ax + 2]
-        width = rng.uniform(1.3, 1.7)
+        width = rng.uniform(1.3, min(1.7, short - 2 * MIN_ROOM))  # leaves MIN_ROOM both sides
         c0 = rng.uniform(lo + MIN_ROOM, hi - MIN_ROOM - width)
         r = rects.pop()[0]
         for a, b, hall in ((lo, c0, False), (c0, c0 + width, True), (c0 + width, hi, False)):

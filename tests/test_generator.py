@@ -173,3 +173,18 @@ def test_toy_house():
     free, px, py = _free_cells(h)
     labels, n = ndimage.label(free)
     assert n == 1
+
+
+def test_corridor_fits_the_narrowest_house_that_gets_one():
+    """A house just wide enough for a corridor (short side 2 MIN_ROOM + 1.5 m) once drew a
+    corridor up to 1.7 m wide and crashed; every split must still leave MIN_ROOM on both sides."""
+    from sims.generator import MIN_ROOM, _split_rooms
+    t = SPEC.wall_thickness
+    short = 2 * MIN_ROOM + 1.5 + t
+    corridors = 0
+    for seed in range(200):
+        rects = _split_rooms(np.random.default_rng(seed), 12.0, short, t, 6)
+        for (x0, y0, x1, y1), hall in rects:
+            assert min(x1 - x0, y1 - y0) >= (1.3 if hall else MIN_ROOM) - 1e-9
+            corridors += hall
+    assert corridors > 20  # the corridor branch really ran
