@@ -124,8 +124,8 @@ def _prepare(truth, s: loop.EpisodeState, params, cfg: loop.LoopConfig) -> dict:
     goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
     _, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
     return dict(T_wc=T_wc, frame=frame, k_vlm=k_vlm, k_seg=k_seg, k_pres=k_pres, fr=fr,
-                probs=probs, labels=labels, presence=presence, keyframe=keyframe, ctrl=ctrl, goal_xy=goal_xy,
-                goal_yaw=goal_yaw, use_yaw=use_yaw, action=action, iters=info["iters"],
+                probs=probs, labels=labels, presence=presence, keyframe=keyframe, ctrl=ctrl,
+                goal_xy=goal_xy, goal_yaw=goal_yaw, use_yaw=use_yaw, action=action, iters=info["iters"],
                 n_frontiers=agent_state.manager.valid.sum())
 
 
@@ -309,7 +309,8 @@ def format_table(rows: list[dict]) -> str:
         groups.setdefault((r["batch"], r["width"], r["height"]), []).append(r)
     for (b, w, h), rs in groups.items():
         r0 = rs[0]
-        out.append(f"device: {r0['device']}  batch {b}  image {w}x{h}  (warm: {r0['warm_steps']:.0f} "
+        out.append(f"device: {r0['device']}  batch {b}  image {w}x{h}  "
+                   f"(warm: {r0['warm_steps']:.0f} "
                    f"steps/episode, {r0['frontiers_mean']:.1f} frontier slots, act sweeps "
                    f"mean {r0['act_iters_mean']:.1f} max {r0['act_iters_max']})")
         out.append(f"{'component':<14}{'what':<36}{'ms/call':>9}{'x/step':>8}{'ms/step':>9}"

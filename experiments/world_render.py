@@ -14,7 +14,8 @@ from sims.render import Camera, render
 
 def render_to_files(seed: int, pose, out_dir: str, width: int = 640, height: int = 480,
                     hfov_deg: float = 79.0, split: str = "hm3d-like") -> list[str]:
-    """Renders house 0 of (split, seed) (the house `ofjax world export` writes) from a camera at (X, Y, 0.88) with yaw YAW (MuJoCo frame).
+    """Renders house 0 of (split, seed) (the house `ofjax world export` writes) from a camera at
+    (X, Y, 0.88) with yaw YAW (MuJoCo frame).
 
     Writes depth.npy (float32 (H, W) z-depth in m, 0 = no hit within range), rgb.png and
     semantic.npy (int32 (H, W) instance ids of world.json, 0 for structure). Returns the paths.

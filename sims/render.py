@@ -1,4 +1,4 @@
-"""The agent's RGB-D + instance camera: a fast plain-XLA box ray caster and an ``mjx.ray`` reference.
+"""The agent's RGB-D + instance camera: a fast plain-XLA box ray caster, an ``mjx.ray`` reference.
 
 Every house is axis-aligned boxes and the camera is level (pose x, y, yaw), so a pixel's world ray
 separates: its horizontal direction depends only on the image column and its vertical component
@@ -29,7 +29,7 @@ LIGHT = np.array([0.35, 0.55, 0.76], np.float32)  # unit vector towards the ligh
 _AMBIENT = 0.45  # share of the colour that does not depend on the face orientation
 _FALLOFF = 0.06  # 1 / (1 + _FALLOFF * depth): far surfaces a little darker, m^-1
 _BACKGROUND = np.array([0.62, 0.62, 0.62], np.float32)  # no hit within max_depth
-DEFAULT_CHUNK = 32  # image columns per lax.map step: fastest of 4..640 on CPU at 160x120 and 640x480
+DEFAULT_CHUNK = 32  # image columns per lax.map step: fastest of 4..640 on CPU, 160x120 and 640x480
 DEFAULT_BLOCK = 16  # candidate boxes per loop step of the candidate path
 _INF_BITS = 0x7F800000  # bit pattern of float32 +inf: packed keys at or above it are misses
 
@@ -105,7 +105,7 @@ def camera_pose(pose_xyyaw, cam: Camera) -> jax.Array:
 
 
 def _slab(origin, direction, lo, hi):
-    """Entry / exit parameters of rays along one axis: (N,) directions x (G,) slabs -> (N, G) each."""
+    """Entry / exit parameters of rays along one axis: (N,) directions x (G,) slabs -> (N, G)."""
     inv = 1.0 / jnp.where(jnp.abs(direction) < _EPS, _EPS, direction)[:, None]
     t0 = (lo[None, :] - origin) * inv
     t1 = (hi[None, :] - origin) * inv
@@ -113,10 +113,10 @@ def _slab(origin, direction, lo, hi):
 
 
 def _world_directions(pose_xyyaw, cam: Camera):
-    """Separable world ray components: dx, dy (W,) per column and dz (H,) per row (z-depth units)."""
+    """Separable world ray components: dx, dy (W,) per column, dz (H,) per row (z-depth units)."""
     xs, ys = _pixel_offsets(cam)
     c, s = jnp.cos(pose_xyyaw[2]), jnp.sin(pose_xyyaw[2])
-    # world = x * right + y * down + forward with right (s, -c, 0), down (0, 0, -1), forward (c, s, 0)
+    # world = x right + y down + forward; right (s, -c, 0), down (0, 0, -1), forward (c, s, 0)
     return xs * s + c, s - xs * c, -jnp.asarray(ys)
 
 
