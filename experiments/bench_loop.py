@@ -125,8 +125,8 @@ def _prepare(truth, s: loop.EpisodeState, params, cfg: loop.LoopConfig) -> dict:
     _, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
     return dict(T_wc=T_wc, frame=frame, k_vlm=k_vlm, k_seg=k_seg, k_pres=k_pres, fr=fr,
                 probs=probs, labels=labels, presence=presence, keyframe=keyframe, ctrl=ctrl,
-                goal_xy=goal_xy, goal_yaw=goal_yaw, use_yaw=use_yaw, action=action, iters=info["iters"],
-                n_frontiers=agent_state.manager.valid.sum())
+                goal_xy=goal_xy, goal_yaw=goal_yaw, use_yaw=use_yaw, action=action,
+                iters=info["iters"], n_frontiers=agent_state.manager.valid.sum())
 
 
 def _programs(cfg: loop.LoopConfig, model_axes):
