@@ -71,8 +71,8 @@ class Episodes:
 
     Attributes:
       house_index: (N,) int32 row of the episode's house in ``houses``.
-      category: (N,) int32 task category id: index into the split's goal categories (and into
-        ``goal_fields``), -1 without a category.
+      category: (N,) int32 task category id: index into the split's goal categories, -1
+        without a category.
       object_category: (N,) int32 the same category as an index into ``CATEGORIES`` (what
         ``House.obj_category`` holds), -1 without a category. Equal to ``category`` for
         hm3d-like, whose goals are the first CATEGORIES.
