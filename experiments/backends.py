@@ -108,6 +108,7 @@ class EpisodeTruth:
       mesh: None for a procedural house (the camera sees ``house``'s boxes); for a mesh scene
         (``sims.mesh_scene``) the TriMesh the camera sees, while ``house`` holds its collision
         boxes, rooms and objects. Its presence is static: it picks the renderer at trace time.
+        It has no episode axis: a batch's episodes share it (``loop.TRUTH_AXES``).
     """
 
     house: House

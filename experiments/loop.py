@@ -157,6 +157,12 @@ def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams
     return jax.lax.scan(one, s, None, length=cfg.chunk_steps)
 
 
+# Every EpisodeTruth field has a leading episode axis except a mesh scene's TriMesh: all
+# episodes of a scene share it, so it is passed once (unmapped) instead of once per episode.
+TRUTH_AXES = EpisodeTruth(house=0, goal_field=0, grid_origin=0, goal=0, goal_mask=0,
+                          goal_room=0, vlm_kind=0, mesh=None)
+
+
 def batched(model_axes, cfg: LoopConfig, params_axis=None):
     """jit(vmap) of reset and run_chunk over episodes.
 
@@ -166,9 +172,10 @@ def batched(model_axes, cfg: LoopConfig, params_axis=None):
     Returns:
       (reset_fn(truth, start_pose, key), chunk_fn(model, truth, state, params)).
     """
-    reset_fn = jax.jit(jax.vmap(lambda tr, p, k: reset(tr, p, k, cfg)))
+    reset_fn = jax.jit(jax.vmap(lambda tr, p, k: reset(tr, p, k, cfg),
+                                in_axes=(TRUTH_AXES, 0, 0)))
     chunk_fn = jax.jit(jax.vmap(lambda m, tr, s, pa: run_chunk(m, tr, s, pa, cfg),
-                                in_axes=(model_axes, 0, 0, params_axis)))
+                                in_axes=(model_axes, TRUTH_AXES, 0, params_axis)))
     return reset_fn, chunk_fn
 
 

@@ -144,7 +144,7 @@ def scene_inputs(cfg: RunConfig):
     truth = EpisodeTruth(house=house, goal_field=eps.goal_field[rows],
                          grid_origin=house.bounds[:, :2], goal=cat, goal_mask=goal_mask,
                          goal_room=np.full_like(cat, -1),
-                         vlm_kind=np.zeros_like(cat), mesh=jax.tree.map(tile, scene.mesh))
+                         vlm_kind=np.zeros_like(cat), mesh=scene.mesh)  # shared: loop.TRUTH_AXES
     meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
                  object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
                  geodesic_distance=float(eps.d0[i]))
@@ -154,11 +154,13 @@ def scene_inputs(cfg: RunConfig):
 
 def _slice(tree, lo, hi, pad_to):
     """Rows lo:hi of every leaf, padded with copies of the last row up to ``pad_to`` rows (so
-    the last batch reuses the compiled program)."""
+    the last batch reuses the compiled program). An EpisodeTruth's shared mesh is kept whole."""
     def one(v):
         part = v[lo:hi]
         pad = pad_to - part.shape[0]
         return np.concatenate([part, np.repeat(part[-1:], pad, 0)]) if pad else part
+    if isinstance(tree, EpisodeTruth):
+        return jax.tree.map(one, tree.replace(mesh=None)).replace(mesh=tree.mesh)
     return jax.tree.map(one, tree)
 
 
@@ -271,8 +273,8 @@ def with_backends(truth: EpisodeTruth, start, meta, vlms):
     """The same episodes once per simulated VLM (kind-major), for a side-by-side comparison."""
     n = len(meta)
     tile = lambda v: np.concatenate([v] * len(vlms))  # noqa: E731
-    truth = jax.tree.map(tile, truth).replace(
-        vlm_kind=np.repeat([VLM_KINDS.index(v) for v in vlms], n).astype(np.int32))
+    truth = jax.tree.map(tile, truth.replace(mesh=None)).replace(
+        mesh=truth.mesh, vlm_kind=np.repeat([VLM_KINDS.index(v) for v in vlms], n).astype(np.int32))
     meta = [dict(m, vlm=v) for v in vlms for m in meta]
     return truth, tile(start), meta
 

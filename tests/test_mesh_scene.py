@@ -482,6 +482,21 @@ def test_ofjax_run_on_a_mesh_scene(scene_files, exported, tmp_path, capsys):
     assert "vlm: oracle" in capsys.readouterr().out
 
 
+def test_scene_episodes_share_one_mesh(scene_files, exported):
+    """The mesh rides once for all episodes (unmapped under the loop's vmap), not once each."""
+    from experiments import runner
+
+    paths, _ = exported
+    files = scene_files["glb"]
+    cfg = runner.RunConfig(scene=str(files["mesh"]), semantics=str(files["semantics"]),
+                           episodes_file=str(paths["episodes"]), episodes=2, vlm="oracle,constant")
+    truth, start, meta, _ = runner.scene_inputs(cfg)
+    assert truth.mesh.tri.ndim == 3 and truth.house.box_pos.shape[0] == len(meta) == 2
+    both, _, meta2 = runner.with_backends(truth, start, meta, cfg.vlm)
+    batch = runner._slice(both, 0, 4, 5)
+    assert batch.mesh is truth.mesh and batch.goal.shape == (5,) and len(meta2) == 4
+
+
 def test_ofjax_run_scene_flags_go_together(scene_files, capsys):
     from experiments import cli
 
