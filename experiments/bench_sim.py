@@ -2,7 +2,7 @@
 
 For each batch size B: B procedural houses in one batched MJX model, one jitted vmapped call per
 measurement. "step" = ``sims.world.step_pose`` (MJX collision checks) followed by a render of the
-new pose; "render" = the renderer alone. Paths: "cand" is ``sims.render.render`` on each column's
+new pose; "render" = the renderer alone. Paths: "cand" is ``sims.render.render`` on each sector's
 candidate boxes (the default), "all" the same renderer testing every box at every pixel, "ref"
 ``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel). All are timed in the
 same run, so the speed-up ratios compare like with like on one device.
@@ -18,7 +18,7 @@ from mujoco import mjx
 
 from sims.generator import generate_houses
 from sims.house import stack_houses
-from sims.render import DEFAULT_BLOCK, Camera, render, render_mjx_reference
+from sims.render import DEFAULT_BLOCK, DEFAULT_SECTOR, Camera, render, render_mjx_reference
 from sims.splits import load_split
 from sims.world import World, step_pose
 
@@ -44,8 +44,8 @@ def _start_poses(houses, seed: int) -> np.ndarray:
                     axis=1).astype(np.float32)
 
 
-def _frame_fn(path: str, block: int):
-    """frame(model, house, pose, cam) of a path: "cand" (``render`` on each column's candidate
+def _frame_fn(path: str, block: int, sector: int):
+    """frame(model, house, pose, cam) of a path: "cand" (``render`` on each sector's candidate
     boxes), "all" (``render`` testing every box) or "ref" (vmapped ``mjx.ray``)."""
     if path == "ref":
         def frame(model, house, pose, cam):
@@ -53,7 +53,7 @@ def _frame_fn(path: str, block: int):
             return render_mjx_reference(model, data, pose, cam, house.box_inst)
         return frame
     blk = {"cand": block, "all": None}[path]
-    return lambda model, house, pose, cam: render(house, pose, cam, block=blk)
+    return lambda model, house, pose, cam: render(house, pose, cam, block=blk, sector=sector)
 
 
 def _programs(frame_fn, in_axes, cam: Camera):
@@ -77,7 +77,8 @@ def _is_oom(err: Exception) -> bool:
 
 
 def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int = 5,
-              paths=PATHS, block: int = DEFAULT_BLOCK, distinct: int = 4096,
+              paths=PATHS, block: int = DEFAULT_BLOCK, sector: int = DEFAULT_SECTOR,
+              distinct: int = 4096,
               split: str = "hm3d-like") -> list[dict]:
     """One row per (batch size, path): steps/s (step + render) and rays/s (render alone).
 
@@ -107,7 +108,7 @@ def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int 
             if path in exhausted:
                 continue
             row = base | dict(path=path)
-            step, render_only = _programs(_frame_fn(path, block), in_axes, cam)
+            step, render_only = _programs(_frame_fn(path, block, sector), in_axes, cam)
             try:
                 step = step.lower(model, house, pose, action).compile()
                 row["steps_per_s"] = b / _median_seconds(step, (model, house, pose, action),

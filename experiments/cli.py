@@ -124,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="renderers to time: cand (candidate boxes), all (every box), "
                           "ref (mjx.ray)")
     sim.add_argument("--block", type=_positive, default=16, help="candidates per loop step")
+    sim.add_argument("--sector", type=_positive, default=8,
+                     help="image columns sharing one candidate list")
     sim.add_argument("--distinct", type=_positive, default=4096,
                      help="distinct houses; larger batches repeat them")
     return p
@@ -189,7 +191,7 @@ def _cmd_bench(args):
                          f"{','.join(bench_sim.PATHS)}")
     width, height = parse_resolution(args.resolution)
     rows = bench_sim.bench_sim(sizes, width, height, args.repeats, paths=paths, block=args.block,
-                               distinct=args.distinct)
+                               sector=args.sector, distinct=args.distinct)
     print(bench_sim.format_table(rows))
 
 

@@ -30,7 +30,8 @@ _AMBIENT = 0.45  # share of the colour that does not depend on the face orientat
 _FALLOFF = 0.06  # 1 / (1 + _FALLOFF * depth): far surfaces a little darker, m^-1
 _BACKGROUND = np.array([0.62, 0.62, 0.62], np.float32)  # no hit within max_depth
 DEFAULT_CHUNK = 32  # image columns per lax.map step: fastest of 4..640 on CPU, 160x120 and 640x480
-DEFAULT_BLOCK = 16  # candidate boxes per loop step of the candidate path
+DEFAULT_BLOCK = 16  # candidate boxes per loop step of the sector path
+DEFAULT_SECTOR = 8  # image columns that share one candidate list in the sector path
 _INF_BITS = 0x7F800000  # bit pattern of float32 +inf: packed keys at or above it are misses
 
 
@@ -104,12 +105,18 @@ def camera_pose(pose_xyyaw, cam: Camera) -> jax.Array:
     ])
 
 
-def _slab(origin, direction, lo, hi):
-    """Entry / exit parameters of rays along one axis: (N,) directions x (G,) slabs -> (N, G)."""
-    inv = 1.0 / jnp.where(jnp.abs(direction) < _EPS, _EPS, direction)[:, None]
-    t0 = (lo[None, :] - origin) * inv
-    t1 = (hi[None, :] - origin) * inv
+def _interval(origin, direction, lo, hi):
+    """Entry / exit parameters of rays along one axis through slabs [lo, hi], broadcasting
+    ``direction`` against ``lo``/``hi``. The one formula every path uses, so the chosen box's
+    depth recomputed per pixel equals the value its search compared, bit for bit."""
+    inv = 1.0 / jnp.where(jnp.abs(direction) < _EPS, _EPS, direction)
+    t0, t1 = (lo - origin) * inv, (hi - origin) * inv
     return jnp.minimum(t0, t1), jnp.maximum(t0, t1)
+
+
+def _slab(origin, direction, lo, hi):
+    """``_interval`` of (N,) directions x (G,) slabs -> (N, G)."""
+    return _interval(origin, direction[:, None], lo[None, :], hi[None, :])
 
 
 def _world_directions(pose_xyyaw, cam: Camera):
@@ -151,8 +158,7 @@ def _index_bits(num_boxes: int) -> int:
 def _column_slabs(house: House, pose_xyyaw, cam: Camera):
     """The separable slab intervals of every box: xy_near, xy_far (W, G) per column with xy_near
     inf for boxes the column cannot hit within max_depth (missed in x/y, behind the camera,
-    beyond max_depth, or an empty slot); nx, ny (W, G) per-axis entries; z_near, z_far (H, G)
-    per row; and the world ray components (dx, dy, dz)."""
+    beyond max_depth, or an empty slot); z_near, z_far (H, G) per row."""
     lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
     dx, dy, dz = _world_directions(pose_xyyaw, cam)
     nx, fx = _slab(pose_xyyaw[0], dx, lo[:, 0], hi[:, 0])
@@ -163,88 +169,103 @@ def _column_slabs(house: House, pose_xyyaw, cam: Camera):
     # A box entered beyond max_depth would only ever give a miss, so it is dropped here too.
     keep = ((xy_far >= xy_near) & (xy_far > 0.0) & (xy_near <= cam.max_depth)
             & house.box_valid[None, :])
-    return jnp.where(keep, xy_near, jnp.inf), xy_far, nx, ny, z_near, z_far, (dx, dy, dz)
+    return jnp.where(keep, xy_near, jnp.inf), xy_far, z_near, z_far
 
 
-def _keys_all_boxes(xy_near, xy_far, z_near, z_far, chunk: int):
-    """(H, W) packed nearest-box key, every box tested at every pixel (lax.map over columns)."""
+def _keys_all_boxes(house: House, pose_xyyaw, cam: Camera, chunk: int):
+    """(H, W) hit and nearest box, every box tested at every pixel (lax.map over columns)."""
+    xy_near, xy_far, z_near, z_far = _column_slabs(house, pose_xyyaw, cam)
     w, g = xy_near.shape
     n = -(-w // chunk)
     pad = lambda a: jnp.pad(a, ((0, n * chunk - w), (0, 0)), constant_values=jnp.inf)
     key = jax.lax.map(lambda cols: _nearest_in_columns(cols[0], cols[1], z_near, z_far),
                       (pad(xy_near).reshape(n, chunk, g), pad(xy_far).reshape(n, chunk, g)))
-    return key.reshape(n * chunk, -1)[:w].T
+    key = key.reshape(n * chunk, -1)[:w].T
+    return key < _INF_BITS, key & ((1 << _index_bits(g)) - 1)
 
 
-def _keys_candidates(xy_near, xy_far, z_rel, inv_dz, block: int):
-    """(H, W) bool hit and (H, W) int32 nearest box, testing only each column's candidates.
+def _sector_lists(house: House, pose_xyyaw, cam: Camera, sector: int):
+    """Each sector's candidate boxes, packed to the front: order (S, G) int32, count (S,).
 
-    A column's candidates are the boxes its horizontal ray enters within max_depth (finite
-    xy_near): in these houses at most ~20 of ~100 valid boxes. Each column packs its candidates
-    to the front (a cumulative sum and a scatter; a sort costs more than the tests it saves
-    on CPU) and the loop tests ``block`` of them per step until every column's list is done.
-    Exact like ``_keys_all_boxes``, up to its near-tie rule (ties of relative 2^-15 resolve by
-    list position instead of box index).
-
-    Args:
-      xy_near, xy_far: (W, G) horizontal slab interval per column (``_column_slabs``).
-      z_rel: (2, G) box bottom and top minus the camera height, m.
-      inv_dz: (H,) 1 / vertical ray component per row (guarded against 0).
-      block: candidates per loop step (static).
+    A sector is ``sector`` adjacent image columns (S = ceil(W / sector)); its candidates are the
+    boxes that one of its columns' horizontal rays enters within max_depth. Only the (S, G) mask
+    leaves the fused slab computation, so nothing of size (W, G) is stored.
     """
+    xy_near = _column_slabs(house, pose_xyyaw, cam)[0]
     w, g = xy_near.shape
-    cand = jnp.isfinite(xy_near)
-    count = jnp.sum(cand, axis=1)
+    s = -(-w // sector)
+    xy_near = jnp.pad(xy_near, ((0, s * sector - w), (0, 0)), constant_values=jnp.inf)
+    cand = jnp.any(jnp.isfinite(xy_near.reshape(s, sector, g)), axis=1)
+    # A cumulative sum and a scatter pack the list (a sort costs more than the tests it saves).
     slot = jnp.where(cand, jnp.cumsum(cand, axis=1) - 1, g)  # g: a dropped, out-of-range slot
-    cols = jnp.arange(w)[:, None]
-    order = jnp.zeros((w, g), jnp.int32).at[cols, slot].set(
-        jnp.broadcast_to(jnp.arange(g, dtype=jnp.int32), (w, g)), mode="drop")
+    order = jnp.zeros((s, g), jnp.int32).at[jnp.arange(s)[:, None], slot].set(
+        jnp.broadcast_to(jnp.arange(g, dtype=jnp.int32), (s, g)), mode="drop")
+    return order, jnp.sum(cand, axis=1)
+
+
+def _keys_sectors(house: House, pose_xyyaw, cam: Camera, sector: int, block: int):
+    """(H, W) hit and nearest box, testing only each sector's candidates, ``block`` per step.
+
+    In these houses a sector of 8 columns sees ~10 of ~220 boxes. The loop runs until the
+    longest list is done (under vmap: the longest in the batch). Each step computes the slabs of
+    its ``block`` boxes for the sector's columns and rows, so no (W, G) array is stored. Exact
+    like ``_keys_all_boxes``: the lists keep box order, so near-ties resolve the same way.
+    """
+    order, count = _sector_lists(house, pose_xyyaw, cam, sector)
+    s, g = order.shape
     steps = -(-g // block)
+    order = jnp.pad(order, ((0, 0), (0, steps * block - g)))
     live = jnp.arange(steps * block)[None, :] < count[:, None]
-    pad = lambda a: jnp.pad(a, ((0, 0), (0, steps * block - g)))
-    order = pad(order)
-    c_near = jnp.where(live, xy_near[cols, order], jnp.inf)
-    c_far, c_lo, c_hi = xy_far[cols, order], z_rel[0][order], z_rel[1][order]
+    lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
+    dx, dy, dz = _world_directions(pose_xyyaw, cam)
+    w = dx.shape[0]
+    cols = lambda d: jnp.pad(d, (0, s * sector - w), constant_values=1.0).reshape(s, sector, 1)
+    dx_s, dy_s, dz_s = cols(dx), cols(dy), dz[None, :, None]
     low = (1 << _index_bits(steps * block)) - 1
 
     def body(carry):
         k, best = carry
-        sl = lambda a: jax.lax.dynamic_slice_in_dim(a, k * block, block, axis=1)[:, None, :]
-        t0, t1 = sl(c_lo) * inv_dz[None, :, None], sl(c_hi) * inv_dz[None, :, None]
-        near = jnp.maximum(sl(c_near), jnp.minimum(t0, t1))  # (W, H, block)
-        far = jnp.minimum(sl(c_far), jnp.maximum(t0, t1))
+        idx = jax.lax.dynamic_slice_in_dim(order, k * block, block, axis=1)  # (S, block)
+        ok = jax.lax.dynamic_slice_in_dim(live, k * block, block, axis=1)
+        b_lo, b_hi = lo[idx][:, None], hi[idx][:, None]  # (S, 1, block, 3)
+        nx, fx = _interval(pose_xyyaw[0], dx_s, b_lo[..., 0], b_hi[..., 0])  # (S, sector, block)
+        ny, fy = _interval(pose_xyyaw[1], dy_s, b_lo[..., 1], b_hi[..., 1])
+        zn, zf = _interval(cam.height_m, dz_s, b_lo[..., 2], b_hi[..., 2])  # (S, H, block)
+        xy_near, xy_far = jnp.maximum(nx, ny), jnp.minimum(fx, fy)
+        keep = ((xy_far >= xy_near) & (xy_far > 0.0) & (xy_near <= cam.max_depth)
+                & ok[:, None, :])
+        xy_near = jnp.where(keep, xy_near, jnp.inf)
+        near = jnp.maximum(xy_near[:, :, None, :], zn[:, None, :, :])  # (S, sector, H, block)
+        far = jnp.minimum(xy_far[:, :, None, :], zf[:, None, :, :])
         t = jnp.where((far >= near) & (near > 0.0), near, jnp.inf)
         key = jax.lax.bitcast_convert_type(t, jnp.int32) & ~low
-        pos = k * block + jax.lax.broadcasted_iota(jnp.int32, t.shape, 2)
+        pos = k * block + jax.lax.broadcasted_iota(jnp.int32, t.shape, 3)
         return k + 1, jnp.minimum(best, jnp.min(key | pos, axis=-1))
 
     n_steps = -(-jnp.max(count) // block)
-    best0 = jnp.full((w, inv_dz.shape[0]), _INF_BITS, jnp.int32)
+    best0 = jnp.full((s, sector, dz.shape[0]), _INF_BITS, jnp.int32)
     _, best = jax.lax.while_loop(lambda c: c[0] < n_steps, body, (jnp.int32(0), best0))
-    box = jnp.take_along_axis(order, best & low, axis=1)
-    return (best < _INF_BITS).T, box.T
+    box = jnp.take_along_axis(order, (best & low).reshape(s, -1), axis=1)
+    box = box.reshape(s * sector, -1)[:w].T
+    return (best < _INF_BITS).reshape(s * sector, -1)[:w].T, box
 
 
-def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int, block: int | None):
+def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int, block: int | None, sector: int):
     """Per-pixel nearest hit: t (H, W) z-depth (inf on miss), box (H, W) int32, face (H, W) int32
     axis of the entered face (0 x, 1 y, 2 z), and the world ray components (dx, dy, dz)."""
-    xy_near, xy_far, nx, ny, z_near, z_far, dirs = _column_slabs(house, pose_xyyaw, cam)
-    g = xy_near.shape[1]
     if block is None:
-        key = _keys_all_boxes(xy_near, xy_far, z_near, z_far, chunk)
-        hit, box = key < _INF_BITS, key & ((1 << _index_bits(g)) - 1)
+        hit, box = _keys_all_boxes(house, pose_xyyaw, cam, chunk)
     else:
-        lo_z = house.box_pos[:, 2] - house.box_half[:, 2] - cam.height_m
-        hi_z = house.box_pos[:, 2] + house.box_half[:, 2] - cam.height_m
-        dz = dirs[2]
-        inv_dz = 1.0 / jnp.where(jnp.abs(dz) < _EPS, _EPS, dz)
-        hit, box = _keys_candidates(xy_near, xy_far, jnp.stack([lo_z, hi_z]), inv_dz, block)
-
-    rows, cols = jnp.arange(box.shape[0])[:, None], jnp.arange(box.shape[1])[None, :]
-    tz = z_near[rows, box]
-    t = jnp.where(hit, jnp.maximum(xy_near[cols, box], tz), jnp.inf)
+        hit, box = _keys_sectors(house, pose_xyyaw, cam, sector, block)
+    # The chosen box's slabs, recomputed per pixel (a gather of G-sized rows, no (W, G) array).
+    dirs = dx, dy, dz = _world_directions(pose_xyyaw, cam)
+    lo, hi = (house.box_pos - house.box_half)[box], (house.box_pos + house.box_half)[box]
+    nx = _interval(pose_xyyaw[0], dx[None, :], lo[..., 0], hi[..., 0])[0]
+    ny = _interval(pose_xyyaw[1], dy[None, :], lo[..., 1], hi[..., 1])[0]
+    tz = _interval(cam.height_m, dz[:, None], lo[..., 2], hi[..., 2])[0]
+    t = jnp.where(hit, jnp.maximum(jnp.maximum(nx, ny), tz), jnp.inf)
     # The entered face: z if the vertical slab was entered last, else the later of x and y.
-    face = jnp.where(tz >= t, 2, jnp.where(ny[cols, box] >= nx[cols, box], 1, 0))
+    face = jnp.where(tz >= t, 2, jnp.where(ny >= nx, 1, 0))
     return t, box, face, dirs
 
 
@@ -276,7 +297,7 @@ def shade(base_rgb, lambert, depth, hit):
 
 
 def render(house: House, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK,
-           block: int | None = DEFAULT_BLOCK) -> Frame:
+           block: int | None = DEFAULT_BLOCK, sector: int = DEFAULT_SECTOR) -> Frame:
     """Renders one env's RGB, z-depth and instance ids (vmap outside over envs and houses).
 
     Args:
@@ -285,12 +306,13 @@ def render(house: House, pose_xyyaw, cam: Camera, chunk: int = DEFAULT_CHUNK,
       cam: static camera config.
       chunk: image columns per lax.map step (static): bounds the (pixels x boxes) working set to
         chunk * H * G elements per env (all-boxes path only).
-      block: None tests every box at every pixel; an int tests only each column's candidate
-        boxes, ``block`` at a time (``_keys_candidates``).
+      block: None tests every box at every pixel; an int tests only the candidate boxes of each
+        sector of ``sector`` columns, ``block`` at a time (``_keys_sectors``).
+      sector: image columns per candidate list (static; sector path only).
     Returns:
       Frame with rgb (H, W, 3) uint8, depth (H, W) float32 m, inst (H, W) int32.
     """
-    t, box, face, dirs = _cast(house, pose_xyyaw, cam, chunk, block)
+    t, box, face, dirs = _cast(house, pose_xyyaw, cam, chunk, block, sector)
     hit = t <= cam.max_depth
     return Frame(rgb=_shade(house, pose_xyyaw, cam, t, box, face, dirs, hit),
                  depth=jnp.where(hit, t, 0.0).astype(jnp.float32),

@@ -166,15 +166,16 @@ def test_vmap_over_houses_compiles_once(houses):
         np.testing.assert_allclose(np.asarray(frames.rgb[i]), np.asarray(single.rgb), atol=1)
 
 
-@pytest.mark.parametrize("block", [3, 16])
-def test_candidate_path_equals_all_boxes_path(block):
-    """Testing only each column's candidates gives the every-box result bit for bit, vmapped over
-    random houses and poses; block=3 makes every column loop over several steps."""
+@pytest.mark.parametrize("block,sector", [(3, 1), (16, 8), (4, 7)])
+def test_sector_path_equals_all_boxes_path(block, sector):
+    """Testing only each sector's candidates gives the every-box result bit for bit, vmapped over
+    random houses and poses; block 3 or 4 makes every sector loop over several steps, sector 7
+    leaves a part-filled last sector (48 columns)."""
     batch = [generate_house(seed, SPEC) for seed in (5, 8, 13)]
     stacked = jax.tree_util.tree_map(jnp.asarray, stack_houses(batch))
     poses = jnp.asarray(np.stack([free_poses(h, 1, seed=s)[0] for s, h in enumerate(batch)]))
     cam = Camera(width=48, height=36)
-    fn = lambda blk: jax.jit(jax.vmap(lambda h, p: render(h, p, cam, block=blk)))
+    fn = lambda blk: jax.jit(jax.vmap(lambda h, p: render(h, p, cam, block=blk, sector=sector)))
     cand, full = fn(block)(stacked, poses), fn(None)(stacked, poses)
     for name in ("depth", "inst", "rgb"):
         np.testing.assert_array_equal(np.asarray(getattr(cand, name)),
