@@ -328,7 +328,8 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
     d is the xy distance robot -> selected frontier. HandleStall: stall resets when d fell by at
     least eps_stall, else counts up; stall >= T_stall or `unreachable` drops the frontier. Else it
     is reached when d < r_near or `arrived` (rotation frontiers: |wrap(yaw - heading)| < yaw_tol
-    instead; viewpoints: both, so that the verifying view faces the object). Dropped and reached frontiers both go to the cleared set. A reached viewpoint asks
+    instead; viewpoints: both, so that the verifying view faces the object). Dropped and reached
+    frontiers both go to the cleared set. A reached viewpoint asks
     the VLM (presence_p on the current view): p > p_presence confirms its object as target x*,
     otherwise the hypothesis is rejected; a dropped viewpoint rejects its hypothesis too. With a
     target, ||p_r - x*||_xy < r_goal ends the episode, and so do `arrived` or `unreachable` on a
