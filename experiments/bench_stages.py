@@ -3,7 +3,8 @@
 ``python -m experiments.bench_stages --batch-sizes 1024,4096 --blocks 8,16 --sectors 1,8``: for
 each batch of distinct houses of a split, the median time of jitted vmapped programs that each
 stop after one stage of ``sims.world.step_pose`` + ``sims.render.render``, so the differences
-between rows are the stages' costs (XLA fuses differently when a program ends early, so they are estimates).
+between rows are the stages' costs (XLA fuses differently when a program ends early, so they
+are estimates).
 """
 from __future__ import annotations
 

@@ -28,7 +28,8 @@ Definition (the NumPy oracle ``ofjax.reference.frontiers`` implements the same, 
   * Clustering runs on the first max_pixels frontier pixels in raster order (a fixed-size buffer,
     so its cost does not grow with the image). Features [w_pix u/W, w_pix v/H, w_dir cos,
     w_dir sin, w_depth d/max_depth], quantised to integers (1/1000) so that the whole clustering
-    is exact integer arithmetic and bit-identical to the oracle. Seeds: deterministic farthest-point sampling from the first
+    is exact integer arithmetic and bit-identical to the oracle. Seeds: deterministic
+    farthest-point sampling from the first
     frontier pixel in raster order, stopping when the farthest pixel lies within cluster_radius
     of a seed (so one doorway is not split into K pieces); then kmeans_iters Lloyd steps with
     integer (floor) means. At most K = max_clusters clusters.
