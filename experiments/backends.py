@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from sims import vocabulary
 from sims.furniture import GROUPS
 from sims.house import CATEGORIES, ROOM_TYPES, House
 from sims.navgrid import distance_at
@@ -82,12 +83,20 @@ def room_category_prior(split: str = "hm3d-like", samples: int = 64) -> np.ndarr
     return prior.astype(np.float32)
 
 
+@functools.lru_cache(maxsize=None)
 def lookalike_matrix() -> np.ndarray:
-    """(C, C) bool: may the segmenter prompted with category g return category c."""
-    m = np.zeros((len(CATEGORIES), len(CATEGORIES)), bool)
+    """(C, C) bool: may the segmenter prompted with category g return category c.
+
+    An open-vocabulary name is built from its base category's template (``sims.vocabulary``),
+    so it looks like that base, like the base's other variants, and like the base's
+    look-alikes ("loveseat" like "sofa", "armchair" and "bed")."""
+    base = np.array([CATEGORIES.index(vocabulary.base_of(c)) for c in CATEGORIES])
+    pairs = np.zeros((len(CATEGORIES), len(CATEGORIES)), bool)
     for goal, others in LOOKALIKES.items():
         for other in others:
-            m[CATEGORIES.index(goal), CATEGORIES.index(other)] = True
+            pairs[CATEGORIES.index(goal), CATEGORIES.index(other)] = True
+    m = pairs[base[:, None], base[None, :]] | (base[:, None] == base[None, :])
+    np.fill_diagonal(m, False)
     return m
 
 

@@ -71,11 +71,13 @@ class RunConfig:
         """The loop settings for houses whose navigation grid is ``grid_shape`` (Hg, Wg) cells.
 
         The controller's start-centred map gets twice the grid's longer side, so that it holds
-        the whole house from any start (a capacity, not knowledge the agent uses)."""
+        the whole house from any start (a capacity, not knowledge the agent uses). Success is
+        the split's (OVON counts 0.25 m from a view point, HM3D and MP3D 0.1 m)."""
         cells = 2 * max(grid_shape)
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
                                planner=planner.PlannerConfig(map_size=cells),
-                               vlm=SimVLM(split=self.split), max_steps=self.max_steps)
+                               vlm=SimVLM(split=self.split), max_steps=self.max_steps,
+                               success_distance=load_split(self.split).success_distance)
 
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):

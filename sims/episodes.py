@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sims import goals, navgrid
+from sims import goals, navgrid, vocabulary
 from sims.generator import generate_houses
-from sims.house import House, HouseSpec, stack_houses
+from sims.house import CATEGORIES, House, HouseSpec, stack_houses
 from sims.splits import load_split
 
 
@@ -190,13 +190,14 @@ def _chunked(fn, args, size):
     return jax.tree.map(lambda *o: np.concatenate(o)[:n], *outs)
 
 
-def _draw_goal(rng, house: House, reachable, goal_ids, context: float):
+def _draw_goal(rng, house: House, reachable, goal_ids, context: float, synonym: bool):
     """One episode's (task id, Goal, goal mask (O,)) for one house, or (-1, None, None).
 
     The category is uniform among the split's goal categories with a reachable instance (one
     with a view point). With probability ``context`` the goal gets a relation: uniform among
     those that pick a strict subset of the category's reachable instances (any that picks one
-    when none does)."""
+    when none does). With ``synonym`` the goal names its category by one of its synonyms
+    (uniform)."""
     present = [t for t, c in enumerate(goal_ids)
                if (reachable & (house.obj_category == c)).any()]
     if not present:
@@ -210,6 +211,9 @@ def _draw_goal(rng, house: House, reachable, goal_ids, context: float):
         options = strict or options
         if options:
             goal = options[int(rng.integers(len(options)))]
+    if synonym:
+        words = vocabulary.synonyms(CATEGORIES[goal.category])
+        goal = dataclasses.replace(goal, name=words[int(rng.integers(len(words)))])
     return task, goal, goals.satisfies(house, goal) & reachable
 
 
@@ -257,7 +261,8 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     Returns:
       Episodes with N = len(house_indices) * cfg.episodes_per_house rows.
     """
-    goal_ids = load_split(split).goal_ids
+    definition = load_split(split)
+    goal_ids = definition.goal_ids
     cfg = cfg.for_split(split)
     ks = [int(k) for k in house_indices]
     if houses is None:
@@ -271,7 +276,7 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
             for k in ks]
     row = np.repeat(np.arange(len(ks)), e)
     drawn = [_draw_goal(rngs[b], houses[b], vp[b].any(axis=(1, 2)) & houses[b].obj_valid,
-                        goal_ids, cfg.context) for b in row]
+                        goal_ids, cfg.context, definition.synonym_goals) for b in row]
     task = np.array([t for t, _, _ in drawn], np.int32)
     no_goal = np.zeros(batch.obj_valid.shape[1], bool)
     mask = np.stack([m if m is not None else no_goal for _, _, m in drawn])

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from sims import vocabulary
+
 PART_RGB = {
     "bed": {"frame": (0.45, 0.30, 0.18), "head": (0.38, 0.25, 0.15),
             "mattress": (0.93, 0.93, 0.90), "pillow": (0.80, 0.85, 0.96)},
@@ -330,6 +332,46 @@ GROUPS = {
         ("towel", _towel), ("shower", _shower), ("fireplace", _fireplace),
         ("gym_equipment", _treadmill), ("seating", _bench), ("clothes", _clothes_rack))},
 }
+
+# The part builder of every base category (what an open-vocabulary name varies).
+PART_BUILDERS = {
+    "bed": _bed, "chair": _chair, "sofa": _sofa, "toilet": _toilet, "tv_monitor": _tv,
+    "plant": _plant, "table": _table, "cabinet": _cabinet, "sink": _sink, "bathtub": _bathtub,
+    "counter": _counter, "shelf": _shelf, "desk": _desk, "picture": _picture,
+    "chest_of_drawers": _chest, "stool": _stool, "towel": _towel, "shower": _shower,
+    "fireplace": _fireplace, "gym_equipment": _treadmill, "seating": _bench,
+    "clothes": _clothes_rack,
+}
+MAX_PART_Z = 2.4  # m: a scaled-up part stops below the 2.5 m ceiling
+
+
+def scaled(parts, scale):
+    """Parts scaled by (su, sv, sz): u about 0, v from the wall (v = 0), z from their lowest
+    point, so a wall-mounted picture grows up from where it hangs; tops clipped to MAX_PART_Z."""
+    s = np.asarray(scale, float)
+    z0 = min(lo[2] for _, lo, _ in parts)
+    out = []
+    for name, lo, hi in parts:
+        z_lo, z_hi = np.minimum(z0 + (np.array([lo[2], hi[2]]) - z0) * s[2], MAX_PART_Z)
+        lo, hi = lo * s, hi * s
+        lo[2], hi[2] = min(z_lo, z_hi - 0.01), z_hi  # a part pressed against the cap keeps 1 cm
+        out.append((name, lo, hi))
+    return out
+
+
+def _vocabulary_groups():
+    """GROUPS and PART_RGB entries of the open-vocabulary names (``sims.vocabulary``)."""
+    groups, rgb = {}, {}
+    for name, entry in vocabulary.NAMES.items():
+        make = PART_BUILDERS[entry.base]
+        groups[name] = lambda rng, n=name, f=make, e=entry: [(n, scaled(f(rng), e.scale))]
+        rgb[name] = PART_RGB[entry.base] | {p: tuple(c) for p, c in entry.rgb.items()}
+    return groups, rgb
+
+
+_VOCAB_GROUPS, _VOCAB_RGB = _vocabulary_groups()
+GROUPS |= _VOCAB_GROUPS
+PART_RGB |= _VOCAB_RGB
 
 
 def group_categories(group: str, samples: int = 32) -> set[str]:

@@ -279,10 +279,12 @@ def _try_group(rng, group, mode, interior, placed, door_rects, door_pts, tries=2
     footprints by 5 cm and the door openings by DOOR_CLEAR, and leave the room navigable.
     """
     ix0, iy0, ix1, iy1 = interior
+    # Tries turn and shift the members' footprints only; the parts follow once a pose passes.
+    members = np.array([_footprint(p) for _, p in group])
     for _ in range(tries):
         k = int(rng.integers(4))
-        g = [(c, turn(p, k)) for c, p in group]
-        f = _footprint([q for _, p in g for q in p])
+        fr = _turn_rects(members, k)
+        f = (fr[:, 0].min(), fr[:, 1].min(), fr[:, 2].max(), fr[:, 3].max())
         gw, gd = f[2] - f[0], f[3] - f[1]
         pad = 0.01 if mode == "wall" else 0.75
         x_rng, y_rng = (ix0 + pad, ix1 - gw - pad), (iy0 + pad, iy1 - gd - pad)
@@ -293,15 +295,25 @@ def _try_group(rng, group, mode, interior, placed, door_rects, door_pts, tries=2
                 rng.choice(y_rng) if snap else rng.uniform(*y_rng))
         if mode == "wall":  # object frame's v = 0 side flush with wall k's face
             x, y = ((x, y_rng[0]), (x_rng[1], y), (x, y_rng[1]), (x_rng[0], y))[k]
-        g = [(c, turn(p, 0, x - f[0], y - f[1])) for c, p in g]
-        fps = [_footprint(p) for _, p in g]
+        du, dv = x - f[0], y - f[1]
+        fps = list(fr + np.array([du, dv, du, dv]))
         if any(_rect_gap(a, b) < 0.05 for a in fps for b in placed):
             continue
         if any(_rect_gap(a, r) < DOOR_CLEAR for a in fps for r in door_rects):
             continue
         if _navigable(interior, np.array(list(placed) + fps), door_pts):
-            return g
+            return [(c, turn(turn(p, k), 0, du, dv)) for c, p in group]
     return None
+
+
+def _turn_rects(rects, k):
+    """(N, 4) footprints [x0, y0, x1, y1] turned by k quarter turns, as ``turn`` turns parts
+    (the same signed permutation of coordinates, so the results are equal bit for bit)."""
+    c, s = ((1, 0), (0, 1), (-1, 0), (0, -1))[k % 4]
+    us, vs = rects[:, [0, 2]], rects[:, [1, 3]]
+    x = c * us[:, :, None] - s * vs[:, None, :]
+    y = s * us[:, :, None] + c * vs[:, None, :]
+    return np.stack([x.min((1, 2)), y.min((1, 2)), x.max((1, 2)), y.max((1, 2))], axis=1)
 
 
 def _door_geometry(i, rect, doors, t):

@@ -31,19 +31,23 @@ class Goal:
       relation: one of ``RELATIONS``.
       arg: the relation's argument: a ``ROOM_TYPES`` index (in_room), a ``CATEGORIES`` index
         (near) or a ``COLOURS`` index (colour); -1 for none.
+      name: the word the goal uses for its category: a synonym (val_seen_synonyms), or "" for
+        the category's own name. Only the text changes; the instances are the category's.
     """
 
     category: int
     relation: str = "none"
     arg: int = -1
+    name: str = ""
 
     @property
     def text(self) -> str:
         """The goal as a person would say it, e.g. "plant in the bathroom"; a plain goal is its
         category name as habitat's datasets write it ("tv_monitor")."""
+        word = self.name or CATEGORIES[self.category]
         if self.relation == "none":
-            return CATEGORIES[self.category]
-        noun = display(CATEGORIES[self.category])
+            return word
+        noun = display(word)
         if self.relation == "in_room":
             return f"{noun} in the {display(ROOM_TYPES[self.arg])}"
         if self.relation == "near":

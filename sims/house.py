@@ -14,6 +14,8 @@ import dataclasses
 import numpy as np
 from flax import struct
 
+from sims import vocabulary
+
 # HM3D ObjectNav goal categories; the list index is habitat's task category id.
 GOAL_CATEGORIES = ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
 # Furniture that is never a goal in the hm3d-like split: clutter and look-alikes.
@@ -22,7 +24,9 @@ DISTRACTOR_CATEGORIES = ("table", "cabinet", "sink", "bathtub", "counter", "shel
 # indices above never change.
 MORE_CATEGORIES = ("picture", "cushion", "chest_of_drawers", "stool", "towel", "shower",
                    "fireplace", "gym_equipment", "seating", "clothes")
-CATEGORIES = GOAL_CATEGORIES + DISTRACTOR_CATEGORIES + MORE_CATEGORIES
+BASE_CATEGORIES = GOAL_CATEGORIES + DISTRACTOR_CATEGORIES + MORE_CATEGORIES
+# Then the open vocabulary of the ovon-like split (sims/vocabulary.json), in file order.
+CATEGORIES = BASE_CATEGORIES + tuple(vocabulary.NAMES)
 ROOM_TYPES = ("bedroom", "bathroom", "kitchen", "living_room", "dining_room", "office", "hallway")
 
 # Named paint colours of "the red sofa" goals: (name, rgb). Furniture in COLOURED_PARTS gets one.

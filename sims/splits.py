@@ -5,6 +5,13 @@ datasets), the default episode count of the benchmark it mirrors, and the room p
 are furnished from: per room type, furniture groups (``sims.furniture.GROUPS``) with the
 probability of trying each, in placement-priority order. The file carries a version; every
 house and episode of a split is a function of (split name, seed, index) and the file alone.
+
+An open-vocabulary file (ovon-like) has ``subsets`` instead of goal categories: named lists of
+``sims.vocabulary`` names, loaded as ``"ovon-like:val_unseen"`` (the bare name loads its
+``default_subset``). Every vocabulary name is also furnished: tried with probability
+``vocabulary_probability`` in each room type it lists, after the room's own priors. The subsets
+obey OVON's rules (checked on load): val_seen and val_seen_synonyms lie in train, val_unseen
+shares no name with it, and a synonym subset's names all have synonyms.
 """
 from __future__ import annotations
 
@@ -13,6 +20,7 @@ import functools
 import json
 from pathlib import Path
 
+from sims import vocabulary
 from sims.furniture import GROUPS
 from sims.house import CATEGORIES, ROOM_TYPES, HouseSpec
 from sims.navgrid import NavGridConfig
@@ -63,6 +71,8 @@ class Split:
       min_goal_categories: a house is redrawn until this many goal categories are in it.
       room_priors: {room type: ((group, probability, placement), ...)}.
       layout: house size and the capacities that hold it.
+      success_distance: habitat's success distance to a goal view point, m (OVON: 0.25).
+      synonym_goals: goals are asked for by a synonym of their category (val_seen_synonyms).
     """
 
     name: str
@@ -73,6 +83,8 @@ class Split:
     min_goal_categories: int
     room_priors: dict
     layout: Layout = Layout()
+    success_distance: float = 0.1
+    synonym_goals: bool = False
 
     @property
     def goal_ids(self) -> tuple[int, ...]:
@@ -84,20 +96,29 @@ class Split:
 
 
 def available() -> tuple[str, ...]:
-    """Names of the splits under ``SPLIT_DIR``."""
-    return tuple(sorted(p.stem for p in SPLIT_DIR.glob("*.json")))
+    """Names of the splits under ``SPLIT_DIR``, ``file:subset`` for each subset of a file."""
+    names = []
+    for path in sorted(SPLIT_DIR.glob("*.json")):
+        subsets = json.loads(path.read_text()).get("subsets", {})
+        names += [f"{path.stem}:{k}" for k in subsets] or [path.stem]
+    return tuple(names)
 
 
 def _check(d: dict, path: Path) -> None:
     def fail(msg):
         raise ValueError(f"{path}: {msg}")
 
-    for key in ("name", "version", "goal_categories", "default_episodes", "room_priors"):
+    goals = "subsets" if "subsets" in d else "goal_categories"
+    for key in ("name", "version", goals, "default_episodes", "room_priors"):
         if key not in d:
             fail(f"missing field {key!r}")
-    bad = [c for c in d["goal_categories"] if c not in CATEGORIES]
-    if bad:
-        fail(f"unknown goal category {bad[0]!r} (known: {', '.join(CATEGORIES)})")
+    lists = d["subsets"] if "subsets" in d else {"goal_categories": d["goal_categories"]}
+    for subset, names in lists.items():
+        bad = [c for c in names if c not in CATEGORIES]
+        if bad:
+            fail(f"{subset}: unknown goal category {bad[0]!r} (known: {', '.join(CATEGORIES)})")
+    if "subsets" in d:
+        _check_subsets(d, fail)
     for room, groups in d["room_priors"].items():
         if room not in ROOM_TYPES:
             fail(f"unknown room type {room!r}")
@@ -115,19 +136,62 @@ def _check(d: dict, path: Path) -> None:
         fail(f"unknown house field(s) {sorted(unknown)} (known: {sorted(known)})")
 
 
+def _check_subsets(d: dict, fail) -> None:
+    """OVON's rules for the subsets of an open-vocabulary split."""
+    sub = {k: set(v) for k, v in d["subsets"].items()}
+    for key in ("train", "default_subset"):
+        if key not in (sub if key == "train" else d):
+            fail(f"an open-vocabulary split needs {key!r}")
+    if d["default_subset"] not in sub:
+        fail(f"default_subset {d['default_subset']!r} is not a subset")
+    for k in ("val_seen", "val_seen_synonyms"):
+        if k in sub and sub[k] - sub["train"]:
+            fail(f"{k} names not in train: {sorted(sub[k] - sub['train'])[:5]}")
+    if "val_unseen" in sub and sub["val_unseen"] & sub["train"]:
+        fail(f"val_unseen names in train: {sorted(sub['val_unseen'] & sub['train'])[:5]}")
+    for k in d.get("synonym_subsets", ()):
+        none = sorted(n for n in sub.get(k, ()) if not vocabulary.synonyms(n))
+        if k not in sub or none:
+            fail(f"synonym subset {k!r} is missing or has names without synonyms: {none[:5]}")
+
+
+def _vocabulary_priors(priors: dict, probability: float) -> dict:
+    """Room priors with every vocabulary name appended to the room types it lists."""
+    out = {r: list(v) for r, v in priors.items()}
+    for name, entry in vocabulary.NAMES.items():
+        for room in entry.rooms:
+            out[room].append((name, probability, "wall"))
+    return out
+
+
 @functools.lru_cache(maxsize=None)
 def load_split(name: str) -> Split:
-    """The split ``name`` (ValueError naming the known splits if there is no such file)."""
-    path = SPLIT_DIR / f"{name}.json"
+    """The split ``name``, ``file`` or ``file:subset`` (ValueError naming the known splits if
+    there is no such file or subset)."""
+    stem, _, subset = name.partition(":")
+    path = SPLIT_DIR / f"{stem}.json"
     if not path.is_file():
         raise ValueError(f"unknown split {name!r}; splits are {', '.join(available())}")
     d = json.loads(path.read_text())
     _check(d, path)
+    priors = d["room_priors"]
+    if "subsets" in d:
+        subset = subset or d["default_subset"]
+        if subset not in d["subsets"]:
+            raise ValueError(f"unknown split {name!r}; splits are {', '.join(available())}")
+        goals = d["subsets"][subset]
+        priors = _vocabulary_priors(priors, float(d["vocabulary_probability"]))
+        name = f"{stem}:{subset}"
+    elif subset:
+        raise ValueError(f"split {stem!r} has no subsets; splits are {', '.join(available())}")
+    else:
+        goals = d["goal_categories"]
     return Split(
-        name=d["name"], version=int(d["version"]), description=d.get("description", ""),
-        goal_categories=tuple(d["goal_categories"]), default_episodes=int(d["default_episodes"]),
+        name=name, version=int(d["version"]), description=d.get("description", ""),
+        goal_categories=tuple(goals), default_episodes=int(d["default_episodes"]),
         min_goal_categories=int(d.get("min_goal_categories", 1)),
-        room_priors={r: tuple((g, float(p), m) for g, p, m in v)
-                     for r, v in d["room_priors"].items()},
+        room_priors={r: tuple((g, float(p), m) for g, p, m in v) for r, v in priors.items()},
         layout=Layout(**{k: tuple(v) if isinstance(v, list) else v
-                         for k, v in d.get("house", {}).items()}))
+                         for k, v in d.get("house", {}).items()}),
+        success_distance=float(d.get("success_distance", 0.1)),
+        synonym_goals=subset in d.get("synonym_subsets", ()))

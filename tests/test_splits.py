@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sims import episodes as ep_lib
-from sims import splits
+from sims import furniture, splits, vocabulary
 from sims.export import export_world
 from sims.furniture import group_categories
 from sims.generator import generate_house
@@ -143,3 +143,91 @@ def test_benchmark_episode_count_comes_from_the_split():
     assert episode_count(args.episodes, args.split) == 2000
     assert episode_count(build_parser().parse_args(["run", "--episodes", "7"]).episodes,
                          "hm3d-like") == 7
+
+
+# --------------------------------------------------------------------------- ovon-like
+
+def test_ovon_like_subsets_follow_ovons_rules():
+    names = {k: set(splits.load_split(f"ovon-like:{k}").goal_categories)
+             for k in ("train", "val_seen", "val_seen_synonyms", "val_unseen")}
+    assert len(set().union(*names.values())) >= 150  # open vocabulary: at least 150 names
+    assert names["val_seen"] <= names["train"] and names["val_seen_synonyms"] <= names["train"]
+    assert not names["val_unseen"] & names["train"]
+    assert all(vocabulary.synonyms(n) for n in names["val_seen_synonyms"])
+    assert splits.load_split("ovon-like").name == "ovon-like:val_unseen"  # the paper's subset
+    ovon = splits.load_split("ovon-like:val_seen")
+    assert ovon.default_episodes == 3000 and ovon.success_distance == 0.25
+    assert "ovon-like:val_unseen" in splits.available()
+    with pytest.raises(ValueError, match="ovon-like:val_seen"):
+        splits.load_split("ovon-like:test")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["subsets"]["val_unseen"].append(d["subsets"]["train"][0]), "val_unseen names in"),
+    (lambda d: d["subsets"]["val_seen"].append(d["subsets"]["val_unseen"][0]), "not in train"),
+    (lambda d: d["subsets"]["val_seen_synonyms"].append(d["subsets"]["val_unseen"][0]),
+     "val_seen_synonyms names not in train"),
+    (lambda d: d["subsets"]["train"].append("unicorn"), "unicorn"),
+])
+def test_a_bad_ovon_file_is_a_clear_error(tmp_path, monkeypatch, edit, message):
+    d = json.loads((splits.SPLIT_DIR / "ovon-like.json").read_text())
+    edit(d)
+    (tmp_path / "broken.json").write_text(json.dumps(d))
+    monkeypatch.setattr(splits, "SPLIT_DIR", tmp_path)
+    splits.load_split.cache_clear()
+    try:
+        with pytest.raises(ValueError, match=message):
+            splits.load_split("broken:val_seen")
+    finally:
+        splits.load_split.cache_clear()
+
+
+def test_a_name_without_synonyms_cannot_be_a_synonym_goal(tmp_path, monkeypatch):
+    d = json.loads((splits.SPLIT_DIR / "ovon-like.json").read_text())
+    d["subsets"]["val_seen_synonyms"].append("sofa")
+    (tmp_path / "broken.json").write_text(json.dumps(d))
+    monkeypatch.setattr(splits, "SPLIT_DIR", tmp_path)
+    monkeypatch.setattr(vocabulary, "synonyms", lambda n: () if n == "sofa" else ("x",))
+    splits.load_split.cache_clear()
+    try:
+        with pytest.raises(ValueError, match="without synonyms"):
+            splits.load_split("broken:val_seen")
+    finally:
+        splits.load_split.cache_clear()
+
+
+def test_ovon_houses_hold_vocabulary_objects_built_from_their_base():
+    unseen = splits.load_split("ovon-like:val_unseen")
+    found = set()
+    for seed in range(3):
+        h = generate_house(seed, split=unseen.name)
+        cats = {CATEGORIES[c] for c in h.obj_category[h.obj_valid]}
+        assert len(cats & set(unseen.goal_categories)) >= unseen.min_goal_categories
+        found |= cats & set(vocabulary.NAMES)
+        for o in np.flatnonzero(h.obj_valid):  # built, and below the ceiling
+            boxes = h.box_valid & (h.box_inst == o + 1)
+            assert boxes.any()
+            assert (h.box_pos[boxes, 2] + h.box_half[boxes, 2]).max() <= 2.45 + 1e-5
+    assert len(found) >= 20
+
+
+def test_scaled_parts_keep_their_base_shape():
+    rng = np.random.default_rng(3)
+    parts = furniture.PART_BUILDERS["picture"](rng)
+    out = furniture.scaled(parts, (2.0, 1.0, 1.5))
+    z0 = min(lo[2] for _, lo, _ in parts)
+    for (_, lo, hi), (_, lo2, hi2) in zip(parts, out):
+        np.testing.assert_allclose([lo2[0], hi2[0]], [2 * lo[0], 2 * hi[0]])
+        np.testing.assert_allclose([lo2[1], hi2[1]], [lo[1], hi[1]])
+        np.testing.assert_allclose(lo2[2], z0 + 1.5 * (lo[2] - z0))  # grows up from its hook
+        assert hi2[2] <= furniture.MAX_PART_Z
+
+
+def test_synonym_goals_say_a_synonym_and_count_the_category():
+    eps = ep_lib.make_episodes("ovon-like:val_seen_synonyms", 0, range(2))
+    for g, text in zip(eps.goal, eps.goal_text):
+        if g is None:
+            continue
+        assert text in vocabulary.synonyms(CATEGORIES[g.category]) and text == g.name
+    plain = ep_lib.make_episodes("ovon-like:val_seen", 0, range(2))
+    assert all(t == CATEGORIES[g.category] for g, t in zip(plain.goal, plain.goal_text) if g)
