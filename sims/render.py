@@ -155,11 +155,17 @@ def _index_bits(num_boxes: int) -> int:
     return max((num_boxes - 1).bit_length(), 1)
 
 
+def _box_bounds(house: House):
+    """(lo, hi) (G, 3) box corners as device arrays (a NumPy house is indexed by traced ids)."""
+    pos, half = jnp.asarray(house.box_pos), jnp.asarray(house.box_half)
+    return pos - half, pos + half
+
+
 def _column_slabs(house: House, pose_xyyaw, cam: Camera):
     """The separable slab intervals of every box: xy_near, xy_far (W, G) per column with xy_near
     inf for boxes the column cannot hit within max_depth (missed in x/y, behind the camera,
     beyond max_depth, or an empty slot); z_near, z_far (H, G) per row."""
-    lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
+    lo, hi = _box_bounds(house)
     dx, dy, dz = _world_directions(pose_xyyaw, cam)
     nx, fx = _slab(pose_xyyaw[0], dx, lo[:, 0], hi[:, 0])
     ny, fy = _slab(pose_xyyaw[1], dy, lo[:, 1], hi[:, 1])
@@ -216,7 +222,7 @@ def _keys_sectors(house: House, pose_xyyaw, cam: Camera, sector: int, block: int
     steps = -(-g // block)
     order = jnp.pad(order, ((0, 0), (0, steps * block - g)))
     live = jnp.arange(steps * block)[None, :] < count[:, None]
-    lo, hi = house.box_pos - house.box_half, house.box_pos + house.box_half
+    lo, hi = _box_bounds(house)
     dx, dy, dz = _world_directions(pose_xyyaw, cam)
     w = dx.shape[0]
     cols = lambda d: jnp.pad(d, (0, s * sector - w), constant_values=1.0).reshape(s, sector, 1)
@@ -259,7 +265,7 @@ def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int, block: int | None, 
         hit, box = _keys_sectors(house, pose_xyyaw, cam, sector, block)
     # The chosen box's slabs, recomputed per pixel (a gather of G-sized rows, no (W, G) array).
     dirs = dx, dy, dz = _world_directions(pose_xyyaw, cam)
-    lo, hi = (house.box_pos - house.box_half)[box], (house.box_pos + house.box_half)[box]
+    lo, hi = (a[box] for a in _box_bounds(house))
     nx = _interval(pose_xyyaw[0], dx[None, :], lo[..., 0], hi[..., 0])[0]
     ny = _interval(pose_xyyaw[1], dy[None, :], lo[..., 1], hi[..., 1])[0]
     tz = _interval(cam.height_m, dz[:, None], lo[..., 2], hi[..., 2])[0]
