@@ -142,5 +142,7 @@ def gallery(out_dir: str, width: int = 320, height: int = 240, split: str = "hm3
     blank = np.full((height, width, 3), 255, np.uint8)
     for fname, names in (("rooms.png", ROOM_TYPES), ("objects.png", categories)):
         tiles = [_tile(best[n][1] if n in best else blank, n.replace("_", " ")) for n in names]
-        cv2.imwrite(os.path.join(out_dir, fname), _sheet(tiles, 4))
+        # at least 4 columns; a large vocabulary gets a square-ish sheet
+        cols = max(4, int(np.ceil(np.sqrt(len(tiles)))))
+        cv2.imwrite(os.path.join(out_dir, fname), _sheet(tiles, cols))
     return {n: best.get(n, (0, None))[0] for n in ROOM_TYPES + categories}

@@ -22,7 +22,7 @@ ofjax="python3 -m experiments.cli"  # a variable, not a function: timeout runs i
   fast="--block $blk --sector $sec"
   echo "== 160x120: candidate vs every-box vs mjx.ray"
   timeout "${T1:-200}" $ofjax bench sim --batch-sizes "${SIZES1-1024,4096}" --resolution 160x120 \
-    --repeats 3 --paths cand,all,ref $fast
+    --repeats 3 --paths "${PATHS1-cand,all,ref}" $fast
   if [ -n "${SIZES3-8192,16384,32768}" ]; then
     echo "== 160x120, larger batches (houses repeated past 4,096): the largest that fits"
     timeout "${T3:-120}" $ofjax bench sim --batch-sizes "${SIZES3-8192,16384,32768}" \
