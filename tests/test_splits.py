@@ -9,8 +9,8 @@ from sims import episodes as ep_lib
 from sims import furniture, splits, vocabulary
 from sims.export import export_world
 from sims.furniture import group_categories
-from sims.generator import generate_house
-from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES
+from sims.generator import generate_house, toy_house
+from sims.house import CATEGORIES, GOAL_CATEGORIES, ROOM_TYPES, HouseSpec
 
 # FACTS section 9: MP3D ObjectNav task category ids
 MP3D_IDS = ("chair table picture cabinet cushion sofa bed chest_of_drawers plant sink toilet "
@@ -224,10 +224,19 @@ def test_scaled_parts_keep_their_base_shape():
 
 
 def test_synonym_goals_say_a_synonym_and_count_the_category():
-    eps = ep_lib.make_episodes("ovon-like:val_seen_synonyms", 0, range(2))
-    for g, text in zip(eps.goal, eps.goal_text):
-        if g is None:
-            continue
-        assert text in vocabulary.synonyms(CATEGORIES[g.category]) and text == g.name
-    plain = ep_lib.make_episodes("ovon-like:val_seen", 0, range(2))
-    assert all(t == CATEGORIES[g.category] for g, t in zip(plain.goal, plain.goal_text) if g)
+    toy = toy_house(HouseSpec())
+    chair, toilet = CATEGORIES.index("chair"), CATEGORIES.index("toilet")  # toilet: loo, wc
+    house = toy.replace(obj_category=np.where(toy.obj_category == chair, toilet, toy.obj_category))
+    reachable = house.obj_valid.copy()
+    rng = np.random.default_rng(0)
+    words = {ep_lib._draw_goal(rng, house, reachable, (toilet,), 0.0, True)[1].text
+             for _ in range(20)}
+    assert words == set(vocabulary.synonyms("toilet")) and len(words) == 2  # each, nothing else
+    _, goal, mask = ep_lib._draw_goal(rng, house, reachable, (toilet,), 0.0, True)
+    assert goal.category == toilet and mask.any()
+    np.testing.assert_array_equal(mask, house.obj_valid & (house.obj_category == toilet))
+    _, plain, _ = ep_lib._draw_goal(rng, house, reachable, (toilet,), 0.0, False)
+    assert plain.text == "toilet" and plain.name == ""
+    # the split's flag reaches the episodes
+    assert splits.load_split("ovon-like:val_seen_synonyms").synonym_goals
+    assert not splits.load_split("ovon-like:val_seen").synonym_goals
