@@ -170,12 +170,18 @@ def _column_slabs(house: House, pose_xyyaw, cam: Camera):
     nx, fx = _slab(pose_xyyaw[0], dx, lo[:, 0], hi[:, 0])
     ny, fy = _slab(pose_xyyaw[1], dy, lo[:, 1], hi[:, 1])
     z_near, z_far = _slab(cam.height_m, dz, lo[:, 2], hi[:, 2])
+    xy_near, xy_far = _horizontal(nx, fx, ny, fy, house.box_valid[None, :], cam)
+    return xy_near, xy_far, z_near, z_far
+
+
+def _horizontal(nx, fx, ny, fy, live, cam: Camera):
+    """(xy_near, xy_far): the x/y slab interval of column rays, xy_near inf where the ray cannot
+    hit the box within max_depth (missed in x/y, behind the camera, beyond max_depth) or
+    ``live`` is False. Folding these per-column tests in keeps the (pixel, box) loop to a max, a
+    min and a test; a box entered beyond max_depth would only ever give a miss."""
     xy_near, xy_far = jnp.maximum(nx, ny), jnp.minimum(fx, fy)
-    # Folding the per-column tests in here keeps the (pixel, box) loop to a max, a min and a test.
-    # A box entered beyond max_depth would only ever give a miss, so it is dropped here too.
-    keep = ((xy_far >= xy_near) & (xy_far > 0.0) & (xy_near <= cam.max_depth)
-            & house.box_valid[None, :])
-    return jnp.where(keep, xy_near, jnp.inf), xy_far, z_near, z_far
+    keep = (xy_far >= xy_near) & (xy_far > 0.0) & (xy_near <= cam.max_depth) & live
+    return jnp.where(keep, xy_near, jnp.inf), xy_far
 
 
 def _keys_all_boxes(house: House, pose_xyyaw, cam: Camera, chunk: int):
@@ -237,10 +243,7 @@ def _keys_sectors(house: House, pose_xyyaw, cam: Camera, sector: int, block: int
         nx, fx = _interval(pose_xyyaw[0], dx_s, b_lo[..., 0], b_hi[..., 0])  # (S, sector, block)
         ny, fy = _interval(pose_xyyaw[1], dy_s, b_lo[..., 1], b_hi[..., 1])
         zn, zf = _interval(cam.height_m, dz_s, b_lo[..., 2], b_hi[..., 2])  # (S, H, block)
-        xy_near, xy_far = jnp.maximum(nx, ny), jnp.minimum(fx, fy)
-        keep = ((xy_far >= xy_near) & (xy_far > 0.0) & (xy_near <= cam.max_depth)
-                & ok[:, None, :])
-        xy_near = jnp.where(keep, xy_near, jnp.inf)
+        xy_near, xy_far = _horizontal(nx, fx, ny, fy, ok[:, None, :], cam)
         near = jnp.maximum(xy_near[:, :, None, :], zn[:, None, :, :])  # (S, sector, H, block)
         far = jnp.minimum(xy_far[:, :, None, :], zf[:, None, :, :])
         t = jnp.where((far >= near) & (near > 0.0), near, jnp.inf)

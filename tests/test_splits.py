@@ -39,14 +39,20 @@ def test_unknown_split_names_the_known_ones():
     (lambda d: d.pop("version"), "version"),
 ])
 def test_a_bad_split_file_is_a_clear_error(tmp_path, monkeypatch, edit, message):
-    d = json.loads((splits.SPLIT_DIR / "hm3d-like.json").read_text())
+    with pytest.raises(ValueError, match=message):
+        _load_edited(tmp_path, monkeypatch, "hm3d-like", edit, "broken")
+
+
+def _load_edited(tmp_path, monkeypatch, source: str, edit, name: str):
+    """``load_split(name)`` of a copy of split file ``source`` changed by ``edit(d)``, saved as
+    broken.json in a directory of its own."""
+    d = json.loads((splits.SPLIT_DIR / f"{source}.json").read_text())
     edit(d)
     (tmp_path / "broken.json").write_text(json.dumps(d))
     monkeypatch.setattr(splits, "SPLIT_DIR", tmp_path)
     splits.load_split.cache_clear()
     try:
-        with pytest.raises(ValueError, match=message):
-            splits.load_split("broken")
+        return splits.load_split(name)
     finally:
         splits.load_split.cache_clear()
 
@@ -170,30 +176,15 @@ def test_ovon_like_subsets_follow_ovons_rules():
     (lambda d: d["subsets"]["train"].append("unicorn"), "unicorn"),
 ])
 def test_a_bad_ovon_file_is_a_clear_error(tmp_path, monkeypatch, edit, message):
-    d = json.loads((splits.SPLIT_DIR / "ovon-like.json").read_text())
-    edit(d)
-    (tmp_path / "broken.json").write_text(json.dumps(d))
-    monkeypatch.setattr(splits, "SPLIT_DIR", tmp_path)
-    splits.load_split.cache_clear()
-    try:
-        with pytest.raises(ValueError, match=message):
-            splits.load_split("broken:val_seen")
-    finally:
-        splits.load_split.cache_clear()
+    with pytest.raises(ValueError, match=message):
+        _load_edited(tmp_path, monkeypatch, "ovon-like", edit, "broken:val_seen")
 
 
 def test_a_name_without_synonyms_cannot_be_a_synonym_goal(tmp_path, monkeypatch):
-    d = json.loads((splits.SPLIT_DIR / "ovon-like.json").read_text())
-    d["subsets"]["val_seen_synonyms"].append("sofa")
-    (tmp_path / "broken.json").write_text(json.dumps(d))
-    monkeypatch.setattr(splits, "SPLIT_DIR", tmp_path)
     monkeypatch.setattr(vocabulary, "synonyms", lambda n: () if n == "sofa" else ("x",))
-    splits.load_split.cache_clear()
-    try:
-        with pytest.raises(ValueError, match="without synonyms"):
-            splits.load_split("broken:val_seen")
-    finally:
-        splits.load_split.cache_clear()
+    with pytest.raises(ValueError, match="without synonyms"):
+        _load_edited(tmp_path, monkeypatch, "ovon-like",
+                     lambda d: d["subsets"]["val_seen_synonyms"].append("sofa"), "broken:val_seen")
 
 
 def test_ovon_houses_hold_vocabulary_objects_built_from_their_base():
