@@ -15,7 +15,7 @@ computed once, and then every component of ``loop.step`` is timed in isolation a
   update            ofjax.agent.update, other steps                      the other steps
   update_map        policies.mapping_planner.update_map                  every step
   act               policies.mapping_planner.act (warm cache)            every step
-  step_pose         sims.world.step_pose (MJX collisions)                every step
+  step_pose         sims.world.step_pose (closed-form collisions)        every step
   step_key, step    experiments.loop.step, keyframe / other step         1 / interval-1 of each
                     (a loop that decides keyframes inside the trace has one ``step`` program,
                     and perceive / vlm_probs / update then run on every step: see
@@ -68,7 +68,7 @@ COMPONENTS = {
     "update": ("ofjax.agent.update (other step)", False, True),
     "update_map": ("mapping_planner.update_map", True, True),
     "act": ("mapping_planner.act (warm cache)", True, True),
-    "step_pose": ("sims.world.step_pose (MJX)", True, True),
+    "step_pose": ("sims.world.step_pose", True, True),
     "act_cold": ("  diag: act, cache invalidated", False, False),
     "relax_sweep": ("  diag: one planner relax sweep", False, False),
     "step_key": ("loop.step, keyframe", True, False),

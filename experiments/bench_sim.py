@@ -1,10 +1,11 @@
 """`ofjax bench sim`: env-steps/s of physics + RGB-D-instance rendering, fast path vs mjx.ray.
 
 For each batch size B: B procedural houses in one batched MJX model, one jitted vmapped call per
-measurement. "step" = ``sims.world.step_pose`` (MJX collision checks) followed by a render of the
+measurement. "step" = ``sims.world.step_pose`` (collision checks) followed by a render of the
 new pose; "render" = the renderer alone. Paths: "cand" is ``sims.render.render`` on each sector's
 candidate boxes (the default), "all" the same renderer testing every box at every pixel, "ref"
-``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel). All are timed in the
+``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel) after MJX collision
+detection (``sims.world.collides_mjx``; the others use the closed-form ``collides``). All are timed in the
 same run, so the speed-up ratios compare like with like on one device.
 """
 from __future__ import annotations
@@ -20,7 +21,7 @@ from sims.generator import generate_houses
 from sims.house import stack_houses
 from sims.render import DEFAULT_BLOCK, DEFAULT_SECTOR, Camera, render, render_mjx_reference
 from sims.splits import load_split
-from sims.world import World, step_pose
+from sims.world import World, collides, collides_mjx, step_pose
 
 MEMORY_BUDGET = 80e9  # bytes: an H100's memory, for the largest-batch estimate
 
@@ -56,10 +57,10 @@ def _frame_fn(path: str, block: int, sector: int):
     return lambda model, house, pose, cam: render(house, pose, cam, block=blk, sector=sector)
 
 
-def _programs(frame_fn, in_axes, cam: Camera):
-    """(step, render) jitted batched programs for one renderer."""
+def _programs(frame_fn, collide, in_axes, cam: Camera):
+    """(step, render) jitted batched programs for one renderer and collision check."""
     def step_and_render(model, house, pose, action):
-        new_pose, _ = step_pose(model, pose, action)
+        new_pose, _ = step_pose(model, pose, action, collide)
         return new_pose, frame_fn(model, house, new_pose, cam)
 
     def render_only(model, house, pose):
@@ -108,7 +109,8 @@ def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int 
             if path in exhausted:
                 continue
             row = base | dict(path=path)
-            step, render_only = _programs(_frame_fn(path, block, sector), in_axes, cam)
+            collide = collides_mjx if path == "ref" else collides
+            step, render_only = _programs(_frame_fn(path, block, sector), collide, in_axes, cam)
             try:
                 step = step.lower(model, house, pose, action).compile()
                 row["steps_per_s"] = b / _median_seconds(step, (model, house, pose, action),

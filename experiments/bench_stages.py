@@ -1,5 +1,9 @@
 """Where an env-step's time goes: physics, candidate lists, the cast, shading.
 
+Columns: phys_mjx (``step_pose`` with MJX collisions, the reference), physics (``step_pose``
+with the closed-form check used below), then programs ending after the sector lists, the cast,
+the whole render and physics + render (step).
+
 ``python -m experiments.bench_stages --batch-sizes 1024,4096 --blocks 8,16 --sectors 1,8``: for
 each batch of distinct houses of a split, the median time of jitted vmapped programs that each
 stop after one stage of ``sims.world.step_pose`` + ``sims.render.render``, so the differences
@@ -20,7 +24,7 @@ from sims import render as R
 from sims.generator import generate_houses
 from sims.house import stack_houses
 from sims.splits import load_split
-from sims.world import World, step_pose
+from sims.world import World, collides_mjx, step_pose
 
 
 def _stage_fns(cam: R.Camera, block: int, sector: int):
@@ -35,6 +39,9 @@ def _stage_fns(cam: R.Camera, block: int, sector: int):
     def frame(model, house, pose, action):
         return R.render(house, pose, cam, block=block, sector=sector)
 
+    def phys_mjx(model, house, pose, action):
+        return step_pose(model, pose, action, collides_mjx)[0]
+
     def physics(model, house, pose, action):
         return step_pose(model, pose, action)[0]
 
@@ -42,7 +49,7 @@ def _stage_fns(cam: R.Camera, block: int, sector: int):
         new = step_pose(model, pose, action)[0]
         return new, R.render(house, new, cam, block=block, sector=sector)
 
-    return dict(physics=physics, lists=lists, cast=cast, render=frame, step=step)
+    return dict(phys_mjx=phys_mjx, physics=physics, lists=lists, cast=cast, render=frame, step=step)
 
 
 def main(argv=None) -> None:

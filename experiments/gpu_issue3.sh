@@ -15,7 +15,7 @@ ofjax="python3 -m experiments.cli"  # a variable, not a function: timeout runs i
   echo "== stages, 4,096 houses, 160x120"
   timeout "${T0:-200}" python3 -m experiments.bench_stages --batch-sizes "${STAGE_SIZES-4096}" \
     --blocks "${BLOCKS-8,16}" --sectors "${SECTORS-4,8,16}" --repeats 5 | tee "$out/stages.txt"
-  best=$(awk '$1 ~ /^[0-9]+$/ && NF == 8 {print $8, $2, $3}' "$out/stages.txt" | sort -g | head -1)
+  best=$(awk '$1 ~ /^[0-9]+$/ && NF == 9 {print $NF, $2, $3}' "$out/stages.txt" | sort -g | head -1)
   blk=$(echo "$best" | cut -d' ' -f2); sec=$(echo "$best" | cut -d' ' -f3)
   blk=${blk:-16}; sec=${sec:-8}
   echo "== fastest step: block $blk sector $sec"

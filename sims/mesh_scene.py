@@ -6,7 +6,7 @@ converts habitat's y-up frame to MuJoCo's z-up one, and returns a ``MeshScene``:
   * ``mesh``: a ``TriMesh`` for ``sims.trirender.render_mesh`` (colour, instance id per triangle);
   * ``house``: a ``House`` whose box slots are the collision boxes of ``sims.occupancy`` (instance
     0, spanning the agent's height band), with the annotation's rooms and objects; it plugs into
-    ``sims.world.World`` (MJX collisions), ``sims.navgrid.navigable`` and the simulated backends;
+    ``sims.world.World`` (collisions), ``sims.navgrid.navigable`` and the simulated backends;
   * ``occupancy``: the obstacle grid the boxes were merged from.
 
 Frames: the mesh and the annotation are in habitat's frame (y up); MuJoCo = (x, -z, y)_habitat

@@ -6,8 +6,15 @@ returns the in_axes tree, so a ``vmap`` over houses runs every house under ONE c
 values change; geom types and counts are the template's).
 
 The pure single-env functions ``collides`` and ``step_pose`` take such a model (one house's
-slice inside the vmap). Collisions go through MJX collision detection: the agent's capsule
-against every box slot (parked slots sit 50 m below the floor and never touch it).
+slice inside the vmap). ``collides_mjx`` asks MJX collision detection (kinematics, then the
+agent's capsule against every box slot; parked slots sit 50 m below the floor and never touch
+it). ``collides``, the default, gives the same answer in closed form: every geom but the agent's
+is an axis-aligned box (the template sets no rotations and a house sets none) and the capsule is
+vertical, so its distance to a box splits into a 2D point-rectangle distance and a 1D
+interval gap. That is a few fused element-wise ops per slot instead of MJX's general
+capsule-box routine. Tests check it against plain MuJoCo on random poses; MJX agrees except
+for a few corner contacts that its routine misses and MuJoCo finds (cf. google-deepmind/mujoco
+issue 1473), so the closed form is the more faithful of the two.
 
 Tunnelling: a forward step moves the capsule 0.25 m, less than its 0.36 m diameter, so the start
 and end discs overlap and a wall (>= 0.1 m thick) cannot lie between two free poses: from a
@@ -47,7 +54,14 @@ class World:
     def __init__(self, spec: HouseSpec = HouseSpec()):
         self.spec = spec
         self.mj_model = mujoco.MjModel.from_xml_string(template_xml(spec))
-        self.model = mjx.put_model(self.mj_model)
+        m = self.mj_model
+        # ``collides``'s closed form holds for axis-aligned boxes and one vertical capsule.
+        assert np.all(m.geom_type[:-1] == mujoco.mjtGeom.mjGEOM_BOX)
+        assert m.geom_type[-1] == mujoco.mjtGeom.mjGEOM_CAPSULE
+        assert np.all(m.geom_quat[:-1] == (1, 0, 0, 0)) and np.all(m.geom_pos[-1, :2] == 0)
+        _, x, y, _ = m.geom_quat[-1]  # the capsule's axis (its rotated z) must be +-z
+        assert np.isclose(abs(1 - 2 * (x * x + y * y)), 1.0)
+        self.model = mjx.put_model(m)
 
     @classmethod
     def for_houses(cls, houses: House) -> World:
@@ -100,6 +114,24 @@ class World:
 def collides(model: mjx.Model, pose_xyyaw: jax.Array) -> jax.Array:
     """Whether the agent at pose (x m, y m, yaw rad) (3,) penetrates any box; () bool.
 
+    The capsule (radius r, axis from z0 to z1 at the pose's x, y) penetrates a box iff the
+    distance from its axis segment to the box is below r: with d_xy the distance from (x, y) to
+    the box's footprint and d_z the gap between [z0, z1] and the box's z extent, d_xy^2 + d_z^2
+    < r^2. Same answer as ``collides_mjx`` (away from exact touching), without MJX's pipeline.
+    """
+    agent = model.ngeom - 1
+    radius, half_len = model.geom_size[agent, 0], model.geom_size[agent, 1]
+    z_mid = model.body_pos[-1, 2] + model.geom_pos[agent, 2]
+    centre, half = model.geom_pos[:agent], model.geom_size[:agent]
+    xy = jnp.asarray(pose_xyyaw, jnp.float32)[:2]
+    d_xy = jnp.maximum(jnp.abs(xy - centre[:, :2]) - half[:, :2], 0.0)
+    d_z = jnp.maximum(jnp.abs(z_mid - centre[:, 2]) - half[:, 2] - half_len, 0.0)
+    return jnp.any(jnp.sum(d_xy * d_xy, axis=-1) + d_z * d_z < radius * radius)
+
+
+def collides_mjx(model: mjx.Model, pose_xyyaw: jax.Array) -> jax.Array:
+    """``collides`` through MJX (the reference path); () bool.
+
     Runs MJX kinematics and collision detection and looks for a contact of ``agent_geom`` (the
     last geom) with negative distance.
     """
@@ -111,20 +143,20 @@ def collides(model: mjx.Model, pose_xyyaw: jax.Array) -> jax.Array:
     return jnp.any(mine & (contact.dist < 0.0))
 
 
-def step_pose(model: mjx.Model, pose: jax.Array, action: jax.Array
+def step_pose(model: mjx.Model, pose: jax.Array, action: jax.Array, collide=collides
               ) -> tuple[jax.Array, jax.Array]:
     """One habitat action: (new pose (3,), blocked () bool).
 
     MOVE_FORWARD moves 0.25 m along the heading unless the end pose or the midpoint collides;
     then the agent stays put (no sliding) and ``blocked`` is True. TURN_LEFT / TURN_RIGHT add
     +-30 deg to yaw (wrapped to [-pi, pi)); the capsule is round, so a turn never collides.
-    STOP leaves the pose unchanged.
+    STOP leaves the pose unchanged. ``collide`` is ``collides`` or ``collides_mjx``.
     """
     pose = jnp.asarray(pose, jnp.float32)
     x, y, yaw = pose[0], pose[1], pose[2]
     step = FORWARD_STEP * jnp.stack([jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw)])
     probes = jnp.stack([pose + step, pose + 0.5 * step])
-    hit = jnp.any(jax.vmap(collides, in_axes=(None, 0))(model, probes))
+    hit = jnp.any(jax.vmap(collide, in_axes=(None, 0))(model, probes))
     forward = action == MOVE_FORWARD
     blocked = forward & hit
     turn = jnp.where(action == TURN_LEFT, TURN_ANGLE,

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 from sims.generator import generate_house, toy_house
 from sims.house import HouseSpec, stack_houses
 from sims.mjcf import fovy_deg, house_to_mjcf, template_xml
-from sims.world import MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, World, step_pose
+from sims.world import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, World, collides, collides_mjx,
+                        step_pose)
 
 SPEC = HouseSpec()
 G = SPEC.max_boxes
@@ -154,6 +155,30 @@ def test_random_walks_never_penetrate_and_match_plain_mujoco(walk, houses):
                 target = prev[e, t] if bs[e, t] else prev[e, t] + step
                 np.testing.assert_allclose(ps[e, t], target, atol=1e-4)
         assert bs.any() and (~bs & (actions == MOVE_FORWARD)).any()
+
+
+def test_closed_form_collision_matches_mjx_and_plain_mujoco(world, houses):
+    # Random poses over each house's whole footprint: free, touching and deep inside boxes.
+    rng = np.random.default_rng(2)
+    batch = houses[:3]
+    model, in_axes = world.batched_model(stack_houses(batch))
+    n = 300
+    poses = np.stack([np.stack([rng.uniform(h.bounds[0], h.bounds[2], n),
+                                rng.uniform(h.bounds[1], h.bounds[3], n),
+                                rng.uniform(-np.pi, np.pi, n)], axis=1) for h in batch])
+    both = jax.jit(jax.vmap(jax.vmap(lambda m, p: (collides(m, p), collides_mjx(m, p)),
+                                     in_axes=(None, 0)), in_axes=(in_axes, 0)))
+    fast, ref = (np.asarray(a) for a in both(model, jnp.asarray(poses, jnp.float32)))
+    for e, h in enumerate(batch):
+        c = Checker(h)
+        dist = np.array([c.min_dist(p) for p in poses[e]])
+        clear = np.abs(dist) > 1e-4  # away from exact touching, where float32 may go either way
+        np.testing.assert_array_equal(fast[e][clear], dist[clear] < 0)
+        assert 0.2 < fast[e].mean() < 0.95  # both answers are well represented
+        # MJX's capsule-box routine misses a few corner contacts that MuJoCo finds (seen here:
+        # 1 of 900 poses, 6 cm deep; cf. google-deepmind/mujoco#1473); it never adds one.
+        differ = clear & (fast[e] != ref[e])
+        assert differ.mean() < 0.01 and not ref[e][differ].any()
 
 
 def test_one_compile_for_all_houses_and_actions(walk, houses):
