@@ -4,9 +4,9 @@ For each batch size B: B procedural houses in one batched MJX model, one jitted 
 measurement. "step" = ``sims.world.step_pose`` (collision checks) followed by a render of the
 new pose; "render" = the renderer alone. Paths: "cand" is ``sims.render.render`` on each sector's
 candidate boxes (the default), "all" the same renderer testing every box at every pixel, "ref"
-``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel) after MJX collision
-detection (``sims.world.collides_mjx``; the others use the closed-form ``collides``). All are timed in the
-same run, so the speed-up ratios compare like with like on one device.
+``sims.render.render_mjx_reference`` (one vmapped ``mjx.ray`` per pixel) after MJX
+collision detection (``sims.world.collides_mjx``; the others use the closed-form ``collides``).
+All are timed in the same run, so the speed-up ratios compare like with like on one device.
 """
 from __future__ import annotations
 

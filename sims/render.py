@@ -281,18 +281,15 @@ def _cast(house: House, pose_xyyaw, cam: Camera, chunk: int, block: int | None, 
 def _shade(house: House, pose_xyyaw, cam: Camera, t, box, face, dirs, hit):
     """(H, W, 3) uint8: box colour x texture x (ambient + Lambert on the entered face) x distance
     falloff."""
-    dx, dy, dz = dirs
-    h, w = t.shape
+    dx, dy, dz = dirs[0][None, :], dirs[1][None, :], dirs[2][:, None]
     th = jnp.where(hit, t, 0.0)
-    p = jnp.stack([jnp.broadcast_to(pose_xyyaw[0] + th * dx[None, :], (h, w)),
-                   jnp.broadcast_to(pose_xyyaw[1] + th * dy[None, :], (h, w)),
-                   jnp.broadcast_to(cam.height_m + th * dz[:, None], (h, w))], -1)
-    texture = textures.brightness(house.box_tex[box], *textures.face_coords(p, face))
+    x, y, z = pose_xyyaw[0] + th * dx, pose_xyyaw[1] + th * dy, cam.height_m + th * dz
+    texture = textures.brightness(house.box_tex[box], *textures.face_coords(x, y, z, face))
     # The outward normal of the entered face is -sign(ray component) along that face's axis.
-    comp = jnp.stack([jnp.broadcast_to(dx[None, :], (h, w)), jnp.broadcast_to(dy[None, :], (h, w)),
-                      jnp.broadcast_to(dz[:, None], (h, w))])
-    d_face = jnp.take_along_axis(comp, face[None], axis=0)[0]
-    lambert = jnp.maximum(-jnp.sign(d_face) * jnp.asarray(LIGHT)[face], 0.0)
+    on_x, on_y = face == 0, face == 1
+    d_face = jnp.where(on_x, dx, jnp.where(on_y, dy, dz))
+    light = jnp.where(on_x, LIGHT[0], jnp.where(on_y, LIGHT[1], LIGHT[2]))
+    lambert = jnp.maximum(-jnp.sign(d_face) * light, 0.0)
     return shade(house.box_rgba[box, :3] * texture[..., None], lambert, t, hit)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Texture ids: the index into this tuple is ``House.box_tex``.
 TEXTURES = ("plain", "tiles", "planks", "carpet", "stripes")
@@ -36,32 +37,39 @@ def _hash01(i, j):
     return (h & jnp.uint32(0xFFFF)).astype(jnp.float32) / 65536.0
 
 
-def _near_line(x, pitch, width):
-    """True within width/2 of a multiple of pitch."""
-    r = jnp.mod(x, pitch)
+def _near_line(r, pitch, width):
+    """True within width/2 of a line, for r in [0, pitch) the position past the last line."""
     return jnp.minimum(r, pitch - r) < width / 2
 
 
-def face_coords(p, face):
-    """The in-face coordinates (u, v) of hit points p (..., 3) on faces of axis ``face`` (...):
-    x-faces span (y, z), y-faces (x, z), z-faces (x, y). On walls v is height, so stripes and
-    planks run the way they do in houses."""
-    x, y, z = p[..., 0], p[..., 1], p[..., 2]
-    u = jnp.where(face == 0, y, x)
-    v = jnp.where(face == 2, y, z)
-    return u, v
+def face_coords(x, y, z, face):
+    """The in-face coordinates (u, v) of hit points (x, y, z) (...) on faces of axis ``face``
+    (...): x-faces span (y, z), y-faces (x, z), z-faces (x, y). On walls v is height, so stripes
+    and planks run the way they do in houses."""
+    return jnp.where(face == 0, y, x), jnp.where(face == 2, y, z)
+
+
+# One formula draws every texture (one pass per pixel instead of every pattern under a select):
+# rows of pitch pv along v; along u each row is shifted by stagger * hash(row) and cut into cells
+# of pitch pu; a cell's brightness is (1 - spread / 2) + spread * hash(row, cell), minus
+# ``alternate`` on odd cells; lines of width wu / wv (0: none) at the cell edges read ``line``.
+_PARAMS = np.array([  # pu, pv, wu, wv, line, stagger, spread, alternate
+    (1.0, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0),  # plain
+    (TILE, TILE, GROUT, GROUT, GROUT_SHADE, 0.0, 0.0, 0.0),  # tiles
+    (PLANK_LENGTH, PLANK_WIDTH, 0.01, 0.01, SEAM_SHADE, PLANK_LENGTH, PLANK_SPREAD, 0.0),  # planks
+    (CARPET_CELL, CARPET_CELL, 0.0, 0.0, 1.0, 0.0, CARPET_SPREAD, 0.0),  # carpet
+    (STRIPE, 1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0 - STRIPE_SHADE),  # stripes
+], np.float32)
 
 
 def brightness(tex, u, v):
     """Brightness factor (...) of texture ids ``tex`` (...) at in-face coordinates u, v (m)."""
-    tiles = jnp.where(_near_line(u, TILE, GROUT) | _near_line(v, TILE, GROUT), GROUT_SHADE, 1.0)
-    row = jnp.floor(v / PLANK_WIDTH)
-    shifted = u + PLANK_LENGTH * _hash01(row, jnp.zeros_like(row))  # staggered plank ends
-    col = jnp.floor(shifted / PLANK_LENGTH)
-    seam = _near_line(v, PLANK_WIDTH, 0.01) | _near_line(shifted, PLANK_LENGTH, 0.01)
-    planks = jnp.where(seam, SEAM_SHADE, 1.0 - PLANK_SPREAD / 2 + PLANK_SPREAD * _hash01(row, col))
-    carpet = 1.0 - CARPET_SPREAD / 2 + CARPET_SPREAD * _hash01(
-        jnp.floor(u / CARPET_CELL), jnp.floor(v / CARPET_CELL))
-    stripes = jnp.where(jnp.mod(jnp.floor(u / STRIPE), 2) == 0, 1.0, STRIPE_SHADE)
-    return jnp.select([tex == 1, tex == 2, tex == 3, tex == 4],
-                      [tiles, planks, carpet, stripes], 1.0)
+    params = jnp.moveaxis(jnp.asarray(_PARAMS)[tex], -1, 0)
+    pu, pv, wu, wv, line, stagger, spread, alternate = params
+    row = jnp.floor(v / pv)
+    shifted = u + stagger * _hash01(row, jnp.zeros_like(row))
+    cell = jnp.floor(shifted / pu)
+    odd = cell - 2.0 * jnp.floor(cell / 2.0)
+    value = 1.0 - spread / 2 + spread * _hash01(row, cell) - alternate * odd
+    lines = _near_line(shifted - pu * cell, pu, wu) | _near_line(v - pv * row, pv, wv)
+    return jnp.where(lines, line, value)

@@ -19,6 +19,51 @@ def _b(name, u, v):
     return np.asarray(tx.brightness(jnp.full(u.shape, tx.TEXTURES.index(name)), u, v))
 
 
+def _hash_np(i, j):
+    i, j = (np.asarray(a, np.float32).astype(np.int32).view(np.uint32) for a in (i, j))
+    with np.errstate(over="ignore"):
+        h = i * np.uint32(0x8DA6B343) ^ j * np.uint32(0xD8163841)
+        h = (h ^ (h >> 13)) * np.uint32(0x85EBCA6B)
+    h = h ^ (h >> 16)
+    return (h & np.uint32(0xFFFF)).astype(np.float32) / 65536.0
+
+
+def _near_np(x, pitch, width):
+    r = np.mod(x, pitch)
+    return np.minimum(r, pitch - r) < width / 2
+
+
+def _reference(name, u, v):
+    """Each pattern written out on its own in NumPy: the table-driven ``brightness`` agrees."""
+    if name == "plain":
+        return np.ones_like(u)
+    if name == "tiles":
+        return np.where(_near_np(u, tx.TILE, tx.GROUT) | _near_np(v, tx.TILE, tx.GROUT),
+                        tx.GROUT_SHADE, 1.0)
+    if name == "planks":
+        row = np.floor(v / tx.PLANK_WIDTH)
+        shifted = u + tx.PLANK_LENGTH * _hash_np(row, np.zeros_like(row))
+        col = np.floor(shifted / tx.PLANK_LENGTH)
+        seam = _near_np(v, tx.PLANK_WIDTH, 0.01) | _near_np(shifted, tx.PLANK_LENGTH, 0.01)
+        return np.where(seam, tx.SEAM_SHADE,
+                        1 - tx.PLANK_SPREAD / 2 + tx.PLANK_SPREAD * _hash_np(row, col))
+    if name == "carpet":
+        return 1 - tx.CARPET_SPREAD / 2 + tx.CARPET_SPREAD * _hash_np(
+            np.floor(v / tx.CARPET_CELL), np.floor(u / tx.CARPET_CELL))
+    assert name == "stripes"
+    return np.where(np.floor(u / tx.STRIPE) % 2 == 0, 1.0, tx.STRIPE_SHADE)
+
+
+@pytest.mark.parametrize("name", tx.TEXTURES)
+def test_brightness_matches_each_pattern_written_out(name):
+    u, v = (RNG.uniform(-12.0, 12.0, 20000).astype(np.float32) for _ in range(2))
+    got = _b(name, jnp.asarray(u), jnp.asarray(v))
+    want = _reference(name, u, v)
+    same = np.isclose(got, want, rtol=0, atol=1e-6)
+    # Only a point within float rounding of a line or cell edge may land on its other side.
+    assert same.mean() > 0.999, (name, same.mean())
+
+
 def test_plain_is_one_everywhere():
     np.testing.assert_array_equal(_b("plain", U, V), 1.0)
 
@@ -52,8 +97,8 @@ def test_stripes_alternate_along_u():
 
 
 def test_face_coords_span_the_face():
-    p = jnp.asarray([[1.0, 2.0, 3.0]] * 3)
-    u, v = tx.face_coords(p, jnp.asarray([0, 1, 2]))
+    x, y, z = (jnp.full(3, c) for c in (1.0, 2.0, 3.0))
+    u, v = tx.face_coords(x, y, z, jnp.asarray([0, 1, 2]))
     np.testing.assert_allclose(np.asarray(u), [2.0, 1.0, 1.0])
     np.testing.assert_allclose(np.asarray(v), [3.0, 3.0, 2.0])
 
