@@ -1,0 +1,223 @@
+"""A real HTTP server that speaks OpenAI chat completions, with fixed capacity and injected faults.
+
+For tests and benchmarks of the VLM queue (and for dry runs of the whole loop without a model):
+``python -m experiments.chat_server --capacity 64 --latency 0.3`` serves
+``http://127.0.0.1:PORT/v1/chat/completions`` on loopback.
+
+Answers are deterministic functions of the request: a frontier query (one whose prompt or
+``response_format`` schema names labels) gets, per label, a probability derived from a hash of
+the images and the label (``expected_frontier_answer``); any other query gets a presence answer.
+So a test can check every answer the server gave.
+
+Capacity: at most ``capacity`` requests are served at once, each for ``latency`` s; more wait
+their turn, as on a real server, so throughput is capped at capacity / latency.
+
+Faults: ``faults`` maps a fault name to its probability per request. Which fault (if any) hits a
+request is decided by a hash of (request body, how many times this body has been seen), so a
+run is reproducible whatever the order in which concurrent requests arrive:
+  429 (with Retry-After), 500, 503, timeout (no answer for ``hang`` s), drop (connection closed
+  without a response), malformed (a body that is not JSON), truncated (a JSON answer cut short),
+  wrong_labels (other labels than asked), out_of_range (probabilities outside [0, 1]).
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import collections
+import hashlib
+import http.server
+import json
+import re
+import threading
+import time
+
+FAULTS = ("429", "500", "503", "timeout", "drop", "malformed", "truncated", "wrong_labels",
+          "out_of_range")
+_LABELS = re.compile(r"labeled frontiers ([A-Z](?:\s*,\s*[A-Z])*)")
+
+
+def _unit(*parts: bytes) -> float:
+    """A deterministic number in [0, 1) from bytes."""
+    h = hashlib.sha256(b"\0".join(parts)).digest()
+    return int.from_bytes(h[:8], "little") / 2.0 ** 64
+
+
+def request_parts(body: dict) -> tuple[str, list[bytes], list[str] | None]:
+    """(prompt text, decoded images, labels asked or None) of a chat-completions body."""
+    content = body["messages"][-1]["content"]
+    if isinstance(content, str):
+        content = [{"type": "text", "text": content}]
+    text = " ".join(p.get("text", "") for p in content if p.get("type") == "text")
+    images = [base64.b64decode(p["image_url"]["url"].split(",", 1)[1])
+              for p in content if p.get("type") == "image_url"]
+    schema = (body.get("response_format") or {}).get("json_schema", {}).get("schema", {})
+    labels = schema.get("required") if "probability" not in schema.get("properties", {}) else None
+    if labels is None:
+        m = _LABELS.search(text)
+        labels = re.findall(r"[A-Z]", m.group(1)) if m else None
+    return text, images, labels
+
+
+def expected_frontier_answer(images: list[bytes], labels) -> dict:
+    """{label: probability} the server answers for these images and labels (3 decimals)."""
+    img = b"".join(images)
+    return {lab: round(_unit(img, lab.encode()), 3) for lab in labels}
+
+
+def expected_presence(images: list[bytes]) -> float:
+    return round(_unit(b"".join(images), b"presence"), 3)
+
+
+def answer_text(body: dict, fault: str | None) -> str:
+    """The model's reply text for a request (with a content fault applied, if any)."""
+    _, images, labels = request_parts(body)
+    if labels is None:
+        p = expected_presence(images)
+        p = p + 1.5 if fault == "out_of_range" else p
+        text = json.dumps([{"probability": p, "reason": "simulated"}])
+    else:
+        probs = expected_frontier_answer(images, labels)
+        if fault == "wrong_labels":
+            probs = {chr(ord("Z") - i): p for i, p in enumerate(probs.values())}
+        if fault == "out_of_range":
+            probs = {k: (p + 1.2 if i % 2 else -p - 0.1) for i, (k, p) in enumerate(probs.items())}
+        text = json.dumps({k: {"probability": p, "reason": "simulated"} for k, p in probs.items()})
+    return text[: max(1, len(text) // 2)] if fault == "truncated" else text
+
+
+class ChatServer:
+    """The server, on a background thread; use as a context manager or call ``close``.
+
+    Args:
+      capacity: requests served at once.  latency: s per request.
+      faults: {fault name: probability per request}.
+      retry_after: the Retry-After value sent with 429s (s).
+      hang: s a "timeout" fault holds the request before answering nothing.
+      api_key: if set, requests without "Authorization: Bearer <api_key>" get 401.
+      port: 0 picks a free port.
+    """
+
+    def __init__(self, capacity: int = 64, latency: float = 0.0, faults: dict | None = None,
+                 retry_after: float = 0.05, hang: float = 5.0, api_key: str | None = None,
+                 port: int = 0):
+        unknown = set(faults or {}) - set(FAULTS)
+        if unknown:
+            raise ValueError(f"unknown faults {sorted(unknown)}; known: {FAULTS}")
+        self.capacity, self.latency, self.faults = capacity, latency, dict(faults or {})
+        self.retry_after, self.hang, self.api_key = retry_after, hang, api_key
+        self._slots = threading.BoundedSemaphore(capacity)
+        self._lock = threading.Lock()
+        self.seen = collections.Counter()  # request body digest -> times seen
+        self.log: list[tuple[float, str, str | None]] = []  # (time, body digest, fault)
+        self.active = self.max_active = 0
+        server = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *args):  # keep test output clean
+                pass
+
+            def do_POST(self):  # noqa: N802 - http.server's naming
+                server._handle(self)
+
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", port), Handler)
+        self.httpd.daemon_threads = True
+        self.httpd.request_queue_size = 1024
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+        self._thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self._thread.start()
+
+    def _fault(self, digest: str) -> str | None:
+        with self._lock:
+            n = self.seen[digest]
+            self.seen[digest] += 1
+        u = _unit(digest.encode(), str(n).encode())
+        for name in FAULTS:  # cumulative probabilities in a fixed order
+            u -= self.faults.get(name, 0.0)
+            if u < 0:
+                return name
+        return None
+
+    def _send(self, h, code: int, body: bytes, headers=()) -> None:
+        h.send_response(code)
+        for k, v in (("Content-Type", "application/json"),
+                     ("Content-Length", str(len(body))), *headers):
+            h.send_header(k, v)
+        h.end_headers()
+        h.wfile.write(body)
+
+    def _handle(self, h) -> None:
+        raw = h.rfile.read(int(h.headers.get("Content-Length", 0)))
+        if self.api_key is not None and h.headers.get("Authorization") != f"Bearer {self.api_key}":
+            return self._send(h, 401, b'{"error": "bad key"}')
+        if not h.path.rstrip("/").endswith("/chat/completions"):
+            return self._send(h, 404, b'{"error": "not found"}')
+        try:
+            body = json.loads(raw)
+            request_parts(body)
+        except (ValueError, KeyError, IndexError, TypeError, AttributeError):
+            return self._send(h, 400, b'{"error": "bad request"}')
+        digest = hashlib.sha256(raw).hexdigest()
+        fault = self._fault(digest)
+        with self._slots:
+            with self._lock:
+                self.active += 1
+                self.max_active = max(self.max_active, self.active)
+                self.log.append((time.monotonic(), digest, fault))
+            try:
+                time.sleep(self.hang if fault == "timeout" else self.latency)
+                self._respond(h, body, fault)
+            finally:
+                with self._lock:
+                    self.active -= 1
+
+    def _respond(self, h, body: dict, fault: str | None) -> None:
+        if fault == "drop":
+            h.close_connection = True
+            h.connection.shutdown(2)  # both directions: the client sees the connection die
+            return
+        if fault == "timeout":
+            h.close_connection = True
+            return
+        if fault in ("429", "500", "503"):
+            headers = (("Retry-After", f"{self.retry_after:g}"),) if fault == "429" else ()
+            return self._send(h, int(fault), b'{"error": "injected"}', headers)
+        if fault == "malformed":
+            return self._send(h, 200, b'{"choices": [{"message": {"content": "ok"')
+        reply = {"id": "sim", "object": "chat.completion", "model": body.get("model", ""),
+                 "choices": [{"index": 0, "finish_reason": "stop", "message": {
+                     "role": "assistant", "content": answer_text(body, fault)}}]}
+        self._send(h, 200, json.dumps(reply).encode())
+
+    def close(self) -> None:
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--capacity", type=int, default=64)
+    p.add_argument("--latency", type=float, default=0.3, help="s per request")
+    p.add_argument("--fault", action="append", default=[], metavar="NAME=P",
+                   help=f"inject a fault with probability P per request; names: {FAULTS}")
+    args = p.parse_args(argv)
+    faults = {k: float(v) for k, v in (f.split("=", 1) for f in args.fault)}
+    server = ChatServer(capacity=args.capacity, latency=args.latency, faults=faults,
+                        port=args.port)
+    print(f"listening on {server.url}", flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        server.close()
+
+
+if __name__ == "__main__":
+    main()

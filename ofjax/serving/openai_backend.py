@@ -1,0 +1,133 @@
+"""OpenAI-compatible chat completions over HTTP (vLLM, SGLang, Ollama, llama.cpp, Gemini's
+compatibility endpoint): one request per query, images as base64 JPEG data URLs.
+
+The API key is read from an environment variable at request time and sent only in the
+Authorization header: it is not an attribute, not part of ``params()`` (hence never in a cache
+key or a result file) and never in an error message. Errors map onto ``BackendError``: 429, 408
+and 5xx are retryable (429's Retry-After is passed on), other 4xx are not; timeouts, refused or
+dropped connections and unreadable bodies are retryable.
+"""
+from __future__ import annotations
+
+import asyncio
+import base64
+import dataclasses
+import email.utils
+import os
+import time
+
+import httpx
+
+from ofjax.serving.query import BackendError, Query
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenAIConfig:
+    """Attributes:
+      base_url: the server's OpenAI-compatible root, e.g. "http://localhost:8000/v1".
+      model: model name the server knows.
+      api_key_env: environment variable holding the API key ("" or unset: no key sent).
+      temperature, max_tokens: generation parameters (part of the cache key).
+      structured_output: send the query's JSON schema as ``response_format`` (vLLM, llama.cpp
+        and Gemini accept it; turn off for servers that reject it).
+      timeout: s for one HTTP request.
+    """
+
+    base_url: str
+    model: str
+    api_key_env: str = "OPENAI_API_KEY"
+    temperature: float = 0.0
+    max_tokens: int = 512
+    structured_output: bool = True
+    timeout: float = 60.0
+
+
+def retry_after_seconds(value: str | None, now: float | None = None) -> float | None:
+    """Seconds from a Retry-After header (delta-seconds or an HTTP date), None if absent/bad."""
+    if not value:
+        return None
+    try:
+        return max(0.0, float(value))
+    except ValueError:
+        pass
+    try:
+        when = email.utils.parsedate_to_datetime(value).timestamp()
+    except (TypeError, ValueError, IndexError):
+        return None
+    return max(0.0, when - (time.time() if now is None else now))
+
+
+def request_body(cfg: OpenAIConfig, query: Query) -> dict:
+    """The chat-completions JSON body for one query."""
+    content = [{"type": "text", "text": query.prompt}]
+    for jpeg in query.images:
+        url = "data:image/jpeg;base64," + base64.b64encode(jpeg).decode("ascii")
+        content.append({"type": "image_url", "image_url": {"url": url}})
+    body = {"model": cfg.model, "messages": [{"role": "user", "content": content}],
+            "temperature": cfg.temperature, "max_tokens": cfg.max_tokens}
+    if cfg.structured_output and query.schema is not None:
+        body["response_format"] = {"type": "json_schema", "json_schema": {
+            "name": f"{query.kind}_answer", "schema": query.schema}}
+    return body
+
+
+class OpenAIBackend:
+    """``ofjax.serving.query.Backend`` over an OpenAI-compatible server (one request a query;
+    the server batches continuously, so ``max_batch`` is 1 and the queue caps concurrency)."""
+
+    name = "openai"
+    max_batch = 1
+
+    def __init__(self, cfg: OpenAIConfig, transport: httpx.AsyncBaseTransport | None = None):
+        self.cfg = cfg
+        self.model = cfg.model
+        self._transport = transport
+        self._clients: dict = {}  # one client per event loop (httpx clients are loop-bound)
+
+    def params(self) -> dict:
+        return {"temperature": self.cfg.temperature, "max_tokens": self.cfg.max_tokens,
+                "structured_output": self.cfg.structured_output}
+
+    def _client(self) -> httpx.AsyncClient:
+        loop = asyncio.get_running_loop()
+        client = self._clients.get(loop)
+        if client is None:
+            limits = httpx.Limits(max_connections=None, max_keepalive_connections=256)
+            client = httpx.AsyncClient(base_url=self.cfg.base_url.rstrip("/") + "/",
+                                       timeout=self.cfg.timeout, limits=limits,
+                                       transport=self._transport)
+            self._clients[loop] = client
+        return client
+
+    def _headers(self) -> dict:
+        key = os.environ.get(self.cfg.api_key_env, "") if self.cfg.api_key_env else ""
+        return {"Authorization": f"Bearer {key}"} if key else {}
+
+    async def complete(self, queries: list[Query]) -> list[str]:
+        if len(queries) != 1:
+            raise ValueError(f"OpenAIBackend takes one query per call, got {len(queries)}")
+        try:
+            resp = await self._client().post("chat/completions", headers=self._headers(),
+                                             json=request_body(self.cfg, queries[0]))
+        except httpx.TimeoutException as err:
+            raise BackendError("timeout", retryable=True, detail=type(err).__name__) from None
+        except httpx.TransportError as err:  # refused, reset, dropped mid-response
+            raise BackendError("connection", retryable=True, detail=type(err).__name__) from None
+        if resp.status_code != 200:
+            code = resp.status_code
+            retryable = code in (408, 429) or code >= 500
+            raise BackendError(f"http_{code}", retryable=retryable,
+                               retry_after=retry_after_seconds(resp.headers.get("retry-after")))
+        try:
+            text = resp.json()["choices"][0]["message"]["content"]
+        except (ValueError, KeyError, IndexError, TypeError):
+            raise BackendError("bad_response", retryable=True,
+                               detail=f"unreadable body of {len(resp.content)} bytes") from None
+        if not isinstance(text, str):
+            raise BackendError("bad_response", retryable=True, detail="content is not text")
+        return [text]
+
+    async def aclose(self) -> None:
+        for client in self._clients.values():
+            await client.aclose()
+        self._clients.clear()

@@ -1,0 +1,221 @@
+"""The VLM queue and the OpenAI-compatible backend against a real loopback HTTP server."""
+import json
+import multiprocessing
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from experiments.chat_server import (FAULTS, ChatServer, expected_frontier_answer,
+                                     expected_presence)
+from ofjax.serving.cache import AnswerCache, cache_key
+from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig, retry_after_seconds
+from ofjax.serving.query import BackendError, Query
+from ofjax.serving.queue import QueueConfig, VLMQueue
+
+LABELS = ["A", "B", "C"]
+SCHEMA = {"type": "object", "required": LABELS,
+          "properties": {k: {"type": "object", "required": ["probability"],
+                             "properties": {"probability": {"type": "number"}}} for k in LABELS}}
+FAST = dict(backoff_base=0.02, backoff_cap=0.2)
+
+
+def _images(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return [cv2.imencode(".jpg", rng.integers(0, 256, (12, 16, 3), np.uint8))[1].tobytes()
+            for _ in range(n)]
+
+
+def _frontier_queries(n, seed=0, schema=SCHEMA):
+    prompt = "Assume the labeled frontiers A, B, C represent possible places to go."
+    return [Query(prompt, (im,), schema) for im in _images(n, seed)]
+
+
+def _probs(text):
+    return {k: v["probability"] for k, v in json.loads(text).items()}
+
+
+def _queue(server, cache=None, timeout=2.0, **cfg):
+    backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm", timeout=timeout))
+    return VLMQueue(backend, QueueConfig(**{**FAST, "timeout": timeout, **cfg}), cache,
+                    prompt_set="paper@v1")
+
+
+def test_answers_are_the_servers_and_the_key_is_sent_not_kept(monkeypatch):
+    monkeypatch.setenv("OFJAX_TEST_KEY", "s3cret")
+    queries = _frontier_queries(6) + [Query("Is a plant in view?", (im,), None, "presence")
+                                      for im in _images(2, seed=1)]
+    with ChatServer(api_key="s3cret") as server:
+        backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm", api_key_env="OFJAX_TEST_KEY"))
+        with VLMQueue(backend, QueueConfig(**FAST)) as q:
+            results = [f.result(timeout=10) for f in q.submit_many(queries)]
+            assert "s3cret" not in json.dumps(backend.params()) + q.key(queries[0])
+    for query, r in zip(queries[:6], results[:6]):
+        assert r.ok and r.attempts == 1
+        assert _probs(r.text) == expected_frontier_answer(list(query.images), LABELS)
+    for query, r in zip(queries[6:], results[6:]):
+        assert json.loads(r.text)[0]["probability"] == expected_presence(list(query.images))
+    # Without the key the server refuses (401): not retryable, so one call and a reason.
+    with ChatServer(api_key="s3cret") as server, _queue(server) as q:
+        r = q.submit(queries[0]).result(timeout=10)
+    assert not r.ok and r.reason == "http_401" and r.attempts == 1
+
+
+def test_every_fault_at_once_no_lost_query_bounded_retries():
+    faults = {name: 0.05 for name in FAULTS}  # 45% of all requests hit some fault
+    queries = _frontier_queries(150, seed=2)
+    with ChatServer(capacity=16, latency=0.01, faults=faults, hang=1.0) as server:
+        with _queue(server, timeout=0.4, max_concurrency=24, max_attempts=10) as q:
+            futures = q.submit_many(queries)
+            results = [f.result(timeout=60) for f in futures]
+            m = q.metrics()
+        assert server.max_active <= 16
+        assert {f for _, _, f in server.log} >= set(FAULTS)  # every fault was injected
+    assert len(results) == len(queries) and m["answered"] + m["failed"] == len(queries)
+    assert m["calls"] <= 10 * len(queries) and m["retries"] > 0
+    for query, r in zip(queries, results):
+        assert r.attempts <= 10
+        if not r.ok:  # only after every attempt failed in a retryable way
+            assert r.attempts == 10 and r.reason in ("http_429", "http_500", "http_503",
+                                                     "timeout", "connection", "bad_response")
+            continue
+        expected = expected_frontier_answer(list(query.images), LABELS)
+        try:
+            got = _probs(r.text)
+        except ValueError:
+            continue  # a truncated answer: the parser's business
+        if set(got) == set(LABELS) and all(0 <= p <= 1 for p in got.values()):
+            assert got == expected  # every clean answer is the server's
+    assert sum(r.ok for r in results) >= 0.98 * len(results)
+
+
+def test_retry_after_is_honoured():
+    with ChatServer(faults={"429": 1.0}, retry_after=0.4) as server:
+        with _queue(server, max_attempts=3) as q:
+            r = q.submit(_frontier_queries(1)[0]).result(timeout=10)
+        times = [t for t, _, _ in server.log]
+    assert not r.ok and r.reason == "http_429" and r.attempts == 3
+    assert all(b - a >= 0.38 for a, b in zip(times, times[1:])), np.diff(times)
+
+
+def test_timeout_is_retried_then_answered():
+    query = _frontier_queries(1, seed=3)[0]
+    with ChatServer(hang=2.0) as server:
+        server.faults = {"timeout": 1.0}
+        with _queue(server, timeout=0.3) as q:
+            future = q.submit(query)
+            time.sleep(0.5)  # the first call has timed out by now; later calls succeed
+            server.faults = {}
+            r = future.result(timeout=10)
+    assert r.ok and r.attempts >= 2
+    assert _probs(r.text) == expected_frontier_answer(list(query.images), LABELS)
+
+
+def test_unreachable_server_fails_every_query_with_a_reason():
+    with ChatServer() as server:
+        url = server.url
+    backend = OpenAIBackend(OpenAIConfig(url, "sim-vlm", timeout=0.5))
+    with VLMQueue(backend, QueueConfig(max_attempts=2, **FAST)) as q:
+        results = [f.result(timeout=10) for f in q.submit_many(_frontier_queries(5))]
+    assert all(r.reason == "connection" and r.attempts == 2 for r in results)
+
+
+def test_concurrency_cap_and_rate_limit():
+    with ChatServer(capacity=64, latency=0.1) as server:
+        with _queue(server, max_concurrency=5) as q:
+            [f.result(timeout=20) for f in q.submit_many(_frontier_queries(20, seed=4))]
+        assert server.max_active == 5
+    with ChatServer(capacity=64) as server:
+        with _queue(server, rate_limit=20.0) as q:
+            t0 = time.monotonic()
+            [f.result(timeout=20) for f in q.submit_many(_frontier_queries(21, seed=5))]
+            elapsed = time.monotonic() - t0
+    assert elapsed >= 0.95  # 21 calls at 20 per second: the last starts after 1 s
+
+
+def test_close_ends_waiting_queries_as_cancelled():
+    with ChatServer(capacity=1, latency=0.3) as server:
+        q = _queue(server, max_concurrency=1)
+        futures = q.submit_many(_frontier_queries(6, seed=6))
+        time.sleep(0.1)
+        q.close()
+    results = [f.result(timeout=5) for f in futures]
+    assert all(r.reason == "cancelled" for r in results[1:])
+    with pytest.raises(RuntimeError):
+        q.submit(_frontier_queries(1)[0])
+
+
+def test_cache_replays_a_run_without_calling_the_server(tmp_path):
+    queries = _frontier_queries(12, seed=7)
+    with ChatServer() as server:
+        with _queue(server, AnswerCache(tmp_path)) as q:
+            first = [f.result(timeout=10).text for f in q.submit_many(queries)]
+        calls = len(server.log)
+        with _queue(server, AnswerCache(tmp_path)) as q:
+            again = [f.result(timeout=10) for f in q.submit_many(queries)]
+            assert q.metrics()["cache_hits"] == 12
+        assert len(server.log) == calls == 12
+    assert [r.text for r in again] == first and all(r.cached and r.attempts == 0 for r in again)
+
+
+def test_cache_key_covers_backend_model_params_prompt_set_and_image():
+    query = _frontier_queries(1)[0]
+    other = Query(query.prompt, _images(1, seed=9), query.schema)
+
+    def key(q=query, prompt_set="paper@v1", url="http://x/v1", **cfg):
+        b = OpenAIBackend(OpenAIConfig(url, **{"model": "m", **cfg}))
+        return cache_key(b.name, b.model, b.params(), prompt_set, q)
+
+    keys = {key(), key(prompt_set="paper@v2"), key(model="m2"), key(temperature=0.7),
+            key(q=other), key(q=Query(query.prompt, query.images, None))}
+    assert len(keys) == 6
+    assert key(url="http://y/v1") == key()  # the same model elsewhere answers the same
+
+
+def test_corrupt_cache_entries_are_detected_not_trusted(tmp_path):
+    cache = AnswerCache(tmp_path)
+    keys = [f"{i:02x}" + "0" * 62 for i in range(4)]
+    for k in keys:
+        cache.put(k, f"answer {k[:2]}")
+    cache.path(keys[0]).write_text("{not json")
+    entry = json.loads(cache.path(keys[1]).read_text())
+    cache.path(keys[1]).write_text(json.dumps(entry | {"text": "tampered"}))
+    cache.path(keys[2]).write_text(json.dumps(entry))  # an entry of another key
+    assert [cache.get(k) for k in keys] == [None, None, None, "answer 03"]
+    assert cache.stats.corrupt == 3 and cache.stats.hits == 1
+    cache.put(keys[0], "fresh")
+    assert cache.get(keys[0]) == "fresh"
+
+
+def _write_many(root, worker):
+    cache = AnswerCache(root)
+    for i in range(200):
+        cache.put(f"{i % 20:02x}" + "a" * 62, f"answer {i % 20}")  # 20 keys, many writers
+        cache.put(f"{worker:02x}{i:04x}" + "b" * 58, "mine")
+
+
+def test_cache_is_safe_under_concurrent_writer_processes(tmp_path):
+    ctx = multiprocessing.get_context("spawn")
+    procs = [ctx.Process(target=_write_many, args=(str(tmp_path), w)) for w in range(3)]
+    for p in procs:
+        p.start()
+    cache = AnswerCache(tmp_path)
+    seen = []
+    while any(p.is_alive() for p in procs):  # read while they write: never a torn entry
+        seen += [cache.get(f"{i:02x}" + "a" * 62) for i in range(20)]
+    for p in procs:
+        p.join()
+        assert p.exitcode == 0
+    assert all(s is None or s.startswith("answer ") for s in seen) and cache.stats.corrupt == 0
+    assert [cache.get(f"{i:02x}" + "a" * 62) for i in range(20)] == [f"answer {i}"
+                                                                     for i in range(20)]
+    assert not list(tmp_path.glob("*/.*.tmp"))  # no temporary file left behind
+
+
+def test_retry_after_header_forms():
+    assert retry_after_seconds("2") == 2.0 and retry_after_seconds("0.5") == 0.5
+    assert retry_after_seconds(None) is None and retry_after_seconds("soon") is None
+    assert retry_after_seconds("Wed, 21 Oct 2015 07:28:10 GMT", now=1445412480.0) == 10.0
+    err = BackendError("http_429", retryable=True, retry_after=1.0)
+    assert err.retryable and err.reason == "http_429"
