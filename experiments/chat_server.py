@@ -22,14 +22,16 @@ run is reproducible whatever the order in which concurrent requests arrive:
 from __future__ import annotations
 
 import argparse
+import asyncio
 import base64
 import collections
 import hashlib
-import http.server
 import json
 import re
 import threading
 import time
+
+from aiohttp import web
 
 FAULTS = ("429", "500", "503", "timeout", "drop", "malformed", "truncated", "wrong_labels",
           "out_of_range")
@@ -86,13 +88,15 @@ def answer_text(body: dict, fault: str | None) -> str:
 
 
 class ChatServer:
-    """The server, on a background thread; use as a context manager or call ``close``.
+    """The server (aiohttp, on its own event loop in a background thread); use as a context
+    manager or call ``close``. One event loop serves every connection, so thousands of
+    requests in flight cost no threads and the latency each one sees is the configured one.
 
     Args:
       capacity: requests served at once.  latency: s per request.
-      faults: {fault name: probability per request}.
+      faults: {fault name: probability per request}; may be changed while serving.
       retry_after: the Retry-After value sent with 429s (s).
-      hang: s a "timeout" fault holds the request before answering nothing.
+      hang: s a "timeout" fault holds the request before dropping it unanswered.
       api_key: if set, requests without "Authorization: Bearer <api_key>" get 401.
       port: 0 picks a free port.
     """
@@ -105,33 +109,29 @@ class ChatServer:
             raise ValueError(f"unknown faults {sorted(unknown)}; known: {FAULTS}")
         self.capacity, self.latency, self.faults = capacity, latency, dict(faults or {})
         self.retry_after, self.hang, self.api_key = retry_after, hang, api_key
-        self._slots = threading.BoundedSemaphore(capacity)
-        self._lock = threading.Lock()
         self.seen = collections.Counter()  # request body digest -> times seen
         self.log: list[tuple[float, str, str | None]] = []  # (time, body digest, fault)
         self.active = self.max_active = 0
-        server = self
-
-        class Handler(http.server.BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"
-
-            def log_message(self, *args):  # keep test output clean
-                pass
-
-            def do_POST(self):  # noqa: N802 - http.server's naming
-                server._handle(self)
-
-        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", port), Handler)
-        self.httpd.daemon_threads = True
-        self.httpd.request_queue_size = 1024
-        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
-        self._thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
         self._thread.start()
+        port = asyncio.run_coroutine_threadsafe(self._start(port), self._loop).result()
+        self.url = f"http://127.0.0.1:{port}/v1"
+
+    async def _start(self, port: int) -> int:
+        self._slots = asyncio.Semaphore(self.capacity)
+        app = web.Application(client_max_size=64 * 2 ** 20)
+        app.router.add_post("/v1/chat/completions", self._handle)
+        app.router.add_post("/chat/completions", self._handle)
+        self._runner = web.AppRunner(app, access_log=None)
+        await self._runner.setup()
+        site = web.TCPSite(self._runner, "127.0.0.1", port, backlog=1024)
+        await site.start()
+        return site._server.sockets[0].getsockname()[1]
 
     def _fault(self, digest: str) -> str | None:
-        with self._lock:
-            n = self.seen[digest]
-            self.seen[digest] += 1
+        n = self.seen[digest]
+        self.seen[digest] += 1
         u = _unit(digest.encode(), str(n).encode())
         for name in FAULTS:  # cumulative probabilities in a fixed order
             u -= self.faults.get(name, 0.0)
@@ -139,60 +139,48 @@ class ChatServer:
                 return name
         return None
 
-    def _send(self, h, code: int, body: bytes, headers=()) -> None:
-        h.send_response(code)
-        for k, v in (("Content-Type", "application/json"),
-                     ("Content-Length", str(len(body))), *headers):
-            h.send_header(k, v)
-        h.end_headers()
-        h.wfile.write(body)
-
-    def _handle(self, h) -> None:
-        raw = h.rfile.read(int(h.headers.get("Content-Length", 0)))
-        if self.api_key is not None and h.headers.get("Authorization") != f"Bearer {self.api_key}":
-            return self._send(h, 401, b'{"error": "bad key"}')
-        if not h.path.rstrip("/").endswith("/chat/completions"):
-            return self._send(h, 404, b'{"error": "not found"}')
+    async def _handle(self, request):
+        raw = await request.read()
+        if self.api_key is not None and \
+                request.headers.get("Authorization") != f"Bearer {self.api_key}":
+            return web.json_response({"error": "bad key"}, status=401)
         try:
             body = json.loads(raw)
             request_parts(body)
         except (ValueError, KeyError, IndexError, TypeError, AttributeError):
-            return self._send(h, 400, b'{"error": "bad request"}')
+            return web.json_response({"error": "bad request"}, status=400)
         digest = hashlib.sha256(raw).hexdigest()
         fault = self._fault(digest)
-        with self._slots:
-            with self._lock:
-                self.active += 1
-                self.max_active = max(self.max_active, self.active)
-                self.log.append((time.monotonic(), digest, fault))
+        async with self._slots:
+            self.active += 1
+            self.max_active = max(self.max_active, self.active)
+            self.log.append((time.monotonic(), digest, fault))
             try:
-                time.sleep(self.hang if fault == "timeout" else self.latency)
-                self._respond(h, body, fault)
+                await asyncio.sleep(self.hang if fault == "timeout" else self.latency)
+                return self._respond(request, body, fault)
             finally:
-                with self._lock:
-                    self.active -= 1
+                self.active -= 1
 
-    def _respond(self, h, body: dict, fault: str | None) -> None:
-        if fault == "drop":
-            h.close_connection = True
-            h.connection.shutdown(2)  # both directions: the client sees the connection die
-            return
-        if fault == "timeout":
-            h.close_connection = True
-            return
+    def _respond(self, request, body: dict, fault: str | None):
+        if fault in ("drop", "timeout"):
+            request.transport.close()  # the client sees the connection die unanswered
+            raise web.HTTPInternalServerError()  # never sent: the transport is gone
         if fault in ("429", "500", "503"):
-            headers = (("Retry-After", f"{self.retry_after:g}"),) if fault == "429" else ()
-            return self._send(h, int(fault), b'{"error": "injected"}', headers)
+            headers = {"Retry-After": f"{self.retry_after:g}"} if fault == "429" else None
+            return web.json_response({"error": "injected"}, status=int(fault), headers=headers)
         if fault == "malformed":
-            return self._send(h, 200, b'{"choices": [{"message": {"content": "ok"')
+            return web.Response(body=b'{"choices": [{"message": {"content": "ok"',
+                                content_type="application/json")
         reply = {"id": "sim", "object": "chat.completion", "model": body.get("model", ""),
                  "choices": [{"index": 0, "finish_reason": "stop", "message": {
                      "role": "assistant", "content": answer_text(body, fault)}}]}
-        self._send(h, 200, json.dumps(reply).encode())
+        return web.json_response(reply)
 
     def close(self) -> None:
-        self.httpd.shutdown()
-        self.httpd.server_close()
+        asyncio.run_coroutine_threadsafe(self._runner.cleanup(), self._loop).result()
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=5)
+        self._loop.close()
 
     def __enter__(self):
         return self

@@ -122,7 +122,8 @@ class HFBackend:
     async def complete(self, queries: list[Query]) -> list[str]:
         """Answer texts, one per query, in order, from one greedy batched generation.
 
-        Runs in a worker thread, so the event loop keeps serving other tasks meanwhile.
+        Runs in a worker thread, so the event loop keeps serving other tasks meanwhile; a
+        cancelled call stops generating after the current token.
         Raises ValueError for more than ``max_batch`` queries or an undecodable image, and
         BackendError("hf_error", retryable=False) when preprocessing or generation fails.
         """
@@ -133,15 +134,27 @@ class HFBackend:
         if not queries:
             return []
         images = [[decode_jpeg(b) for b in q.images] for q in queries]
-        return await asyncio.to_thread(self._generate, queries, images)
+        # A thread cannot be killed: on cancellation (e.g. the queue's timeout) the flag makes
+        # generate stop after its current token, or skip the batch if it has not started.
+        cancelled = threading.Event()
+        try:
+            return await asyncio.to_thread(self._generate, queries, images, cancelled)
+        except asyncio.CancelledError:
+            cancelled.set()
+            raise
 
-    def _generate(self, queries: list[Query], images: list[list[np.ndarray]]) -> list[str]:
-        """Blocking: tokenize, generate greedily and decode the new tokens, under the lock."""
+    def _generate(self, queries: list[Query], images: list[list[np.ndarray]],
+                  cancelled: threading.Event) -> list[str]:
+        """Blocking: tokenize, generate greedily and decode the new tokens, under the lock;
+        stops early (returning [], which nobody awaits) once ``cancelled`` is set."""
         with self._lock:
+            if cancelled.is_set():
+                return []
             try:
                 inputs = self._inputs(queries, images)
-                out = self._model.generate(**inputs, max_new_tokens=self.max_new_tokens,
-                                           do_sample=False)
+                out = self._model.generate(
+                    **inputs, max_new_tokens=self.max_new_tokens, do_sample=False,
+                    stopping_criteria=[lambda *_, **__: cancelled.is_set()])
             except Exception as e:  # any model-side failure (OOM, bad template, ...) is ours
                 raise BackendError("hf_error", retryable=False,
                                    detail=f"{type(e).__name__}: {e}") from e

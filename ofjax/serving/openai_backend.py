@@ -13,10 +13,11 @@ import asyncio
 import base64
 import dataclasses
 import email.utils
+import json
 import os
 import time
 
-import httpx
+import aiohttp
 
 from ofjax.serving.query import BackendError, Query
 
@@ -73,31 +74,34 @@ def request_body(cfg: OpenAIConfig, query: Query) -> dict:
 
 class OpenAIBackend:
     """``ofjax.serving.query.Backend`` over an OpenAI-compatible server (one request a query;
-    the server batches continuously, so ``max_batch`` is 1 and the queue caps concurrency)."""
+    the server batches continuously, so ``max_batch`` is 1 and the queue caps concurrency).
+
+    aiohttp, not httpx: httpx's connection pool scans every connection for every request, which
+    at 64 requests in flight cost ~30 ms of CPU a query here, more than the work itself.
+    """
 
     name = "openai"
     max_batch = 1
 
-    def __init__(self, cfg: OpenAIConfig, transport: httpx.AsyncBaseTransport | None = None):
+    def __init__(self, cfg: OpenAIConfig):
         self.cfg = cfg
         self.model = cfg.model
-        self._transport = transport
-        self._clients: dict = {}  # one client per event loop (httpx clients are loop-bound)
+        self._url = cfg.base_url.rstrip("/") + "/chat/completions"
+        self._sessions: dict = {}  # one session per event loop (sessions are loop-bound)
 
     def params(self) -> dict:
         return {"temperature": self.cfg.temperature, "max_tokens": self.cfg.max_tokens,
                 "structured_output": self.cfg.structured_output}
 
-    def _client(self) -> httpx.AsyncClient:
+    def _session(self) -> aiohttp.ClientSession:
         loop = asyncio.get_running_loop()
-        client = self._clients.get(loop)
-        if client is None:
-            limits = httpx.Limits(max_connections=None, max_keepalive_connections=256)
-            client = httpx.AsyncClient(base_url=self.cfg.base_url.rstrip("/") + "/",
-                                       timeout=self.cfg.timeout, limits=limits,
-                                       transport=self._transport)
-            self._clients[loop] = client
-        return client
+        session = self._sessions.get(loop)
+        if session is None or session.closed:
+            session = aiohttp.ClientSession(
+                connector=aiohttp.TCPConnector(limit=0),  # the queue caps concurrency
+                timeout=aiohttp.ClientTimeout(total=self.cfg.timeout))
+            self._sessions[loop] = session
+        return session
 
     def _headers(self) -> dict:
         key = os.environ.get(self.cfg.api_key_env, "") if self.cfg.api_key_env else ""
@@ -107,27 +111,27 @@ class OpenAIBackend:
         if len(queries) != 1:
             raise ValueError(f"OpenAIBackend takes one query per call, got {len(queries)}")
         try:
-            resp = await self._client().post("chat/completions", headers=self._headers(),
-                                             json=request_body(self.cfg, queries[0]))
-        except httpx.TimeoutException as err:
+            async with self._session().post(self._url, headers=self._headers(),
+                                            json=request_body(self.cfg, queries[0])) as resp:
+                status, retry_after = resp.status, resp.headers.get("Retry-After")
+                raw = await resp.read()
+        except (asyncio.TimeoutError, TimeoutError) as err:
             raise BackendError("timeout", retryable=True, detail=type(err).__name__) from None
-        except httpx.TransportError as err:  # refused, reset, dropped mid-response
+        except aiohttp.ClientError as err:  # refused, reset, dropped mid-response
             raise BackendError("connection", retryable=True, detail=type(err).__name__) from None
-        if resp.status_code != 200:
-            code = resp.status_code
-            retryable = code in (408, 429) or code >= 500
-            raise BackendError(f"http_{code}", retryable=retryable,
-                               retry_after=retry_after_seconds(resp.headers.get("retry-after")))
+        if status != 200:
+            raise BackendError(f"http_{status}", retryable=status in (408, 429) or status >= 500,
+                               retry_after=retry_after_seconds(retry_after))
         try:
-            text = resp.json()["choices"][0]["message"]["content"]
+            text = json.loads(raw)["choices"][0]["message"]["content"]
         except (ValueError, KeyError, IndexError, TypeError):
             raise BackendError("bad_response", retryable=True,
-                               detail=f"unreadable body of {len(resp.content)} bytes") from None
+                               detail=f"unreadable body of {len(raw)} bytes") from None
         if not isinstance(text, str):
             raise BackendError("bad_response", retryable=True, detail="content is not text")
         return [text]
 
     async def aclose(self) -> None:
-        for client in self._clients.values():
-            await client.aclose()
-        self._clients.clear()
+        for session in self._sessions.values():
+            await session.close()
+        self._sessions.clear()
