@@ -1,219 +1,182 @@
-"""The paper's two VLM prompts (the default prompt set) and tolerant parsing of the replies.
+"""Prompt sets: the VLM prompt templates as versioned data (``ofjax/prompt_sets/*.json``).
 
-Templates are ``str.format`` strings, verbatim from the paper's appendix (its ``{{ }}`` are the
-format escapes for literal braces). Replies from small or chatty models come wrapped in code
-fences, as a dict instead of a one-dict list, with bare numbers, with single quotes or trailing
-commas, or not at all; the parsers accept all of these. Labels the VLM omits get 0.5 (as the
-public OpenFrontier code does); probabilities are clamped to [0, 1].
+A prompt set holds the frontier-probability (set-of-marks) template, which takes {labels} and
+{target_object}, the target-presence template, which takes {target_object}, and optionally a
+history add-on for queries that carry recent keyframes as extra images. Templates are
+``str.format`` strings, so literal braces are doubled (the paper's ``{{"A": ...}}``). A frontier
+template with a history add-on marks where the add-on goes with {history}; it is filled with ""
+when no history images are attached, so ``paper_history`` without history is the paper's prompt.
+
+Every result records the set's ``id`` ("name@vN"): bump ``version`` whenever a template's text
+changes. Sets shipped: ``paper`` (the default, verbatim from the paper's appendix),
+``paper_history`` (plus the appendix's history add-on) and the study variants ``no_reasons``,
+``numeric_only`` and ``rephrased``. Answers are parsed by ``ofjax.answers``.
+
+A data file is a JSON object with keys name, version (int >= 1), description, frontier, presence
+and optionally history; a template is a string or a list of lines (joined with newlines).
 """
 from __future__ import annotations
 
-import ast
 import dataclasses
+import functools
+import importlib.resources
 import json
-import math
 import re
+import string
+from collections.abc import Sequence
 
-FRONTIER_PROMPT = """\
-Assume the labeled frontiers {labels} represent possible places to go.
-Each frontier is a detected boundary between explored and unexplored space.
+_PROMPT_DIR = "prompt_sets"
+_NAME = re.compile(r"[a-z0-9_]+")
+# Placeholders each template may use, and those it must use.
+_ALLOWED = {"frontier": {"labels", "target_object", "history"},
+            "presence": {"target_object"},
+            "history": set()}
+_REQUIRED = {"frontier": {"labels", "target_object"}, "presence": {"target_object"},
+             "history": set()}
+_KEYS = {"name", "version", "description", "frontier", "presence", "history"}
 
-Estimate the probability that each frontier leads to (or is already around) a
-{target_object} when moving towards it and continuing exploration.
-Unseen labels should have a probability of 0.5.
 
-Consider long-term navigation potential, not only immediate visibility.
-Some frontiers may lead to larger unexplored regions.
-Use the local neighborhood context around each frontier.
+def _placeholders(template: str, field: str, set_name: str) -> set[str]:
+    """Names of the {placeholders} in a template ("labels" for "{labels!r:>5}")."""
+    try:
+        parsed = list(string.Formatter().parse(template))
+    except ValueError as e:  # a lone "{" or "}"
+        raise ValueError(f"prompt set {set_name!r}: {field} template: {e} "
+                         "(literal braces must be doubled)") from None
+    return {re.split(r"[.\[]", name, maxsplit=1)[0] for _, name, _, _ in parsed
+            if name is not None}
 
-Return only a JSON list with one dictionary.
-Each key is a frontier label; each value is a list:
-(1) a probability in [0,1], and
-(2) a short explanation.
 
-Format:
-{{"A": [0.3, "reason"], "B": [0.2, "reason"], ...}}"""
-
-PRESENCE_PROMPT = """\
-Based on this image, estimate the probability that a
-{target_object} is in the camera field of view,
-within five meters, and reachable.
-
-If the object is reflected in a mirror, behind glass,
-barely visible, heavily occluded, or unreachable,
-it should be considered absent.
-
-Probabilities should be close to 0 (absent) or 1 (present).
-Add one sentence of reasoning.
-
-Return a JSON list with one dictionary.
-
-Format:
-{{"probability": 0.9, "reason": "reason"}}"""
-
-UNSEEN_PROB = 0.5  # probability of a label the VLM leaves out
-_PROB_KEYS = ("probability", "prob", "p", "score", "value")
-_FENCE = re.compile(r"```[a-zA-Z]*")
-_LABEL_KEY = re.compile(r"^(?:frontier|label|marker)?\s*([A-Za-z])$", re.IGNORECASE)
-_NUMBER = r"(-?\d+(?:\.\d+)?|-?\.\d+)\s*(%?)"
+def _check_template(template, field: str, set_name: str) -> None:
+    """Raises ValueError unless ``template`` is a string using only allowed placeholders and
+    every required one."""
+    if not isinstance(template, str):
+        raise ValueError(f"prompt set {set_name!r}: {field} must be a string, "
+                         f"got {type(template).__name__}")
+    used = _placeholders(template, field, set_name)
+    unknown = used - _ALLOWED[field]
+    if unknown:
+        names = ", ".join("{" + n + "}" for n in sorted(unknown))
+        raise ValueError(f"prompt set {set_name!r}: {field} template has unknown "
+                         f"placeholder(s) {names}; allowed: {sorted(_ALLOWED[field])}")
+    absent = _REQUIRED[field] - used
+    if absent:
+        names = ", ".join("{" + n + "}" for n in sorted(absent))
+        raise ValueError(f"prompt set {set_name!r}: {field} template lacks {names}")
 
 
 @dataclasses.dataclass(frozen=True)
 class PromptSet:
-    """Prompt templates: ``frontier`` takes {labels} and {target_object}, ``presence`` takes
-    {target_object}."""
+    """A named, versioned pair of prompt templates (plus an optional history add-on).
 
-    frontier: str = FRONTIER_PROMPT
-    presence: str = PRESENCE_PROMPT
+    Attributes:
+      name: short identifier, e.g. "paper".
+      version: int >= 1, bumped whenever a template changes.
+      frontier: set-of-marks template with {labels} and {target_object} (and {history} where
+        the set has a history add-on).
+      presence: target-presence template with {target_object}.
+      history: add-on paragraph placed at {history} when history images are attached, or None.
+      description: what the set is for.
+    """
+
+    name: str
+    version: int
+    frontier: str
+    presence: str
+    history: str | None = None
+    description: str = ""
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not _NAME.fullmatch(self.name):
+            raise ValueError(f"prompt set name must match [a-z0-9_]+, got {self.name!r}")
+        if isinstance(self.version, bool) or not isinstance(self.version, int) \
+                or self.version < 1:
+            raise ValueError(f"prompt set {self.name!r}: version must be an int >= 1, "
+                             f"got {self.version!r}")
+        _check_template(self.frontier, "frontier", self.name)
+        _check_template(self.presence, "presence", self.name)
+        if self.history is not None:
+            _check_template(self.history, "history", self.name)
+            if "history" not in _placeholders(self.frontier, "frontier", self.name):
+                raise ValueError(f"prompt set {self.name!r} has a history add-on but its "
+                                 "frontier template has no {history} to place it")
+
+    @property
+    def id(self) -> str:
+        """"name@vN", recorded with every result."""
+        return f"{self.name}@v{self.version}"
 
 
-DEFAULT_PROMPTS = PromptSet()
+def _text(value, field: str, set_name: str):
+    """A template from a data file: a string, or a list of lines joined with newlines."""
+    if isinstance(value, list) and all(isinstance(line, str) for line in value):
+        return "\n".join(value)
+    if isinstance(value, str) or value is None:
+        return value
+    raise ValueError(f"prompt set {set_name!r}: {field} must be a string or a list of strings")
 
 
-def frontier_prompt(labels, target: str, prompts: PromptSet = DEFAULT_PROMPTS) -> str:
-    """Set-of-marks prompt for the labels (e.g. ['A', 'B'] -> "A, B") and a target."""
-    return prompts.frontier.format(labels=", ".join(labels), target_object=target)
+def prompt_set_from_dict(data: dict) -> PromptSet:
+    """A PromptSet from the parsed JSON of a data file (see the module docstring)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"a prompt set must be a JSON object, got {type(data).__name__}")
+    name = data.get("name", "?")
+    unknown, absent = set(data) - _KEYS, {"name", "version", "frontier", "presence"} - set(data)
+    if unknown or absent:
+        raise ValueError(f"prompt set {name!r}: unknown keys {sorted(unknown)}, "
+                         f"missing keys {sorted(absent)}")
+    return PromptSet(name=name, version=data["version"],
+                     frontier=_text(data["frontier"], "frontier", name),
+                     presence=_text(data["presence"], "presence", name),
+                     history=_text(data.get("history"), "history", name),
+                     description=data.get("description", ""))
+
+
+def available_prompt_sets() -> tuple[str, ...]:
+    """Names of the shipped prompt sets, sorted."""
+    folder = importlib.resources.files("ofjax") / _PROMPT_DIR
+    return tuple(sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json")))
+
+
+@functools.cache
+def load_prompt_set(name: str) -> PromptSet:
+    """The shipped prompt set ``name`` (one of ``available_prompt_sets()``), validated."""
+    if name not in available_prompt_sets():
+        raise ValueError(f"unknown prompt set {name!r}; available: {available_prompt_sets()}")
+    path = importlib.resources.files("ofjax") / _PROMPT_DIR / f"{name}.json"
+    prompts = prompt_set_from_dict(json.loads(path.read_text(encoding="utf-8")))
+    if prompts.name != name:
+        raise ValueError(f"{path} holds prompt set {prompts.name!r}, not {name!r}")
+    return prompts
+
+
+DEFAULT_PROMPTS = load_prompt_set("paper")
+
+
+def frontier_prompt(labels: Sequence[str], target: str, prompts: PromptSet = DEFAULT_PROMPTS,
+                    history: int = 0) -> str:
+    """Set-of-marks prompt for the labels (['A', 'B'] -> "A, B") and a target.
+
+    Args:
+      labels: letters of the marks drawn, at least one.
+      target: goal text, e.g. "plant in the bathroom".
+      prompts: the prompt set.
+      history: number of history images attached to the query; > 0 adds the set's history
+        add-on (a set without one raises ValueError).
+    """
+    labels = list(labels)
+    if not labels or not all(isinstance(label, str) and label for label in labels):
+        raise ValueError(f"labels must be non-empty strings, at least one; got {labels!r}")
+    if history < 0:
+        raise ValueError(f"history must be >= 0, got {history}")
+    if history and prompts.history is None:
+        raise ValueError(f"prompt set {prompts.id} has no history add-on (use e.g. "
+                         "paper_history)")
+    addon = prompts.history.strip() + "\n\n" if history else ""
+    fields = {"labels": ", ".join(labels), "target_object": target, "history": addon}
+    return prompts.frontier.format(**fields)
 
 
 def presence_prompt(target: str, prompts: PromptSet = DEFAULT_PROMPTS) -> str:
     """Target presence verification prompt."""
     return prompts.presence.format(target_object=target)
-
-
-def _json_values(text: str):
-    """Every JSON-like dict or list found in the text, outermost first, in order."""
-    text = _FENCE.sub("", text)
-    decoder = json.JSONDecoder()
-    found, i = [], 0
-    while i < len(text):
-        if text[i] not in "[{":
-            i += 1
-            continue
-        value, end = _decode_at(decoder, text, i)
-        if value is None:
-            i += 1
-            continue
-        found.append(value)
-        i = end
-    return found
-
-
-def _decode_at(decoder, text: str, i: int):
-    """(value, end) of a JSON (or Python-literal) value starting at text[i], else (None, i)."""
-    try:
-        return decoder.raw_decode(text, i)
-    except ValueError:
-        pass
-    end = _matching_bracket(text, i)
-    if end is None:
-        return None, i
-    chunk = text[i:end + 1]
-    # Python literals cover single quotes and trailing commas; JSON's null/true/false map over.
-    chunk = re.sub(r"\bnull\b", "None", re.sub(r"\btrue\b", "True", re.sub(r"\bfalse\b",
-                                                                             "False", chunk)))
-    try:
-        value = ast.literal_eval(chunk)
-    except (ValueError, TypeError, SyntaxError, MemoryError, RecursionError):
-        return None, i
-    return (value, end + 1) if isinstance(value, (dict, list, tuple)) else (None, i)
-
-
-def _matching_bracket(text: str, i: int):
-    """Index of the bracket closing text[i] (quotes respected), or None."""
-    depth, quote = 0, None
-    for j in range(i, len(text)):
-        c = text[j]
-        if quote:
-            if c == quote and text[j - 1] != "\\":
-                quote = None
-        elif c in "\"'":
-            quote = c
-        elif c in "[{(":
-            depth += 1
-        elif c in "]})":
-            depth -= 1
-            if depth == 0:
-                return j
-    return None
-
-
-def _as_prob(value):
-    """A probability in [0, 1] from a number, numeric string, [p, reason] or {"probability": p};
-    None when there is none."""
-    if isinstance(value, dict):
-        for key in _PROB_KEYS:
-            for k, v in value.items():
-                if str(k).strip().lower() == key:
-                    return _as_prob(v)
-        return None
-    if isinstance(value, (list, tuple)):
-        return _as_prob(value[0]) if value else None
-    if isinstance(value, bool):
-        return float(value)
-    if isinstance(value, (int, float)):
-        p = float(value)
-    elif isinstance(value, str):
-        m = re.fullmatch(r"\s*" + _NUMBER + r"\s*", value)
-        if not m:
-            return None
-        p = float(m.group(1)) / (100.0 if m.group(2) else 1.0)
-    else:
-        return None
-    return None if math.isnan(p) else min(1.0, max(0.0, p))
-
-
-def _label_dict(values):
-    """The first dict (possibly inside a list) whose keys look like single-letter labels."""
-    for value in values:
-        dicts = [value] if isinstance(value, dict) else [v for v in value if isinstance(v, dict)]
-        merged = {}
-        for d in dicts:
-            for k, v in d.items():
-                m = _LABEL_KEY.match(str(k).strip())
-                if m:
-                    merged.setdefault(m.group(1).upper(), v)
-        if merged:
-            return merged
-    return {}
-
-
-def parse_frontier_probs(text: str, labels):
-    """Per-label probabilities from a frontier-prompt reply.
-
-    Args:
-      text: the VLM's reply.
-      labels: the labels asked about, e.g. ['A', 'B', 'C'].
-    Returns:
-      (probs, ok): probs maps every label to a probability in [0, 1] (0.5 where the reply has
-      none); ok is False when no requested label could be read at all (garbage reply).
-    """
-    found = _label_dict(_json_values(text))
-    if not found:
-        # No JSON: salvage lines like `A: 0.3` or `"B": [0.2, ...`.
-        pattern = r"\b([A-Za-z])\b[\"']?\s*[:=]\s*[\[\(]?\s*" + _NUMBER
-        for m in re.finditer(pattern, _FENCE.sub("", text)):
-            found.setdefault(m.group(1).upper(), m.group(2) + m.group(3))
-    probs, ok = {}, False
-    for label in labels:
-        p = _as_prob(found.get(str(label).upper()))
-        ok |= p is not None
-        probs[label] = UNSEEN_PROB if p is None else p
-    return probs, ok
-
-
-def parse_presence(text: str) -> float:
-    """Target presence probability in [0, 1] from a presence-prompt reply; 0.0 (absent) when the
-    reply holds none, so that a garbled reply never ends an episode."""
-    for value in _json_values(text):
-        items = value if isinstance(value, (list, tuple)) else [value]
-        for item in items:
-            p = _as_prob(item) if isinstance(item, dict) else None
-            if p is not None:
-                return p
-        p = _as_prob(value)
-        if p is not None:
-            return p
-    m = re.search(r"probability[\"']?\s*[:=]?\s*" + _NUMBER, text, re.IGNORECASE)
-    if m:
-        return _as_prob(m.group(1) + m.group(2))
-    return _as_prob(text.strip().strip("`")) or 0.0
