@@ -65,7 +65,24 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="runs/default")
     run.add_argument("--vlm", default="oracle",
                      help=f"simulated VLM: one of {', '.join(VLM_KINDS)}, or several "
-                          "comma-separated to run the same episodes under each side by side")
+                          "comma-separated to run the same episodes under each side by side; "
+                          "or a real one: openai (--vlm-url, --vlm-model) or hf (--vlm-model "
+                          "PATH, a local transformers model)")
+    run.add_argument("--vlm-url", default="",
+                     help="OpenAI-compatible server root, e.g. http://localhost:8000/v1 (vLLM, "
+                          "SGLang, Ollama, llama.cpp); the API key comes from $OPENAI_API_KEY")
+    run.add_argument("--vlm-model", default="", help="model name (openai) or directory (hf)")
+    run.add_argument("--vlm-mode", default="lockstep", choices=("lockstep", "overlapped"),
+                     help="lockstep: each step waits for its answers (reproducible); "
+                          "overlapped: episodes go on and merge answers when they arrive")
+    run.add_argument("--prompt-set", default="paper",
+                     help="prompt set (ofjax/prompt_sets/*.json): paper, paper_history, "
+                          "no_reasons, numeric_only, rephrased")
+    run.add_argument("--vlm-concurrency", type=_positive, default=64,
+                     help="queries in flight at once (hf: batch size)")
+    run.add_argument("--vlm-cache", default="~/.cache/ofjax/vlm",
+                     help="answer cache shared across runs ('' for none)")
+    run.add_argument("--vlm-timeout", type=float, default=120.0, help="s per query attempt")
     run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
     run.add_argument("--split", default="hm3d-like", choices=splits.available(),
                      help="benchmark-like split (sims/splits/*.json)")
@@ -144,7 +161,11 @@ def _cmd_run(args):
                                batch=args.batch,
                                max_steps=args.max_steps, plots=args.plots,
                                progress=not args.no_progress, scene=args.scene,
-                               semantics=args.semantics, episodes_file=args.episodes_file)
+                               semantics=args.semantics, episodes_file=args.episodes_file,
+                               vlm_url=args.vlm_url, vlm_model=args.vlm_model,
+                               vlm_mode=args.vlm_mode, prompt_set=args.prompt_set,
+                               vlm_concurrency=args.vlm_concurrency, vlm_cache=args.vlm_cache,
+                               vlm_timeout=args.vlm_timeout)
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:

@@ -21,12 +21,13 @@ from flax import struct
 
 from experiments.backends import EpisodeTruth, SimSegmenter, SimVLM
 from ofjax import agent as ofa
+from ofjax.frontiers import Frontiers
 from ofjax.manager import ManagerParams
 from policies import mapping_planner as planner
 from sims import metrics as nav_metrics
 from sims import world as sim_world
 from sims.navgrid import distance_at
-from sims.render import Camera, camera_pose, intrinsics, render
+from sims.render import Camera, Frame, camera_pose, intrinsics, render
 from sims.trirender import render_mesh
 
 STOP = 0
@@ -107,24 +108,55 @@ def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState
         collisions=jnp.int32(0), key=key)
 
 
-def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
-         cfg: LoopConfig) -> EpisodeState:
-    """One agent step: observe, think, act, score. A finished episode stays as it is."""
+@struct.dataclass
+class Observation:
+    """What one step sees before anyone is asked anything.
+
+    Attributes:
+      frame: the rendered RGB-D-instance frame.
+      T_wc: (4, 4) camera pose.  keyframe: () bool detect-and-ask step.
+      frontiers: this step's frontier proposals (used on keyframes).
+      presence_wanted: () bool this step verifies a target (the presence question is read).
+    """
+
+    frame: Frame
+    T_wc: jax.Array
+    keyframe: jax.Array
+    frontiers: Frontiers
+    presence_wanted: jax.Array
+
+
+def observe(truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
+            cfg: LoopConfig) -> Observation:
+    """Render, detect, and decide which questions this step asks."""
     cam = cfg.camera
     K = jnp.asarray(intrinsics(cam))
     T_wc = camera_pose(s.pose, cam)
     frame = (render(truth.house, s.pose, cam) if truth.mesh is None
              else render_mesh(truth.mesh, s.pose, cam))
-    key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
-
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, params)
     fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
-    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
-    labels = cfg.segmenter(k_seg, truth, frame.inst)
-    presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
-    agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, keyframe, labels,
-                                presence, s.arrived, s.unreachable, cfg.agent, params)
+    wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, params)
+    return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
+                       presence_wanted=wanted)
 
+
+def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
+        probs, merge, labels, presence, key, params: ManagerParams,
+        cfg: LoopConfig) -> EpisodeState:
+    """Think, move and score after the answers are in. A finished episode stays as it is.
+
+    Args:
+      proposals, probs, merge: frontiers (K slots) with their VLM probabilities (K,), merged into
+        the manager iff ``merge`` (the keyframe's own, or an older keyframe's whose answer has
+        just arrived).
+      labels: (H, W) int32 target masks.  presence: () VLM presence probability.
+      key: the episode's PRNG key after this step.
+    """
+    K = jnp.asarray(intrinsics(cfg.camera))
+    frame, T_wc = obs.frame, obs.T_wc
+    agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge, labels,
+                                presence, s.arrived, s.unreachable, cfg.agent, params)
     ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
     goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
     ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
@@ -145,6 +177,19 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
         paper_success=jnp.asarray(paper, bool),
         collisions=s.collisions + blocked.astype(jnp.int32), key=key)
     return _where(s.done, s, new)
+
+
+def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
+         cfg: LoopConfig) -> EpisodeState:
+    """One agent step with the simulated backends: observe, ask, think, act, score."""
+    obs = observe(truth, s, params, cfg)
+    key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
+    fr = obs.frontiers
+    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
+    labels = cfg.segmenter(k_seg, truth, obs.frame.inst)
+    presence = cfg.vlm.presence(k_pres, truth, obs.frame.inst, obs.frame.depth)
+    return act(model, truth, s, obs, fr, probs, obs.keyframe, labels, presence, key, params,
+               cfg)
 
 
 def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,

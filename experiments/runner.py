@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -12,9 +13,12 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments import loop, plots, report
+from experiments import loop, plots, report, vlm_loop
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from ofjax.manager import default_params
+from ofjax.prompts import available_prompt_sets, load_prompt_set
+from ofjax.serving.cache import AnswerCache
+from ofjax.serving.queue import QueueConfig, VLMQueue
 from policies import mapping_planner as planner
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid
@@ -25,6 +29,8 @@ from sims.world import World
 
 MAX_BATCH = 1024
 FAILURE_CODE_NO_FRONTIERS = 1
+EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.vlm_loop)
+DEFAULT_VLM_CACHE = "~/.cache/ofjax/vlm"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -47,13 +53,23 @@ class RunConfig:
     scene: str = ""  # mesh file: run the habitat episodes of episodes_file on it
     semantics: str = ""  # the scene's annotation file (sims/mesh_scene.py)
     episodes_file: str = ""  # habitat ObjectNav .json.gz
+    vlm_url: str = ""  # openai: the server's OpenAI-compatible root, e.g. http://host:8000/v1
+    vlm_model: str = ""  # openai: model name; hf: local model directory
+    vlm_mode: str = "lockstep"  # or "overlapped" (experiments/vlm_loop.py)
+    prompt_set: str = "paper"  # ofjax/prompt_sets/*.json
+    vlm_concurrency: int = 64  # queries in flight at once (hf: batch size)
+    vlm_cache: str = DEFAULT_VLM_CACHE  # answers shared across runs; "" for none
+    vlm_timeout: float = 120.0  # s per query attempt
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
             object.__setattr__(self, "vlm", tuple(self.vlm.split(",")))
-        bad = [v for v in self.vlm if v not in VLM_KINDS] or ([] if self.vlm else [""])
+        known = VLM_KINDS + EXTERNAL_VLMS
+        bad = [v for v in self.vlm if v not in known] or ([] if self.vlm else [""])
         if bad:
-            raise ValueError(f"unknown --vlm {bad[0]!r}; choose from {', '.join(VLM_KINDS)}")
+            raise ValueError(f"unknown --vlm {bad[0]!r}; choose from {', '.join(known)}")
+        if self.external:
+            self._check_external()
         goals = load_split(self.split).goal_categories  # ValueError naming the known splits
         bad = [c for c in self.categories if c not in goals]
         if bad:
@@ -66,6 +82,27 @@ class RunConfig:
         given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
+
+    @property
+    def external(self) -> bool:
+        """A real VLM answers (through ofjax.serving), not a simulated backend."""
+        return self.vlm[0] in EXTERNAL_VLMS
+
+    def _check_external(self) -> None:
+        if len(self.vlm) > 1:
+            raise ValueError(f"--vlm {self.vlm[0]} runs alone, not beside other backends")
+        if self.vlm[0] == "openai" and not (self.vlm_url and self.vlm_model):
+            raise ValueError("--vlm openai needs --vlm-url and --vlm-model")
+        if self.vlm[0] == "hf" and not self.vlm_model:
+            raise ValueError("--vlm hf needs --vlm-model (a local model directory)")
+        if self.vlm_mode not in vlm_loop.MODES:
+            raise ValueError(f"unknown --vlm-mode {self.vlm_mode!r}; choose from "
+                             f"{', '.join(vlm_loop.MODES)}")
+        if self.prompt_set not in available_prompt_sets():
+            raise ValueError(f"unknown --prompt-set {self.prompt_set!r}; choose from "
+                             f"{', '.join(available_prompt_sets())}")
+        if self.vlm_concurrency <= 0 or self.vlm_timeout <= 0:
+            raise ValueError("--vlm-concurrency and --vlm-timeout must be positive")
 
     def loop_config(self, grid_shape: tuple[int, int]) -> loop.LoopConfig:
         """The loop settings for houses whose navigation grid is ``grid_shape`` (Hg, Wg) cells.
@@ -82,7 +119,17 @@ class RunConfig:
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
     """The first ``cfg.episodes`` feasible episodes of the split (in house order) whose category
-    is wanted. Returns (Episodes of the houses drawn, chosen row indices, infeasible count)."""
+    is wanted. Returns (Episodes of the houses drawn, chosen row indices, infeasible count).
+
+    Episodes are a function of (split, seed, ...), so runs in one process (a prompt study, an
+    ablation over VLM settings) draw them once."""
+    return _select_episodes(cfg.split, cfg.seed, cfg.episodes, cfg.categories, ep_cfg)
+
+
+@functools.lru_cache(maxsize=8)
+def _select_episodes(split: str, seed: int, episodes: int, categories: tuple,
+                     ep_cfg: ep_lib.EpisodeConfig):
+    cfg = RunConfig(episodes=episodes, seed=seed, split=split, categories=categories)
     goals = load_split(cfg.split).goal_categories
     wanted = {goals.index(c) for c in cfg.categories} or set(range(len(goals)))
     per_round = max(1, -(-cfg.episodes // ep_cfg.episodes_per_house))
@@ -178,20 +225,51 @@ def program_memory(compiled, slots: int) -> dict | None:
     return plan
 
 
-def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
+def make_queue(cfg: RunConfig) -> VLMQueue:
+    """The VLM queue of an external-VLM run: its backend, cache and concurrency."""
+    if cfg.vlm[0] == "openai":
+        from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
+        backend = OpenAIBackend(OpenAIConfig(cfg.vlm_url, cfg.vlm_model,
+                                             timeout=cfg.vlm_timeout))
+        concurrency = cfg.vlm_concurrency
+    else:
+        from ofjax.serving.hf_backend import HFBackend
+        backend = HFBackend(cfg.vlm_model, max_batch=cfg.vlm_concurrency)
+        concurrency = 1  # one model: batches, not parallel calls
+    cache = AnswerCache(os.path.expanduser(cfg.vlm_cache)) if cfg.vlm_cache else None
+    return VLMQueue(backend, QueueConfig(max_concurrency=concurrency, timeout=cfg.vlm_timeout),
+                    cache, prompt_set=load_prompt_set(cfg.prompt_set).id)
+
+
+def _sim_batch(programs, model, tr, s, params, lcfg, on_chunk):
+    """Runs one batch in compiled chunks of steps; returns (state, poses (B, T + 1, 3))."""
+    poses = [np.asarray(s.pose)[:, None]]
+    for _ in range(lcfg.num_chunks):
+        s, p = programs(model, tr, s, params)
+        poses.append(np.asarray(p))
+        on_chunk(s)
+        if bool(np.asarray(s.done).all()):
+            break
+    return s, np.concatenate(poses, 1)
+
+
+def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None, queue=None):
     """Runs all episodes in device batches. Returns (final metrics dict of (N,) arrays,
     poses (N, T + 1, 3), manager states (N, ...), per-batch timing rows, compile seconds,
-    the compiled program's memory plan)."""
+    the compiled program's memory plan, the external VLM's stats or None).
+
+    With ``queue`` (an external-VLM run) every step asks it the loop's questions
+    (``experiments.vlm_loop``) about ``targets`` (goal text per episode)."""
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
     world = World.for_houses(truth.house)
     params = default_params()
     outs, trajs, mgrs = [], [], []
-    timing, compile_s = [], 0.0
+    timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
                smoothing=0.0)
-    compiled = reset_fn = None
+    programs = reset_fn = memory = None
     for lo in range(0, n, bsz):
         hi = min(lo + bsz, n)
         tr = _slice(truth, lo, hi, bsz)
@@ -199,37 +277,50 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool):
         if reset_fn is None:  # every batch has the same shapes: one program for all
             reset_fn, chunk_fn = loop.batched(axes, lcfg)
         s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
-        if compiled is None:
+        if queue is not None:  # stepped from the host: keep everything on the device, committed
+            model, tr, s, params = jax.device_put((model, tr, s, params), jax.devices()[0])
+        if programs is None:
             t0 = time.perf_counter()
-            compiled = chunk_fn.lower(model, tr, s, params).compile()
+            if queue is None:
+                programs = chunk_fn.lower(model, tr, s, params).compile()
+                memory = program_memory(programs, bsz)
+            else:
+                programs = vlm_loop.batched_halves(axes, lcfg)
+                vlm_loop.compile_halves(programs, model, tr, s, params)
             compile_s = time.perf_counter() - t0
-            memory = program_memory(compiled, bsz)
+        done_steps = [0]
+
+        def on_step(state, lo=lo, hi=hi):
+            steps = int(np.minimum(np.asarray(state.t[: hi - lo]), cfg.max_steps).sum())
+            bar.update(steps - done_steps[0])
+            done_steps[0] = steps
+
         t0 = time.perf_counter()
-        poses = [np.asarray(s.pose)[:, None]]
-        done_steps = 0
-        for _ in range(lcfg.num_chunks):
-            s, p = compiled(model, tr, s, params)
-            poses.append(np.asarray(p))
-            steps = int(np.minimum(np.asarray(s.t[: hi - lo]), cfg.max_steps).sum())
-            bar.update(steps - done_steps)
-            done_steps = steps
-            if bool(np.asarray(s.done).all()):
-                break
+        if queue is None:
+            s, path = _sim_batch(programs, model, tr, s, params, lcfg, on_step)
+        else:
+            names = list(targets[lo:hi]) + [targets[hi - 1]] * (bsz - (hi - lo))
+            service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
+                                           cfg.vlm_mode)
+            s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
+                                            cfg.max_steps, on_step)[:2]
+            stats.append(service.stats)
         jax.block_until_ready(s)
         loop_s = time.perf_counter() - t0
-        bar.update((hi - lo) * cfg.max_steps - done_steps)
+        bar.update((hi - lo) * cfg.max_steps - done_steps[0])
         fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
         outs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin))
         timing.append(dict(episodes=hi - lo, slots=bsz, loop_seconds=loop_s,
                            agent_steps=int(outs[-1]["num_steps"].sum())))
-        path = np.concatenate(poses, 1)[: hi - lo]
+        path = path[: hi - lo]
         # a batch that finished early stops short: hold its last pose so batches stack
-        short = lcfg.num_chunks * lcfg.chunk_steps + 1 - path.shape[1]
-        trajs.append(np.pad(path, ((0, 0), (0, short), (0, 0)), mode="edge"))
+        length = 1 + (lcfg.num_chunks * lcfg.chunk_steps if queue is None else cfg.max_steps)
+        trajs.append(np.pad(path, ((0, 0), (0, length - path.shape[1]), (0, 0)), mode="edge"))
         mgrs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
     bar.close()
     cat = lambda xs: jax.tree.map(lambda *v: np.concatenate(v), *xs)  # noqa: E731
-    return cat(outs), cat(trajs), cat(mgrs), timing, compile_s, memory
+    merged = vlm_loop.ServiceStats.merge(stats) if queue is not None else None
+    return cat(outs), cat(trajs), cat(mgrs), timing, compile_s, memory, merged
 
 
 def records(fin, trajs, meta) -> list[dict]:
@@ -275,8 +366,10 @@ def with_backends(truth: EpisodeTruth, start, meta, vlms):
     """The same episodes once per simulated VLM (kind-major), for a side-by-side comparison."""
     n = len(meta)
     tile = lambda v: np.concatenate([v] * len(vlms))  # noqa: E731
+    # an external VLM's episodes carry the oracle's kind: the simulated answers go unused
+    kinds = [VLM_KINDS.index(v) if v in VLM_KINDS else 0 for v in vlms]
     truth = jax.tree.map(tile, truth.replace(mesh=None)).replace(
-        mesh=truth.mesh, vlm_kind=np.repeat([VLM_KINDS.index(v) for v in vlms], n).astype(np.int32))
+        mesh=truth.mesh, vlm_kind=np.repeat(kinds, n).astype(np.int32))
     meta = [dict(m, vlm=v) for v in vlms for m in meta]
     return truth, tile(start), meta
 
@@ -296,10 +389,19 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     # Episode i draws the same backend noise under every VLM kind.
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
         jnp.arange(len(meta)) % n_eps))
-    fin, trajs, mgrs, timing, compile_s, memory = run_batches(truth, start, keys, cfg,
-                                                              cfg.progress)
+    queue = make_queue(cfg) if cfg.external else None
+    try:
+        fin, trajs, mgrs, timing, compile_s, memory, asked = run_batches(
+            truth, start, keys, cfg, cfg.progress, [m["goal_text"] for m in meta], queue)
+    finally:
+        queue_metrics = queue.metrics() if queue is not None else None
+        if queue is not None:
+            queue.close()
     loop_s = sum(b["loop_seconds"] for b in timing)
     rows_out = records(fin, trajs, meta)
+    if queue is not None:
+        prompt_set = load_prompt_set(cfg.prompt_set).id
+        rows_out = [dict(r, prompt_set=prompt_set, vlm_model=cfg.vlm_model) for r in rows_out]
     os.makedirs(cfg.out, exist_ok=True)
     report.write_jsonl(os.path.join(cfg.out, "results.jsonl"), rows_out)
     agent_steps = int(sum(r["num_steps"] for r in rows_out))
@@ -316,6 +418,11 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     summary["loop_seconds"] = loop_s
     summary["compile_seconds"] = compile_s
     summary["program_memory"] = memory
+    if queue is not None:
+        summary["vlm_service"] = dict(
+            backend=cfg.vlm[0], model=cfg.vlm_model, mode=cfg.vlm_mode,
+            prompt_set=load_prompt_set(cfg.prompt_set).id, queue=queue_metrics,
+            loop=asked.summary())
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
     # A full batch's own rate is the throughput figure; a padded last batch dilutes the total.
     summary["batches"] = [dict(b, agent_steps_per_second=b["agent_steps"] / b["loop_seconds"])

@@ -109,6 +109,12 @@ def wants_keyframe(state: AgentState, T_wc, t, cfg: AgentConfig, params: mgr.Man
                                                                      robot_pose(T_wc), params)
 
 
+def wants_presence(state: AgentState, T_wc, arrived, unreachable, params: mgr.ManagerParams):
+    """() bool: this step's ``update`` verifies a target hypothesis, so it reads presence_p (the
+    presence question needs asking only then)."""
+    return mgr.wants_presence(state.manager, robot_pose(T_wc), arrived, unreachable, params)
+
+
 def wants_stop(state: AgentState):
     """() bool: the manager finished (target reached within r_goal, or no frontiers left)."""
     return state.manager.done

@@ -321,6 +321,30 @@ def select_best(s: ManagerState, robot_pose, params: ManagerParams):
     return s, (searching & (best >= 0)) | (s.has_target & ~s.done)
 
 
+def _progress(s: ManagerState, robot_pose, arrived, unreachable, params: ManagerParams):
+    """HandleProgress on the selected frontier: (tracking, slot i, distance d, stall count,
+    drop, reached), all () (see ``after_step``)."""
+    tracking = ~s.done & (s.selected >= 0) & ~s.has_target
+    i = jnp.maximum(s.selected, 0)
+    d = _xy_dist(s.pos[i], robot_pose)
+    stall = jnp.where(s.d_prev - d >= params.eps_stall, 0, s.stall + 1)
+    drop = tracking & ((stall >= params.t_stall) | unreachable)
+    yaw_ok = jnp.abs(wrap(robot_pose[2] - s.heading[i])) < params.yaw_tol
+    near = (d < params.r_near) | arrived
+    # A viewpoint is a pose facing its object: the VLM must see the object when it verifies.
+    at = jnp.where(s.kind[i] == ROTATION, yaw_ok,
+                   jnp.where(s.kind[i] == VIEWPOINT, near & yaw_ok, near))
+    return tracking, i, d, stall, drop, tracking & ~drop & at
+
+
+def wants_presence(s: ManagerState, robot_pose, arrived, unreachable,
+                   params: ManagerParams) -> jax.Array:
+    """() bool: this step's ``after_step`` verifies a viewpoint, so it reads presence_p. A caller
+    with a real VLM asks the presence question only then."""
+    _, i, _, _, _, reached = _progress(s, robot_pose, arrived, unreachable, params)
+    return reached & (s.kind[i] == VIEWPOINT)
+
+
 def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
                params: ManagerParams) -> ManagerState:
     """HandleProgress, drop / clear, VerifyAndSetTarget and the STOP test after one action.
@@ -339,18 +363,7 @@ def after_step(s: ManagerState, robot_pose, presence_p, arrived, unreachable,
     """
     live = ~s.done
     had_target = s.has_target
-    tracking = live & (s.selected >= 0) & ~s.has_target
-    i = jnp.maximum(s.selected, 0)
-    d = _xy_dist(s.pos[i], robot_pose)
-    stall = jnp.where(s.d_prev - d >= params.eps_stall, 0, s.stall + 1)
-    drop = tracking & ((stall >= params.t_stall) | unreachable)
-    yaw_ok = jnp.abs(wrap(robot_pose[2] - s.heading[i])) < params.yaw_tol
-    near = (d < params.r_near) | arrived
-    # A viewpoint is a pose facing its object: the VLM must see the object when it verifies.
-    at = jnp.where(s.kind[i] == ROTATION, yaw_ok,
-                   jnp.where(s.kind[i] == VIEWPOINT, near & yaw_ok, near))
-    reached = tracking & ~drop & at
-
+    tracking, i, d, stall, drop, reached = _progress(s, robot_pose, arrived, unreachable, params)
     is_vp = s.kind[i] == VIEWPOINT
     query = reached & is_vp
     objects, ok, x_star = objs.verify_and_set_target(s.objects, s.obj[i], query, drop & is_vp,

@@ -1,0 +1,77 @@
+"""`ofjax run` with a real VLM backend: the loopback chat server, the cache, both modes, hf."""
+import json
+
+import pytest
+
+from experiments import cli
+from experiments.chat_server import ChatServer
+
+RUN = ["run", "--episodes", "3", "--max-steps", "24", "--plots", "0", "--no-progress",
+       "--resolution", "64x48"]
+TIMING = {"loop_seconds", "compile_seconds"}
+
+
+def _rows(out):
+    with open(out / "results.jsonl") as f:
+        return [json.loads(line) for line in f]
+
+
+def _summary(out):
+    with open(out / "summary.json") as f:
+        return json.load(f)
+
+
+def test_lockstep_runs_agree_and_replay_from_the_cache(tmp_path, capsys):
+    faults = {"429": 0.1, "500": 0.1, "drop": 0.05}
+    with ChatServer(faults=faults, retry_after=0.01) as server:
+        args = RUN + ["--vlm", "openai", "--vlm-url", server.url, "--vlm-model", "sim-vlm"]
+        assert cli.main(args + ["--out", str(tmp_path / "a"), "--vlm-cache", ""]) == 0
+        calls = len(server.log)
+        assert cli.main(args + ["--out", str(tmp_path / "b"),
+                                "--vlm-cache", str(tmp_path / "cache")]) == 0
+        fresh = len(server.log) - calls
+        assert cli.main(args + ["--out", str(tmp_path / "c"),
+                                "--vlm-cache", str(tmp_path / "cache")]) == 0
+        assert len(server.log) == calls + fresh  # the third run asked the server nothing
+    a, b, c = (_rows(tmp_path / x) for x in "abc")
+    assert a == b == c  # same episodes, same answers: the same results, bit for bit
+    assert all(r["prompt_set"] == "paper@v1" and r["vlm_model"] == "sim-vlm" for r in a)
+    svc = [_summary(tmp_path / x)["vlm_service"] for x in "abc"]
+    assert svc[0]["queue"]["retries"] > 0 and svc[0]["queue"]["failed"] == 0
+    assert svc[0]["loop"]["frontier_queries"] > 0 and svc[0]["loop"]["unreadable"] == 0
+    assert svc[2]["queue"]["cache_hits"] == svc[2]["queue"]["queries"] > 0
+    assert sum(r["vlm_queries"] for r in a) == svc[0]["loop"]["frontier_queries"] + \
+        svc[0]["loop"]["presence_queries"]
+
+
+def test_overlapped_mode_merges_late_answers(tmp_path):
+    with ChatServer(latency=0.15) as server:
+        args = RUN + ["--vlm", "openai", "--vlm-url", server.url, "--vlm-model", "sim-vlm",
+                      "--vlm-mode", "overlapped", "--vlm-cache", "", "--out", str(tmp_path)]
+        assert cli.main(args) == 0
+    loop = _summary(tmp_path)["vlm_service"]["loop"]
+    assert loop["frontier_queries"] > 0 and loop["staleness_max"] >= 1  # answers came late
+    assert len(_rows(tmp_path)) == 3
+
+
+def test_hf_backend_runs_the_loop_and_its_garbage_is_counted(tmp_path):
+    pytest.importorskip("transformers")
+    from tests.hf_tiny import build_tiny_vlm
+    model = build_tiny_vlm(tmp_path / "tiny")
+    args = RUN[:4] + ["8"] + RUN[5:] + ["--vlm", "hf", "--vlm-model", str(model),
+                                        "--vlm-concurrency", "4", "--vlm-cache", "",
+                                        "--out", str(tmp_path / "run")]
+    assert cli.main(args) == 0
+    svc = _summary(tmp_path / "run")["vlm_service"]
+    asked = svc["loop"]["frontier_queries"]
+    assert asked > 0 and svc["queue"]["answered"] == asked + svc["loop"]["presence_queries"]
+    assert svc["loop"]["unreadable"] == asked  # a random model never writes a readable answer
+    assert len(svc["loop"]["parse_failures"]) > 0
+
+
+def test_external_vlm_flags_are_checked(capsys):
+    assert cli.main(RUN + ["--vlm", "openai"]) == 2
+    assert "--vlm-url" in capsys.readouterr().err
+    assert cli.main(RUN + ["--vlm", "openai,oracle", "--vlm-url", "u", "--vlm-model", "m"]) == 2
+    assert cli.main(RUN + ["--vlm", "hf", "--vlm-model", "m", "--prompt-set", "nope"]) == 2
+    assert "paper" in capsys.readouterr().err
