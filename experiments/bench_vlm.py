@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -37,6 +38,12 @@ def _queries(n: int, width: int, height: int) -> list[Query]:
         img[0, 0] = (i % 256, i // 256 % 256, i // 65536)  # distinct images, realistic sizes
         out.append(Query(prompt, (cv2.imencode(".jpg", img)[1].tobytes(),)))
     return out
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process (Linux /proc), s."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _run(queue: VLMQueue, queries) -> tuple[float, float, list]:
@@ -69,6 +76,7 @@ def main(argv=None) -> None:
             with VLMQueue(backend, cfg, AnswerCache(tmp)) as q:
                 wall_c, cpu_c, _ = _run(q, queries)
                 hits = q.metrics()["cache_hits"]
+        server_cpu = _cpu_seconds(server.pid)
     finally:
         server.terminate()
         server.wait()
@@ -79,6 +87,7 @@ def main(argv=None) -> None:
                cpu_ms_per_query=1e3 * cpu / args.queries, latency_p50_s=m["latency_p50"],
                latency_p99_s=m["latency_p99"], cached_per_s=hits / wall_c,
                cached_cpu_ms_per_query=1e3 * cpu_c / args.queries,
+               server_cpu_ms_per_query=1e3 * server_cpu / m["calls"],  # the cached rerun asks nothing
                image_kb=len(queries[0].images[0]) / 1e3)
     print(json.dumps(row, indent=1))
 

@@ -60,19 +60,24 @@ def request_parts(body: dict) -> tuple[str, list[bytes], list[str] | None]:
     return text, images, labels
 
 
+def _image_digest(images: list[bytes]) -> bytes:
+    return hashlib.sha256(b"".join(images)).digest()  # hashed once, however many labels
+
+
 def expected_frontier_answer(images: list[bytes], labels) -> dict:
     """{label: probability} the server answers for these images and labels (3 decimals)."""
-    img = b"".join(images)
+    img = _image_digest(images)
     return {lab: round(_unit(img, lab.encode()), 3) for lab in labels}
 
 
 def expected_presence(images: list[bytes]) -> float:
-    return round(_unit(b"".join(images), b"presence"), 3)
+    return round(_unit(_image_digest(images), b"presence"), 3)
 
 
-def answer_text(body: dict, fault: str | None) -> str:
-    """The model's reply text for a request (with a content fault applied, if any)."""
-    _, images, labels = request_parts(body)
+def answer_text(parts, fault: str | None) -> str:
+    """The model's reply text for a request's ``request_parts`` (with a content fault applied,
+    if any)."""
+    _, images, labels = parts
     if labels is None:
         p = expected_presence(images)
         p = p + 1.5 if fault == "out_of_range" else p
@@ -146,7 +151,7 @@ class ChatServer:
             return web.json_response({"error": "bad key"}, status=401)
         try:
             body = json.loads(raw)
-            request_parts(body)
+            parts = request_parts(body)
         except (ValueError, KeyError, IndexError, TypeError, AttributeError):
             return web.json_response({"error": "bad request"}, status=400)
         digest = hashlib.sha256(raw).hexdigest()
@@ -157,11 +162,11 @@ class ChatServer:
             self.log.append((time.monotonic(), digest, fault))
             try:
                 await asyncio.sleep(self.hang if fault == "timeout" else self.latency)
-                return self._respond(request, body, fault)
+                return self._respond(request, body, parts, fault)
             finally:
                 self.active -= 1
 
-    def _respond(self, request, body: dict, fault: str | None):
+    def _respond(self, request, body: dict, parts, fault: str | None):
         if fault in ("drop", "timeout"):
             request.transport.close()  # the client sees the connection die unanswered
             raise web.HTTPInternalServerError()  # never sent: the transport is gone
@@ -173,7 +178,7 @@ class ChatServer:
                                 content_type="application/json")
         reply = {"id": "sim", "object": "chat.completion", "model": body.get("model", ""),
                  "choices": [{"index": 0, "finish_reason": "stop", "message": {
-                     "role": "assistant", "content": answer_text(body, fault)}}]}
+                     "role": "assistant", "content": answer_text(parts, fault)}}]}
         return web.json_response(reply)
 
     def close(self) -> None:

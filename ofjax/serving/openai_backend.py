@@ -15,6 +15,7 @@ import dataclasses
 import email.utils
 import json
 import os
+import secrets
 import time
 
 import aiohttp
@@ -58,18 +59,23 @@ def retry_after_seconds(value: str | None, now: float | None = None) -> float | 
     return max(0.0, when - (time.time() if now is None else now))
 
 
-def request_body(cfg: OpenAIConfig, query: Query) -> dict:
-    """The chat-completions JSON body for one query."""
+def request_body(cfg: OpenAIConfig, query: Query) -> bytes:
+    """The chat-completions JSON body for one query, as bytes.
+
+    The images go in after encoding: base64 needs no JSON escaping, and letting ``json.dumps``
+    scan a 100 kB string cost more CPU than the rest of the request."""
+    marks = [f"@{secrets.token_hex(12)}@" for _ in query.images]  # no prompt holds these
     content = [{"type": "text", "text": query.prompt}]
-    for jpeg in query.images:
-        url = "data:image/jpeg;base64," + base64.b64encode(jpeg).decode("ascii")
-        content.append({"type": "image_url", "image_url": {"url": url}})
+    content += [{"type": "image_url", "image_url": {"url": m}} for m in marks]
     body = {"model": cfg.model, "messages": [{"role": "user", "content": content}],
             "temperature": cfg.temperature, "max_tokens": cfg.max_tokens}
     if cfg.structured_output and query.schema is not None:
         body["response_format"] = {"type": "json_schema", "json_schema": {
             "name": f"{query.kind}_answer", "schema": query.schema}}
-    return body
+    text = json.dumps(body).encode()
+    for mark, jpeg in zip(marks, query.images):
+        text = text.replace(mark.encode(), b"data:image/jpeg;base64," + base64.b64encode(jpeg), 1)
+    return text
 
 
 class OpenAIBackend:
@@ -111,8 +117,9 @@ class OpenAIBackend:
         if len(queries) != 1:
             raise ValueError(f"OpenAIBackend takes one query per call, got {len(queries)}")
         try:
-            async with self._session().post(self._url, headers=self._headers(),
-                                            json=request_body(self.cfg, queries[0])) as resp:
+            headers = {"Content-Type": "application/json", **self._headers()}
+            async with self._session().post(self._url, headers=headers,
+                                            data=request_body(self.cfg, queries[0])) as resp:
                 status, retry_after = resp.status, resp.headers.get("Retry-After")
                 raw = await resp.read()
         except (asyncio.TimeoutError, TimeoutError) as err:
