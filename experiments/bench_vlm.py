@@ -87,7 +87,8 @@ def main(argv=None) -> None:
                cpu_ms_per_query=1e3 * cpu / args.queries, latency_p50_s=m["latency_p50"],
                latency_p99_s=m["latency_p99"], cached_per_s=hits / wall_c,
                cached_cpu_ms_per_query=1e3 * cpu_c / args.queries,
-               server_cpu_ms_per_query=1e3 * server_cpu / m["calls"],  # the cached rerun asks nothing
+               # the cached rerun asks the server nothing
+               server_cpu_ms_per_query=1e3 * server_cpu / m["calls"],
                image_kb=len(queries[0].images[0]) / 1e3)
     print(json.dumps(row, indent=1))
 
