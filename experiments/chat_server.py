@@ -117,6 +117,7 @@ class ChatServer:
         self.seen = collections.Counter()  # request body digest -> times seen
         self.log: list[tuple[float, str, str | None]] = []  # (time, body digest, fault)
         self.active = self.max_active = 0
+        self.images_per_request = collections.Counter()
         self._loop = asyncio.new_event_loop()
         self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
         self._thread.start()
@@ -156,6 +157,7 @@ class ChatServer:
             return web.json_response({"error": "bad request"}, status=400)
         digest = hashlib.sha256(raw).hexdigest()
         fault = self._fault(digest)
+        self.images_per_request[len(parts[1])] += 1
         async with self._slots:
             self.active += 1
             self.max_active = max(self.max_active, self.active)

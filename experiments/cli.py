@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--vlm-cache", default="~/.cache/ofjax/vlm",
                      help="answer cache shared across runs ('' for none)")
     run.add_argument("--vlm-timeout", type=float, default=120.0, help="s per query attempt")
+    run.add_argument("--vlm-history", type=int, default=0,
+                     help="past keyframes sent with each frontier query (the paper's "
+                          "history-augmented variant; use --prompt-set paper_history)")
     run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
     run.add_argument("--split", default="hm3d-like", choices=splits.available(),
                      help="benchmark-like split (sims/splits/*.json)")
@@ -165,7 +168,7 @@ def _cmd_run(args):
                                vlm_url=args.vlm_url, vlm_model=args.vlm_model,
                                vlm_mode=args.vlm_mode, prompt_set=args.prompt_set,
                                vlm_concurrency=args.vlm_concurrency, vlm_cache=args.vlm_cache,
-                               vlm_timeout=args.vlm_timeout)
+                               vlm_timeout=args.vlm_timeout, vlm_history=args.vlm_history)
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:

@@ -60,6 +60,7 @@ class RunConfig:
     vlm_concurrency: int = 64  # queries in flight at once (hf: batch size)
     vlm_cache: str = DEFAULT_VLM_CACHE  # answers shared across runs; "" for none
     vlm_timeout: float = 120.0  # s per query attempt
+    vlm_history: int = 0  # past keyframes sent with each frontier query (prompt set paper_history)
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
@@ -101,6 +102,11 @@ class RunConfig:
         if self.prompt_set not in available_prompt_sets():
             raise ValueError(f"unknown --prompt-set {self.prompt_set!r}; choose from "
                              f"{', '.join(available_prompt_sets())}")
+        if self.vlm_history < 0:
+            raise ValueError("--vlm-history must be >= 0")
+        if self.vlm_history and load_prompt_set(self.prompt_set).history is None:
+            raise ValueError(f"--vlm-history needs a prompt set with a history add-on (e.g. "
+                             f"paper_history), not {self.prompt_set!r}")
         if self.vlm_concurrency <= 0 or self.vlm_timeout <= 0:
             raise ValueError("--vlm-concurrency and --vlm-timeout must be positive")
 
@@ -301,7 +307,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None
         else:
             names = list(targets[lo:hi]) + [targets[hi - 1]] * (bsz - (hi - lo))
             service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
-                                           cfg.vlm_mode)
+                                           cfg.vlm_mode, cfg.vlm_history)
             s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
                                             cfg.max_steps, on_step)[:2]
             stats.append(service.stats)
@@ -420,7 +426,7 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     summary["program_memory"] = memory
     if queue is not None:
         summary["vlm_service"] = dict(
-            backend=cfg.vlm[0], model=cfg.vlm_model, mode=cfg.vlm_mode,
+            backend=cfg.vlm[0], model=cfg.vlm_model, mode=cfg.vlm_mode, history=cfg.vlm_history,
             prompt_set=load_prompt_set(cfg.prompt_set).id, queue=queue_metrics,
             loop=asked.summary())
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0

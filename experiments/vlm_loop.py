@@ -19,6 +19,7 @@ Scheduling modes:
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 
@@ -95,17 +96,27 @@ class ExternalVLM:
       queue: the running queue (its backend, cache and concurrency).
       prompts: the prompt set.  targets: goal text per episode slot.
       mode: "lockstep" or "overlapped".
+      history: keyframes of the episode's past sent with each frontier query (the paper's
+        history-augmented variant; needs a prompt set with a history add-on); 0 for none.
     """
 
-    def __init__(self, queue: VLMQueue, prompts: PromptSet, targets, mode: str = "lockstep"):
+    def __init__(self, queue: VLMQueue, prompts: PromptSet, targets, mode: str = "lockstep",
+                 history: int = 0):
         if mode not in MODES:
             raise ValueError(f"unknown VLM mode {mode!r}; choose from {', '.join(MODES)}")
         self.queue, self.prompts, self.targets, self.mode = queue, prompts, list(targets), mode
+        self.history = history
         self.stats = ServiceStats()
         self.pending: dict = {}  # episode -> (future, request, proposals (numpy), step)
+        self.recent = collections.defaultdict(lambda: collections.deque(maxlen=history))
 
     def _ask_frontiers(self, e: int, rgb, fr):
-        request = frontier_request(rgb, fr.pix, fr.valid, self.targets[e], self.prompts)
+        # The history-augmented variant: the episode's last keyframes, oldest first.
+        past = tuple(self.recent[e]) if self.history else ()
+        request = frontier_request(rgb, fr.pix, fr.valid, self.targets[e], self.prompts,
+                                   history=past)
+        if self.history:
+            self.recent[e].append(rgb)
         self.stats.frontier_queries += 1
         future = self.queue.submit(Query(request.prompt, request.images, request.schema))
         return future, request

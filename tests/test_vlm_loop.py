@@ -44,14 +44,18 @@ def test_lockstep_runs_agree_and_replay_from_the_cache(tmp_path, capsys):
         svc[0]["loop"]["presence_queries"]
 
 
-def test_overlapped_mode_merges_late_answers(tmp_path):
+def test_overlapped_mode_merges_late_answers_with_history(tmp_path):
     with ChatServer(latency=0.15) as server:
         args = RUN + ["--vlm", "openai", "--vlm-url", server.url, "--vlm-model", "sim-vlm",
-                      "--vlm-mode", "overlapped", "--vlm-cache", "", "--out", str(tmp_path)]
+                      "--vlm-mode", "overlapped", "--vlm-cache", "", "--out", str(tmp_path),
+                      "--prompt-set", "paper_history", "--vlm-history", "2"]
         assert cli.main(args) == 0
+        images = server.images_per_request
     loop = _summary(tmp_path)["vlm_service"]["loop"]
     assert loop["frontier_queries"] > 0 and loop["staleness_max"] >= 1  # answers came late
     assert len(_rows(tmp_path)) == 3
+    assert _rows(tmp_path)[0]["prompt_set"] == "paper_history@v1"
+    assert max(images) == 3 and images[2] > 0  # keyframe + up to two past keyframes
 
 
 def test_hf_backend_runs_the_loop_and_its_garbage_is_counted(tmp_path):
@@ -75,3 +79,5 @@ def test_external_vlm_flags_are_checked(capsys):
     assert cli.main(RUN + ["--vlm", "openai,oracle", "--vlm-url", "u", "--vlm-model", "m"]) == 2
     assert cli.main(RUN + ["--vlm", "hf", "--vlm-model", "m", "--prompt-set", "nope"]) == 2
     assert "paper" in capsys.readouterr().err
+    assert cli.main(RUN + ["--vlm", "hf", "--vlm-model", "m", "--vlm-history", "2"]) == 2
+    assert "paper_history" in capsys.readouterr().err
