@@ -60,7 +60,7 @@ def test_overlapped_mode_merges_late_answers_with_history(tmp_path):
 
 def test_hf_backend_runs_the_loop_and_its_garbage_is_counted(tmp_path):
     pytest.importorskip("transformers")
-    from tests.hf_tiny import build_tiny_vlm
+    from hf_tiny import build_tiny_vlm  # tests/ is on sys.path under pytest
     model = build_tiny_vlm(tmp_path / "tiny")
     args = RUN[:4] + ["8"] + RUN[5:] + ["--vlm", "hf", "--vlm-model", str(model),
                                         "--vlm-concurrency", "4", "--vlm-cache", "",
