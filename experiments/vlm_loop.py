@@ -157,10 +157,16 @@ class ExternalVLM:
                 fr = jax.tree.map(lambda all_, mine: _set_row(all_, e, mine), fr, props)
                 merge[e] = True
                 self.stats.staleness.append(t - t0)
-            proposals = jax.tree.map(jnp.asarray, fr)
+            proposals = fr
         for e, future in checks.items():
             presence[e] = _presence(future.result(), self.stats)
-        return proposals, jnp.asarray(probs), jnp.asarray(merge), jnp.asarray(presence)
+        return _committed((proposals, probs, merge, presence))
+
+
+def _committed(tree):
+    """Committed device arrays, like every state ``act`` returns: jit keys its executables on
+    committedness too, so host arrays here would compile ``act`` a second time."""
+    return jax.device_put(tree, jax.devices()[0])
 
 
 def _set_row(arr: np.ndarray, e: int, row) -> np.ndarray:
@@ -205,9 +211,9 @@ def compile_halves(programs, model, tr, s, params) -> None:
     obs_fn, act_fn = programs
     obs = obs_fn(tr, s, params)
     b, k = obs.frontiers.valid.shape
-    jax.block_until_ready(act_fn(model, tr, s, obs, obs.frontiers,
-                                 jnp.full((b, k), 0.5, jnp.float32), jnp.zeros(b, bool),
-                                 jnp.zeros(b, jnp.float32), params))
+    answers = _committed((np.full((b, k), 0.5, np.float32), np.zeros(b, bool),
+                          np.zeros(b, np.float32)))
+    jax.block_until_ready(act_fn(model, tr, s, obs, obs.frontiers, *answers, params))
 
 
 def run_episodes(model, tr, s, params, obs_fn, act_fn, service: ExternalVLM, max_steps: int,
