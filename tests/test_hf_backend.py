@@ -201,3 +201,18 @@ def test_same_seed_same_model(tmp_path, backend, queries):
     again = HFBackend(build_tiny_vlm(tmp_path / "again"), device="cpu",
                       max_new_tokens=MAX_NEW_TOKENS, max_batch=MAX_BATCH)
     assert complete(again, queries) == complete(backend, queries)
+
+
+def test_on_the_gpu_when_present(model_dir, queries):
+    torch = pytest.importorskip("torch")
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    gpu = HFBackend(model_dir, max_new_tokens=MAX_NEW_TOKENS, max_batch=MAX_BATCH)
+    assert gpu.device.type == "cuda" and gpu.params()["dtype"] == "bfloat16"
+    assert next(gpu._model.parameters()).device.type == "cuda"
+    for labels, text in zip(LABELS, complete(gpu, queries)):
+        assert 0.0 <= min(parse_frontier(text, labels).probs.values()) <= 1.0
+    # float32 on the GPU: the batch must still equal its queries one at a time.
+    exact = HFBackend(model_dir, dtype="float32", max_new_tokens=MAX_NEW_TOKENS,
+                      max_batch=MAX_BATCH)
+    assert complete(exact, queries) == [complete(exact, [q])[0] for q in queries]
