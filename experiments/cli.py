@@ -7,6 +7,7 @@ import io
 import os
 import sys
 
+from experiments import pointnav_cli
 from experiments.backends import VLM_KINDS
 from sims import splits
 
@@ -148,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="image columns sharing one candidate list")
     sim.add_argument("--distinct", type=_positive, default=4096,
                      help="distinct houses; larger batches repeat them")
+    pointnav_cli.add_parser(sub)
     return p
 
 
@@ -226,7 +228,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
         from mujoco import mjx  # noqa: F401
-    handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench}
+    handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench,
+                "pointnav": pointnav_cli.handle}
     try:
         handlers[args.command](args)
     except UsageError as e:

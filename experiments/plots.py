@@ -115,3 +115,42 @@ def _legend(c: _Canvas):
         cv2.putText(c.img, name, (x + 14, 51), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1,
                     cv2.LINE_AA)
         x += 14 + 8 * len(name) + 10
+
+
+def draw_curves(rows: list[dict], keys, path: str, x_key: str = "env_steps",
+                size=(360, 200)) -> None:
+    """One panel per key of ``rows`` (a training log) against ``x_key``, side by side; PNG.
+
+    Each panel shows the raw values (light) and a moving average over ~5% of the points."""
+    w, h = size
+    pad = 34
+    img = np.full((h, w * len(keys), 3), 255, np.uint8)
+    x = np.array([r[x_key] for r in rows], np.float64)
+    for p, key in enumerate(keys):
+        y = np.array([r.get(key, np.nan) for r in rows], np.float64)
+        ok = np.isfinite(y)
+        ox = p * w
+        cv2.putText(img, key, (ox + pad, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1,
+                    cv2.LINE_AA)
+        cv2.rectangle(img, (ox + pad, 24), (ox + w - 8, h - pad), (180, 180, 180), 1)
+        if ok.sum() < 1:
+            continue
+        lo, hi = float(y[ok].min()), float(y[ok].max())
+        hi = hi if hi > lo else lo + 1.0
+        x0, x1 = float(x.min()), float(max(x.max(), x.min() + 1))
+
+        def px(xv, yv, ox=ox, lo=lo, hi=hi, x0=x0, x1=x1):
+            u = ox + pad + (xv - x0) / (x1 - x0) * (w - 8 - pad)
+            v = h - pad - (yv - lo) / (hi - lo) * (h - pad - 24)
+            return np.stack([u, v], -1).round().astype(np.int32)
+
+        k = max(1, int(0.05 * ok.sum()))
+        smooth = np.convolve(y[ok], np.ones(k) / k, mode="valid")
+        cv2.polylines(img, [px(x[ok], y[ok])], False, (230, 190, 150), 1, cv2.LINE_AA)
+        cv2.polylines(img, [px(x[ok][k - 1:], smooth)], False, (160, 60, 0), 2, cv2.LINE_AA)
+        for yv, label in ((lo, f"{lo:.3g}"), (hi, f"{hi:.3g}")):
+            cv2.putText(img, label, (ox + 2, int(px(x0, yv)[1]) + 4), cv2.FONT_HERSHEY_SIMPLEX,
+                        0.32, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{x_key} {x1:.3g}", (ox + w - 130, h - 12), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.imwrite(path, img)

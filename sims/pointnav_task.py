@@ -3,7 +3,8 @@
 What a point-goal policy is trained and scored on (habitat-lab's ``Nav-v0`` PointNav task):
 reach a goal point and call STOP within ``success_distance`` (0.2 m) of it, in at most
 ``max_steps`` (500) actions. The agent sees depth and ``pointgoal_with_gps_compass`` (rho, theta):
-the goal in polar coordinates of its own frame, theta positive to the left.
+the goal in polar coordinates of its own frame, theta positive to the left (the task gives pose
+and goal point; the policy side makes the polar form).
 
 Reward per step (habitat-lab's defaults: ``DistanceToGoalReward`` plus the task's slack and
 success terms): ``slack_reward + (d_prev - d) + success_reward * success``, with d the geodesic
@@ -189,30 +190,32 @@ class HousePool:
                    field=jnp.asarray(eps.field))
 
 
-def _dtg(pool: HousePool, episode, xy, res):
+def dtg(pool: HousePool, episode, xy, res: float):
+    """() geodesic DistanceToGoal of position xy (2,) in pool episode ``episode``, m."""
     return navgrid.distance_at(pool.field[episode], xy, pool.house.bounds[:2], res)
+
+
+def start(pool: HousePool, episode, key, res: float) -> TaskState:
+    """Pool episode ``episode`` (() int) at its start."""
+    pose = pool.start_pose[episode]
+    return TaskState(pose=pose, episode=jnp.asarray(episode, jnp.int32), t=jnp.int32(0),
+                     metrics=nav_metrics.init(pose[:2], dtg(pool, episode, pose[:2], res)),
+                     key=key)
 
 
 def reset(pool: HousePool, key, res: float) -> TaskState:
     """A fresh episode drawn uniformly from the house's pool."""
     key, sub = jax.random.split(key)
-    e = jax.random.randint(sub, (), 0, pool.start_pose.shape[0])
-    pose = pool.start_pose[e]
-    return TaskState(pose=pose, episode=e, t=jnp.int32(0),
-                     metrics=nav_metrics.init(pose[:2], _dtg(pool, e, pose[:2], res)), key=key)
-
-
-def pointgoal(pose, goal_xy):
-    """(2,) [rho m, theta rad] of the goal in the agent's frame (theta positive to the left)."""
-    d = goal_xy - pose[:2]
-    theta = jnp.arctan2(d[1], d[0]) - pose[2]
-    return jnp.stack([jnp.linalg.norm(d), jnp.mod(theta + jnp.pi, 2 * jnp.pi) - jnp.pi])
+    return start(pool, jax.random.randint(sub, (), 0, pool.start_pose.shape[0]), key, res)
 
 
 def observe(pool: HousePool, s: TaskState, cfg: PointNavTaskConfig) -> dict:
-    """{"depth": (H, W) float32 m (0: nothing within range), "pointgoal": (2,)}."""
+    """{"depth": (H, W) float32 m (0: nothing within range), "pose": (3,), "goal": (2,) xy m}.
+
+    Pose and goal together are habitat's GPS + compass + point goal; the policy side turns them
+    into its own goal encoding (``policies.pointnav.pointgoal``)."""
     frame = render(pool.house, s.pose, cfg.camera)
-    return {"depth": frame.depth, "pointgoal": pointgoal(s.pose, pool.goal[s.episode])}
+    return {"depth": frame.depth, "pose": s.pose, "goal": pool.goal[s.episode]}
 
 
 def step(model, pool: HousePool, s: TaskState, action, cfg: PointNavTaskConfig, res: float):
@@ -224,7 +227,7 @@ def step(model, pool: HousePool, s: TaskState, action, cfg: PointNavTaskConfig, 
     pose, blocked = step_pose(model, s.pose, action)
     stop = action == STOP
     d_prev = s.metrics.dtg
-    metrics = nav_metrics.update(s.metrics, pose[:2], _dtg(pool, s.episode, pose[:2], res), stop)
+    metrics = nav_metrics.update(s.metrics, pose[:2], dtg(pool, s.episode, pose[:2], res), stop)
     scored = nav_metrics.finalize(metrics, cfg.success_distance)
     success = stop & (scored["success"] > 0)
     # An unreachable pose cannot happen (the agent only moves through free space), but a

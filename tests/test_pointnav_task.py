@@ -38,15 +38,6 @@ def test_same_arguments_same_pool(eps):
     np.testing.assert_array_equal(again.goal, eps.goal)
 
 
-@pytest.mark.parametrize("yaw, goal, rho, theta", [
-    (0.0, (1.0, 0.0), 1.0, 0.0), (0.0, (0.0, 2.0), 2.0, np.pi / 2),  # left is +theta
-    (np.pi / 2, (1.0, 0.0), 1.0, -np.pi / 2), (np.pi, (1.0, 0.0), 1.0, -np.pi)])
-def test_pointgoal_is_polar_in_the_agent_frame(yaw, goal, rho, theta):
-    got = np.asarray(pt.pointgoal(jnp.array([0.0, 0.0, yaw]), jnp.asarray(goal)))
-    np.testing.assert_allclose(got[0], rho, atol=1e-6)
-    assert np.isclose(got[1], theta, atol=1e-5) or np.isclose(abs(got[1]), np.pi, atol=1e-5)
-
-
 def _one_house(eps, i):
     pool = pt.HousePool.from_episodes(eps)
     pool = jax.tree.map(lambda x: x[i], pool)
@@ -90,10 +81,9 @@ def test_observation_and_vmap_over_houses(eps):
     s = jax.vmap(pt.reset, (0, 0, None))(pool, jax.random.split(jax.random.PRNGKey(2), 2),
                                          eps.res)
     obs = jax.jit(jax.vmap(lambda p, s: pt.observe(p, s, CFG)))(pool, s)
-    assert obs["depth"].shape == (2, 32, 32) and obs["pointgoal"].shape == (2, 2)
+    assert obs["depth"].shape == (2, 32, 32) and obs["pose"].shape == (2, 3)
     assert np.all(np.asarray(obs["depth"]) >= 0) and np.any(np.asarray(obs["depth"]) > 0)
-    np.testing.assert_allclose(np.asarray(obs["pointgoal"][:, 0]), np.linalg.norm(
-        np.asarray(pool.goal[jnp.arange(2), s.episode] - s.pose[:, :2]), axis=-1), rtol=1e-5)
+    np.testing.assert_array_equal(obs["goal"], pool.goal[jnp.arange(2), s.episode])
 
 
 def test_a_house_without_room_for_episodes_is_an_error():
