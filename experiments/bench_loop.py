@@ -79,6 +79,9 @@ COMPONENTS = {
 # decide keyframes inside the trace (``ofjax.agent.wants_keyframe``), so detection and the
 # frontier query are computed on every step and there is one step program.
 STATIC_KEYFRAME = "keyframe" in inspect.signature(loop.step).parameters
+# Newer loops take LoopParams (manager thresholds + controller weights); the components below
+# take the manager's params alone.
+_loop_params = getattr(loop, "LoopParams", lambda manager: manager)
 if not STATIC_KEYFRAME:
     COMPONENTS.update({
         "perceive": ("ofjax.agent.perceive (frontiers)", True, True),
@@ -180,8 +183,8 @@ def _programs(cfg: loop.LoopConfig, model_axes):
 
     def step(keyframe):
         if not STATIC_KEYFRAME:
-            return lambda m, tr, s, pa, p: loop.step(m, tr, s, pa, cfg)
-        return lambda m, tr, s, pa, p: loop.step(m, tr, s, pa, keyframe, cfg)
+            return lambda m, tr, s, pa, p: loop.step(m, tr, s, _loop_params(pa), cfg)
+        return lambda m, tr, s, pa, p: loop.step(m, tr, s, _loop_params(pa), keyframe, cfg)
 
     fns = {
         "render": lambda m, tr, s, pa, p: render(tr.house, s.pose, cfg.camera),
@@ -190,7 +193,7 @@ def _programs(cfg: loop.LoopConfig, model_axes):
         "act": act(False), "act_cold": act(True), "relax_sweep": relax_sweep,
         "step_pose": lambda m, tr, s, pa, p: sim_world.step_pose(m, s.pose, p["action"]),
         "step_key": step(True), "step": step(False),
-        "chunk": lambda m, tr, s, pa, p: loop.run_chunk(m, tr, s, pa, cfg),
+        "chunk": lambda m, tr, s, pa, p: loop.run_chunk(m, tr, s, _loop_params(pa), cfg),
     }
     axes = (model_axes, 0, 0, None, 0)
     return {k: jax.jit(jax.vmap(f, in_axes=axes)) for k, f in fns.items() if k in COMPONENTS}
@@ -251,7 +254,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
         reset_fn, chunk_fn = loop.batched(axes, lcfg)
         s = reset_fn(truth, jnp.asarray(start_all[:b]), jnp.asarray(keys_all[:b]))
         for _ in range(warm_chunks):
-            s, _ = chunk_fn(model, truth, s, params)
+            s, _ = chunk_fn(model, truth, s, _loop_params(params))
         s = jax.block_until_ready(s)
         if verbose:
             print(f"B={b}: reset + {warm_chunks} warm chunks (incl. compile): "

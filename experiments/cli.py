@@ -87,6 +87,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--vlm-history", type=int, default=0,
                      help="past keyframes sent with each frontier query (the paper's "
                           "history-augmented variant; use --prompt-set paper_history)")
+    run.add_argument("--controller", default="map", choices=("map", "pointnav"),
+                     help="point-goal controller: map (occupancy grid + shortest path) or "
+                          "pointnav (the learned PointNav policy in --weights)")
+    run.add_argument("--weights", default="",
+                     help="pointnav weights folder (ofjax pointnav convert / train)")
     run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
     run.add_argument("--split", default="hm3d-like", choices=splits.available(),
                      help="benchmark-like split (sims/splits/*.json)")
@@ -170,7 +175,8 @@ def _cmd_run(args):
                                vlm_url=args.vlm_url, vlm_model=args.vlm_model,
                                vlm_mode=args.vlm_mode, prompt_set=args.prompt_set,
                                vlm_concurrency=args.vlm_concurrency, vlm_cache=args.vlm_cache,
-                               vlm_timeout=args.vlm_timeout, vlm_history=args.vlm_history)
+                               vlm_timeout=args.vlm_timeout, vlm_history=args.vlm_history,
+                               controller=args.controller, weights=args.weights)
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:

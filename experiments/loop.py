@@ -24,6 +24,7 @@ from ofjax import agent as ofa
 from ofjax.frontiers import Frontiers
 from ofjax.manager import ManagerParams
 from policies import mapping_planner as planner
+from policies import pointnav_controller
 from sims import metrics as nav_metrics
 from sims import world as sim_world
 from sims.navgrid import distance_at
@@ -31,6 +32,21 @@ from sims.render import Camera, Frame, camera_pose, intrinsics, render
 from sims.trirender import render_mesh
 
 STOP = 0
+CONTROLLERS = ("map", "pointnav")
+
+
+@struct.dataclass
+class LoopParams:
+    """The traced inputs every episode step reads besides its own state.
+
+    Attributes:
+      manager: frontier-manager thresholds (a sweep gives each episode its own: vmap axis 0).
+      controller: the pointnav controller's network params (shared by all episodes); None for
+        the map-based controller.
+    """
+
+    manager: ManagerParams
+    controller: object = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,7 +56,9 @@ class LoopConfig:
     Attributes:
       camera: sensor settings (resolution, HFOV, range).
       agent: OpenFrontier agent settings (keyframe interval = the paper's 6 steps).
-      planner: point-goal controller settings.
+      controller: "map" (``policies.mapping_planner``) or "pointnav" (the learned policy,
+        ``policies.pointnav_controller``; its weights come in ``LoopParams.controller``).
+      planner, pointnav: the two controllers' settings.
       vlm, segmenter: simulated backends.
       max_steps: habitat's episode step limit (500).
       success_distance: habitat ObjectNav success distance (0.1 m).
@@ -50,13 +68,24 @@ class LoopConfig:
 
     camera: Camera = Camera()
     agent: ofa.AgentConfig = ofa.AgentConfig()
+    controller: str = "map"
     planner: planner.PlannerConfig = planner.PlannerConfig()
+    pointnav: pointnav_controller.ControllerConfig = pointnav_controller.ControllerConfig()
     vlm: SimVLM = SimVLM()
     segmenter: SimSegmenter = SimSegmenter()
     max_steps: int = 500
     success_distance: float = 0.1
     grid_res: float = 0.1
     chunk_steps: int = 50
+
+    def __post_init__(self):
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"unknown controller {self.controller!r}: expected one of "
+                             f"{', '.join(CONTROLLERS)}")
+        side = self.pointnav.policy.input_size
+        if self.controller == "pointnav" and min(self.camera.width, self.camera.height) < side:
+            raise ValueError(f"the pointnav controller's network takes {side}x{side} depth; the "
+                             f"camera's {self.camera.width}x{self.camera.height} is smaller")
 
     @property
     def num_chunks(self) -> int:
@@ -72,7 +101,7 @@ class EpisodeState:
       t: () int32 actions taken.
       done: () bool episode over (STOP called or step limit).
       agent: the OpenFrontier agent state.
-      ctrl: the point-goal controller state.
+      ctrl: the point-goal controller's state (PlannerState or ControllerState).
       arrived, unreachable: () bool flags of the controller's last step.
       metrics: habitat metric accumulators.
       paper_success: () bool STOP within 1 m of a visible goal instance (paper's variant).
@@ -84,7 +113,7 @@ class EpisodeState:
     t: jax.Array
     done: jax.Array
     agent: ofa.AgentState
-    ctrl: planner.PlannerState
+    ctrl: planner.PlannerState | pointnav_controller.ControllerState
     arrived: jax.Array
     unreachable: jax.Array
     metrics: nav_metrics.NavMetrics
@@ -102,7 +131,9 @@ def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState
     d0 = distance_at(truth.goal_field, start_pose[:2], truth.grid_origin, cfg.grid_res)
     return EpisodeState(
         pose=start_pose.astype(jnp.float32), t=jnp.int32(0), done=jnp.bool_(False),
-        agent=ofa.init(cfg.agent), ctrl=planner.init(start_pose, cfg.planner),
+        agent=ofa.init(cfg.agent),
+        ctrl=(pointnav_controller.init(cfg.pointnav) if cfg.controller == "pointnav"
+              else planner.init(start_pose, cfg.planner)),
         arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
         metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
         collisions=jnp.int32(0), key=key)
@@ -126,23 +157,24 @@ class Observation:
     presence_wanted: jax.Array
 
 
-def observe(truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
+def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
             cfg: LoopConfig) -> Observation:
     """Render, detect, and decide which questions this step asks."""
+    mp = params.manager
     cam = cfg.camera
     K = jnp.asarray(intrinsics(cam))
     T_wc = camera_pose(s.pose, cam)
     frame = (render(truth.house, s.pose, cam) if truth.mesh is None
              else render_mesh(truth.mesh, s.pose, cam))
-    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, params)
-    fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
-    wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, params)
+    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, mp)
+    fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, mp)
+    wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
 
 
 def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
-        probs, merge, labels, presence, key, params: ManagerParams,
+        probs, merge, labels, presence, key, params: LoopParams,
         cfg: LoopConfig) -> EpisodeState:
     """Think, move and score after the answers are in. A finished episode stays as it is.
 
@@ -156,10 +188,15 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
     K = jnp.asarray(intrinsics(cfg.camera))
     frame, T_wc = obs.frame, obs.T_wc
     agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge, labels,
-                                presence, s.arrived, s.unreachable, cfg.agent, params)
-    ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
+                                presence, s.arrived, s.unreachable, cfg.agent, params.manager)
     goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
-    ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
+    if cfg.controller == "pointnav":
+        ctrl, action, info = pointnav_controller.act(params.controller, s.ctrl, frame.depth,
+                                                     s.pose, goal_xy, goal_yaw, use_yaw,
+                                                     cfg.pointnav)
+    else:
+        ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
+        ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
     stop = ofa.wants_stop(agent_state)
     action = jnp.where(stop, STOP, action)
 
@@ -179,7 +216,7 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
     return _where(s.done, s, new)
 
 
-def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
+def step(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
          cfg: LoopConfig) -> EpisodeState:
     """One agent step with the simulated backends: observe, ask, think, act, score."""
     obs = observe(truth, s, params, cfg)
@@ -192,7 +229,7 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
                cfg)
 
 
-def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: ManagerParams,
+def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
               cfg: LoopConfig):
     """``cfg.chunk_steps`` steps of one episode; returns (state, poses (chunk_steps, 3))."""
     def one(s, _):
@@ -213,15 +250,21 @@ def batched(model_axes, cfg: LoopConfig, params_axis=None):
 
     Args:
       model_axes: in_axes pytree of the batched mjx.Model (from ``World.batched_model``).
-      params_axis: None to share ManagerParams across episodes, 0 for one set per episode.
+      params_axis: None to share the manager's params across episodes, 0 for one set per
+        episode (LoopParams.manager); the controller's weights are always shared.
     Returns:
       (reset_fn(truth, start_pose, key), chunk_fn(model, truth, state, params)).
     """
     reset_fn = jax.jit(jax.vmap(lambda tr, p, k: reset(tr, p, k, cfg),
                                 in_axes=(TRUTH_AXES, 0, 0)))
     chunk_fn = jax.jit(jax.vmap(lambda m, tr, s, pa: run_chunk(m, tr, s, pa, cfg),
-                                in_axes=(model_axes, TRUTH_AXES, 0, params_axis)))
+                                in_axes=(model_axes, TRUTH_AXES, 0, params_axes(params_axis))))
     return reset_fn, chunk_fn
+
+
+def params_axes(manager_axis=None) -> LoopParams:
+    """vmap in_axes of LoopParams over episodes."""
+    return LoopParams(manager=manager_axis, controller=None)
 
 
 def finalize(s: EpisodeState, cfg: LoopConfig) -> dict:

@@ -2,6 +2,7 @@
 
   ofjax pointnav convert CKPT.pth OUT_DIR [--backbone resnet18]
   ofjax pointnav eval --weights OUT_DIR --inputs IN.npz --out OUT.npz
+  ofjax pointnav train --out RUN_DIR [--envs N --iterations K --minutes M ...]
 
 IN.npz holds T steps of N environments: depth (T, N, S, S, 1) float32 in [0, 1] (the policy's
 preprocessed input), pointgoal (T, N, 2) float32 (rho m, theta rad, positive left), masks (T, N)
@@ -29,13 +30,33 @@ def add_parser(sub) -> None:
     ev.add_argument("--weights", required=True, help="folder written by `pointnav convert`")
     ev.add_argument("--inputs", required=True, help="npz: depth, pointgoal, masks, prev_actions")
     ev.add_argument("--out", required=True, help="npz to write: logits, values, hidden")
+    from experiments import train_pointnav
+    tr = psub.add_parser("train", help="PPO in the procedural houses (resumable; "
+                                       "RUN_DIR/weights is a --weights folder)")
+    train_pointnav.add_arguments(tr)
 
 
 def handle(args) -> None:
     if args.pointnav_command == "convert":
         _convert(args)
+    elif args.pointnav_command == "train":
+        _train(args)
     else:
         _eval(args)
+
+
+def _train(args) -> None:
+    import json
+
+    from experiments import train_pointnav
+    from experiments.cli import UsageError
+
+    try:
+        cfg = train_pointnav.config_from_args(args)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    print(json.dumps(train_pointnav.train(cfg, args.out, progress=not args.no_progress),
+                     indent=1))
 
 
 def _convert(args) -> None:

@@ -20,6 +20,8 @@ from ofjax.prompts import available_prompt_sets, load_prompt_set
 from ofjax.serving.cache import AnswerCache
 from ofjax.serving.queue import QueueConfig, VLMQueue
 from policies import mapping_planner as planner
+from policies import pointnav_controller
+from policies.pointnav_convert import load_params
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid
 from sims.house import CATEGORIES
@@ -61,6 +63,8 @@ class RunConfig:
     vlm_cache: str = DEFAULT_VLM_CACHE  # answers shared across runs; "" for none
     vlm_timeout: float = 120.0  # s per query attempt
     vlm_history: int = 0  # past keyframes sent with each frontier query (prompt set paper_history)
+    controller: str = "map"  # or "pointnav": the learned policy in ``weights``
+    weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train)
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
@@ -80,6 +84,16 @@ class RunConfig:
             raise ValueError("--episodes and --max-steps must be positive")
         if not 0.0 <= self.goal_context <= 1.0:
             raise ValueError(f"--goal-context {self.goal_context} is not a probability in [0, 1]")
+        if self.controller not in loop.CONTROLLERS:
+            raise ValueError(f"unknown --controller {self.controller!r}; choose from "
+                             f"{', '.join(loop.CONTROLLERS)}")
+        if (self.controller == "pointnav") != bool(self.weights):
+            raise ValueError("--controller pointnav and --weights go together")
+        if self.weights:  # load now: a bad folder or too small a camera fails before compiling
+            side = controller_weights(self.weights)[1].input_size
+            if min(self.width, self.height) < side:
+                raise ValueError(f"the policy in {self.weights} takes {side}x{side} depth; "
+                                 f"--resolution {self.width}x{self.height} is smaller")
         given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
@@ -117,10 +131,19 @@ class RunConfig:
         the whole house from any start (a capacity, not knowledge the agent uses). Success is
         the split's (OVON counts 0.25 m from a view point, HM3D and MP3D 0.1 m)."""
         cells = 2 * max(grid_shape)
+        pointnav = (pointnav_controller.ControllerConfig(controller_weights(self.weights)[1])
+                    if self.weights else pointnav_controller.ControllerConfig())
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
+                               controller=self.controller, pointnav=pointnav,
                                planner=planner.PlannerConfig(map_size=cells),
                                vlm=SimVLM(split=self.split), max_steps=self.max_steps,
                                success_distance=load_split(self.split).success_distance)
+
+
+@functools.lru_cache(maxsize=2)
+def controller_weights(path: str):
+    """(params, PointNavConfig) of a weights folder, loaded once per process."""
+    return load_params(path)
 
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
@@ -270,7 +293,8 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
     world = World.for_houses(truth.house)
-    params = default_params()
+    params = loop.LoopParams(default_params(),
+                             controller_weights(cfg.weights)[0] if cfg.weights else None)
     outs, trajs, mgrs = [], [], []
     timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
@@ -429,6 +453,7 @@ def run(cfg: RunConfig, inputs=None) -> dict:
             backend=cfg.vlm[0], model=cfg.vlm_model, mode=cfg.vlm_mode, history=cfg.vlm_history,
             prompt_set=load_prompt_set(cfg.prompt_set).id, queue=queue_metrics,
             loop=asked.summary())
+    summary["controller"] = cfg.controller
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
     # A full batch's own rate is the throughput figure; a padded last batch dilutes the total.
     summary["batches"] = [dict(b, agent_steps_per_second=b["agent_steps"] / b["loop_seconds"])

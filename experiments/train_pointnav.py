@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import shutil
@@ -27,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import struct
 from tqdm import tqdm
 
 from experiments.plots import draw_curves
@@ -34,6 +36,7 @@ from policies import ppo
 from policies import pointnav
 from policies.pointnav_convert import save_params
 from sims import pointnav_task as pt
+from sims.house import HouseSpec
 from sims.render import Camera
 from sims.world import World
 
@@ -60,26 +63,53 @@ class TrainConfig:
     minutes: float = 9.0
     checkpoint_every: int = 25
     eval_houses: int = 64
-    policy: pointnav.PointNavConfig = pointnav.PointNavConfig()
-    task: pt.PointNavTaskConfig = pt.PointNavTaskConfig()
+    # The loop's default sensor (160 x 120, HFOV 79) and a network input that fits inside it.
+    policy: pointnav.PointNavConfig = pointnav.PointNavConfig(input_size=112)
+    task: pt.PointNavTaskConfig = pt.PointNavTaskConfig(camera=Camera(width=160, height=120))
     ppo: ppo.PPOConfig = ppo.PPOConfig()
+
+    @property
+    def programs(self) -> Programs:
+        """The part of the config the compiled programs depend on (their static argument), so
+        a resumed run with a new iteration count or time budget reuses them."""
+        return Programs(policy=self.policy, task=self.task, ppo=self.ppo)
 
 
 @dataclasses.dataclass(frozen=True)
-class Env:
-    """The batched environment's static pieces: model (+ vmap axes), episode pool, cell side."""
+class Programs:
+    """Network, task and PPO settings (see TrainConfig)."""
 
-    model: object
-    axes: object
+    policy: pointnav.PointNavConfig
+    task: pt.PointNavTaskConfig
+    ppo: ppo.PPOConfig
+
+
+@struct.dataclass
+class Env:
+    """The batched environment: one episode pool per house (device arrays), and the static
+    cell side of its grids. A jit argument, not a closure: a closure would bake the pool's
+    distance fields into the program as constants."""
+
     pool: pt.HousePool
-    res: float
+    res: float = struct.field(pytree_node=False)
+
+    def model(self):
+        """(mjx.Model with the houses' fields, its vmap in_axes)."""
+        return _world(self.pool.house.box_pos.shape[-2]).batched_model(self.pool.house)
+
+
+@functools.lru_cache(maxsize=4)
+def _world(max_boxes: int) -> World:
+    """The template of houses with this many box slots; first built outside any trace (by
+    ``make_env``), since building it inside one would cache traced arrays."""
+    return World(HouseSpec(max_boxes=max_boxes))
 
 
 def make_env(cfg: TrainConfig, first_house: int, count: int) -> Env:
     eps = pt.make_pointnav_episodes(cfg.split, cfg.seed, range(first_house, first_house + count),
                                     cfg.task)
-    model, axes = World.for_houses(eps.houses).batched_model(eps.houses)
-    return Env(model=model, axes=axes, pool=pt.HousePool.from_episodes(eps), res=eps.res)
+    _world(eps.houses.box_pos.shape[-2])
+    return Env(pool=pt.HousePool.from_episodes(eps), res=eps.res)
 
 
 def policy_obs(obs: dict, pcfg: pointnav.PointNavConfig) -> dict:
@@ -88,14 +118,15 @@ def policy_obs(obs: dict, pcfg: pointnav.PointNavConfig) -> dict:
             "pointgoal": pointnav.pointgoal(obs["pose"], obs["goal"])}
 
 
-def _observe(env: Env, s, cfg: TrainConfig):
+def _observe(env: Env, s, cfg: Programs):
     obs = jax.vmap(lambda p, st: pt.observe(p, st, cfg.task))(env.pool, s)
     return policy_obs(obs, cfg.policy)
 
 
-def _env_step(env: Env, cfg: TrainConfig, s, action):
-    step = jax.vmap(pt.step, in_axes=(env.axes, 0, 0, 0, None, None))
-    s, reward, done, info = step(env.model, env.pool, s, action, cfg.task, env.res)
+def _env_step(env: Env, cfg: Programs, s, action):
+    model, axes = env.model()
+    step = jax.vmap(pt.step, in_axes=(axes, 0, 0, 0, None, None))
+    s, reward, done, info = step(model, env.pool, s, action, cfg.task, env.res)
     return s, _observe(env, s, cfg), reward, done, info
 
 
@@ -106,71 +137,72 @@ def _apply(pcfg):
     return apply
 
 
-def initial_carry(env: Env, cfg: TrainConfig, key) -> ppo.Carry:
+def initial_carry(env: Env, cfg: Programs, key) -> ppo.Carry:
     n = env.pool.start_pose.shape[0]
     s = jax.vmap(pt.reset, (0, 0, None))(env.pool, jax.random.split(key, n), env.res)
     return ppo.Carry(env=s, obs=_observe(env, s, cfg), prev_action=jnp.zeros(n, jnp.int32),
                      mask=jnp.zeros(n), hidden=pointnav.initial_state(n, cfg.policy))
 
 
-def make_iteration(env: Env, cfg: TrainConfig, tx):
-    """The jitted (params, opt_state, carry, key) -> (params, opt_state, carry, stats)."""
+@functools.partial(jax.jit, static_argnames="cfg", donate_argnums=(1, 2, 3))
+def iteration(env: Env, params, opt_state, carry: ppo.Carry, key, cfg: Programs):
+    """One collect + update round: (params, opt_state, carry, stats)."""
     apply = _apply(cfg.policy)
-
-    def iteration(params, opt_state, carry, key):
-        k1, k2 = jax.random.split(key)
-        carry, rollout, info = ppo.collect(apply, params, lambda s, a: _env_step(env, cfg, s, a),
-                                           carry, k1, cfg.ppo.rollout_steps)
-        params, opt_state, stats = ppo.update(params, opt_state, rollout, k2, apply, tx, cfg.ppo)
-        ended = rollout.done.sum()
-        stats.update({
-            "episodes": ended, "reward/mean": rollout.reward.mean(),
-            "nav/success": info["success"].sum() / jnp.maximum(ended, 1),
-            "nav/spl": info["spl"].sum() / jnp.maximum(ended, 1),
-            "nav/collisions": info["blocked"].mean(),
-            "nav/stop_fraction": (rollout.action == pt.STOP).mean()})
-        return params, opt_state, carry, stats
-
-    return jax.jit(iteration, donate_argnums=(0, 1, 2))
+    k1, k2 = jax.random.split(key)
+    carry, rollout, info = ppo.collect(apply, params, lambda s, a: _env_step(env, cfg, s, a),
+                                       carry, k1, cfg.ppo.rollout_steps)
+    params, opt_state, stats = ppo.update(params, opt_state, rollout, k2, apply,
+                                          ppo.optimizer(cfg.ppo), cfg.ppo)
+    ended = rollout.done.sum()
+    stats.update({
+        "episodes": ended, "reward/mean": rollout.reward.mean(),
+        "nav/success": info["success"].sum() / jnp.maximum(ended, 1),
+        "nav/spl": info["spl"].sum() / jnp.maximum(ended, 1),
+        "nav/collisions": info["blocked"].mean(),
+        "nav/stop_fraction": (rollout.action == pt.STOP).mean()})
+    return params, opt_state, carry, stats
 
 
-def evaluate(params, env: Env, cfg: TrainConfig) -> dict:
+def evaluate(params, env: Env, cfg: Programs) -> dict:
     """Deterministic (argmax) policy on every pool episode of ``env``'s houses, once each.
 
     Returns {"success": (B, E), "spl": (B, E)} NumPy arrays.
     """
-    apply = _apply(cfg.policy)
-    b, e = env.pool.start_pose.shape[:2]
-
-    @jax.jit
-    def episode(ep):
-        s = jax.vmap(pt.start, (0, None, 0, None))(
-            env.pool, ep, jax.random.split(jax.random.PRNGKey(0), b), env.res)
-        carry = (s, _observe(env, s, cfg), jnp.zeros(b, jnp.int32), jnp.zeros(b),
-                 pointnav.initial_state(b, cfg.policy), jnp.zeros(b, bool), jnp.zeros(b),
-                 jnp.zeros(b))
-
-        def one(c, _):
-            s, obs, prev, mask, h, ended, succ, spl = c
-            logits, _, h = apply(params, obs, prev, mask, h)
-            action = jnp.argmax(logits, -1).astype(jnp.int32)
-            s, obs, _, done, info = _env_step(env, cfg, s, action)
-            first = done & ~ended
-            succ = jnp.where(first, info["success"].astype(jnp.float32), succ)
-            spl = jnp.where(first, info["spl"], spl)
-            return (s, obs, action, jnp.ones(b), h, ended | done, succ, spl), None
-
-        c, _ = jax.lax.scan(one, carry, None, length=cfg.task.max_steps)
-        return c[6], c[7]
-
-    out = [episode(jnp.int32(ep)) for ep in range(e)]
+    e = env.pool.start_pose.shape[1]
+    out = [_eval_episode(env, params, jnp.int32(ep), cfg) for ep in range(e)]
     return {"success": np.stack([np.asarray(o[0]) for o in out], 1),
             "spl": np.stack([np.asarray(o[1]) for o in out], 1)}
 
 
-def _state(params, opt_state, carry, key, iteration):
+@functools.partial(jax.jit, static_argnames="cfg")
+def _eval_episode(env: Env, params, ep, cfg: Programs):
+    """(success (B,), spl (B,)) of pool episode ``ep`` of every house, run to its end."""
+    apply = _apply(cfg.policy)
+    b = env.pool.start_pose.shape[0]
+    s = jax.vmap(pt.start, (0, None, 0, None))(env.pool, ep,
+                                                jax.random.split(jax.random.PRNGKey(0), b),
+                                                env.res)
+    carry = (s, _observe(env, s, cfg), jnp.zeros(b, jnp.int32), jnp.zeros(b),
+             pointnav.initial_state(b, cfg.policy), jnp.zeros(b, bool), jnp.zeros(b),
+             jnp.zeros(b))
+
+    def one(c, _):
+        s, obs, prev, mask, h, ended, succ, spl = c
+        logits, _, h = apply(params, obs, prev, mask, h)
+        action = jnp.argmax(logits, -1).astype(jnp.int32)
+        s, obs, _, done, info = _env_step(env, cfg, s, action)
+        first = done & ~ended  # the episode's own end; later ones are auto-reset episodes
+        succ = jnp.where(first, info["success"].astype(jnp.float32), succ)
+        spl = jnp.where(first, info["spl"], spl)
+        return (s, obs, action, jnp.ones(b), h, ended | done, succ, spl), None
+
+    c, _ = jax.lax.scan(one, carry, None, length=cfg.task.max_steps)
+    return c[6], c[7]
+
+
+def _state(params, opt_state, carry, key, iterations_done):
     return {"params": params, "opt_state": opt_state, "carry": carry, "key": key,
-            "iteration": jnp.int32(iteration)}
+            "iteration": jnp.int32(iterations_done)}
 
 
 def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
@@ -180,10 +212,10 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
         json.dump(dataclasses.asdict(cfg), f, indent=1)
     t_start = time.perf_counter()
     env = make_env(cfg, 0, cfg.envs)
-    tx = ppo.optimizer(cfg.ppo)
+    tx = ppo.optimizer(cfg.ppo)  # the same transformation ``iteration`` builds from cfg
     key = jax.random.PRNGKey(cfg.seed)
     params = pointnav.init_params(key, cfg.policy)
-    state = _state(params, tx.init(params), initial_carry(env, cfg, key), key, 0)
+    state = _state(params, tx.init(params), initial_carry(env, cfg.programs, key), key, 0)
     mgr = ocp.CheckpointManager(os.path.abspath(os.path.join(out, "checkpoints")),
                                 options=ocp.CheckpointManagerOptions(max_to_keep=2))
     if mgr.latest_step() is not None:
@@ -192,7 +224,6 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     # Donated buffers must be distinct, and eager construction shares some (d0 and dtg).
     state = jax.tree.map(jnp.copy, state)
     params, opt_state, carry, key = (state[k] for k in ("params", "opt_state", "carry", "key"))
-    iteration = make_iteration(env, cfg, tx)
     log_path = os.path.join(out, "log.jsonl")
     steps_per_it = cfg.envs * cfg.ppo.rollout_steps
     budget = 60.0 * cfg.minutes
@@ -201,7 +232,8 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     while it < cfg.iterations:
         key, sub = jax.random.split(key)
         t0 = time.perf_counter()
-        params, opt_state, carry, stats = iteration(params, opt_state, carry, sub)
+        params, opt_state, carry, stats = iteration(env, params, opt_state, carry, sub,
+                                                    cfg.programs)
         stats = {k: float(v) for k, v in stats.items()}  # the iteration's one host sync
         dt = time.perf_counter() - t0
         compile_s = dt if compile_s is None else compile_s
@@ -234,7 +266,7 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
                "device": jax.devices()[0].device_kind}
     if it >= cfg.iterations and cfg.eval_houses:
         held_out = make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses)
-        scores = evaluate(params, held_out, cfg)
+        scores = evaluate(params, held_out, cfg.programs)
         summary.update({"eval/episodes": int(scores["success"].size),
                         "eval/success": float(scores["success"].mean()),
                         "eval/spl": float(scores["spl"].mean())})
@@ -243,25 +275,50 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     return summary
 
 
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The training flags (shared by ``ofjax pointnav train`` and this module's main)."""
+    d = TrainConfig()
+    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
+    p.add_argument("--envs", type=int, default=d.envs, help="environments = training houses")
+    p.add_argument("--iterations", type=int, default=d.iterations,
+                   help="collect + update rounds in total, across resumed runs")
+    p.add_argument("--minutes", type=float, default=d.minutes, help="this run's time budget")
+    p.add_argument("--eval-houses", type=int, default=d.eval_houses,
+                   help="held-out houses scored when training is complete")
+    p.add_argument("--rollout-steps", type=int, default=d.ppo.rollout_steps)
+    p.add_argument("--resolution", default="160x120", help="WxH of the depth sensor")
+    p.add_argument("--input-size", type=int, default=d.policy.input_size,
+                   help="side of the network's square depth input (at most the sensor's)")
+    p.add_argument("--backbone", default=d.policy.backbone)
+    p.add_argument("--no-progress", action="store_true")
+
+
+def config_from_args(args) -> TrainConfig:
+    """TrainConfig of parsed ``add_arguments`` flags; ValueError on bad values."""
+    try:
+        width, height = (int(v) for v in args.resolution.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"bad --resolution {args.resolution!r}: expected WxH") from None
+    if min(width, height) < args.input_size:
+        raise ValueError(f"--input-size {args.input_size} exceeds the sensor's "
+                         f"{width}x{height}")
+    if args.envs < 1 or args.iterations < 1 or args.minutes <= 0:
+        raise ValueError("--envs, --iterations and --minutes must be positive")
+    d = TrainConfig()
+    return TrainConfig(
+        envs=args.envs, iterations=args.iterations, minutes=args.minutes,
+        eval_houses=args.eval_houses,
+        policy=pointnav.PointNavConfig(backbone=args.backbone, input_size=args.input_size),
+        task=dataclasses.replace(d.task, camera=Camera(width=width, height=height)),
+        ppo=dataclasses.replace(d.ppo, rollout_steps=args.rollout_steps))
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", required=True)
-    p.add_argument("--envs", type=int, default=TrainConfig.envs)
-    p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
-    p.add_argument("--minutes", type=float, default=TrainConfig.minutes)
-    p.add_argument("--eval-houses", type=int, default=TrainConfig.eval_houses)
-    p.add_argument("--rollout-steps", type=int, default=ppo.PPOConfig.rollout_steps)
-    p.add_argument("--resolution", type=int, default=224, help="depth sensor side, px")
-    p.add_argument("--backbone", default="resnet18")
-    p.add_argument("--no-progress", action="store_true")
+    add_arguments(p)
     args = p.parse_args(argv)
-    side = args.resolution
-    cfg = TrainConfig(envs=args.envs, iterations=args.iterations, minutes=args.minutes,
-                      eval_houses=args.eval_houses,
-                      policy=pointnav.PointNavConfig(backbone=args.backbone, input_size=side),
-                      task=pt.PointNavTaskConfig(camera=Camera(width=side, height=side)),
-                      ppo=ppo.PPOConfig(rollout_steps=args.rollout_steps))
-    print(json.dumps(train(cfg, args.out, progress=not args.no_progress), indent=1))
+    summary = train(config_from_args(args), args.out, progress=not args.no_progress)
+    print(json.dumps(summary, indent=1))
 
 
 if __name__ == "__main__":

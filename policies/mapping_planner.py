@@ -326,15 +326,16 @@ def descend(dist, blocked, agent_ij, cfg: PlannerConfig):
     return jax.lax.fori_loop(0, int(round(cfg.lookahead / cfg.resolution)), step, agent_ij)
 
 
-def _wrap(a):
+def wrap_angle(a):
     """Angle to (-pi, pi]."""
     return jnp.arctan2(jnp.sin(a), jnp.cos(a))
 
 
-def _steer(error, cfg: PlannerConfig):
-    """MOVE_FORWARD within tolerance, else the turn that reduces the heading ``error`` (rad)."""
+def steer(error, tolerance):
+    """MOVE_FORWARD within ``tolerance``, else the turn that reduces the heading ``error``
+    (rad)."""
     turn = jnp.where(error > 0.0, TURN_LEFT, TURN_RIGHT)
-    return jnp.where(jnp.abs(error) < cfg.turn_tolerance, MOVE_FORWARD, turn)
+    return jnp.where(jnp.abs(error) < tolerance, MOVE_FORWARD, turn)
 
 
 def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfig):
@@ -368,11 +369,11 @@ def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfi
     way = descend(state.dist, blocked, agent_ij, cfg)
     target = jnp.where(jnp.all(way == goal_ij), goal_pt, cell_to_world(way, state.origin, cfg))
     delta = target - pose[:2]
-    path_err = _wrap(jnp.arctan2(delta[1], delta[0]) - pose[2])
-    yaw_err = _wrap(goal_yaw - pose[2])
+    path_err = wrap_angle(jnp.arctan2(delta[1], delta[0]) - pose[2])
+    yaw_err = wrap_angle(goal_yaw - pose[2])
     aligned = arrived & (~use_yaw | (jnp.abs(yaw_err) < cfg.turn_tolerance))
-    action = jnp.where(arrived, _steer(yaw_err, cfg), _steer(path_err, cfg))
-    # A yaw error within tolerance yields MOVE_FORWARD from _steer: idle instead.
+    action = steer(jnp.where(arrived, yaw_err, path_err), cfg.turn_tolerance)
+    # A yaw error within tolerance yields MOVE_FORWARD from steer: idle instead.
     action = jnp.where(aligned | unreachable | (~arrived & jnp.isinf(path_dist)), IDLE_ACTION,
                        action)
     action = action.astype(jnp.int32)

@@ -147,10 +147,13 @@ def area_resize(image, size: tuple[int, int], mode: str = "cv2_area"):
 def preprocess_depth(depth_m, cfg: PointNavConfig):
     """Metric z-depth (..., H, W) in m -> policy input (..., S, S, 1) in [0, 1].
 
-    As habitat's depth sensor and VLFM: clip to [depth_min, depth_max] (so 0, "no return",
-    becomes depth_min), map linearly to [0, 1], then area-resize the frame to S x S.
+    As habitat's depth sensor and VLFM: clip to [depth_min, depth_max], map linearly to [0, 1],
+    then area-resize the frame to S x S. A 0 ("no return", how ``sims.render`` and most depth
+    drivers mark a pixel with nothing in range) reads as depth_max: habitat's sensor, which the
+    weights were trained on, saturates there for everything beyond its range.
     """
-    d = jnp.clip(jnp.asarray(depth_m, jnp.float32), cfg.depth_min, cfg.depth_max)
+    d = jnp.asarray(depth_m, jnp.float32)
+    d = jnp.clip(jnp.where(d > 0, d, cfg.depth_max), cfg.depth_min, cfg.depth_max)
     d = (d - cfg.depth_min) / (cfg.depth_max - cfg.depth_min)
     s = cfg.input_size
     return area_resize(d, (s, s), cfg.resize)[..., None]

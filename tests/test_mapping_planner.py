@@ -140,7 +140,7 @@ def move(pose, action):
     blocked = (action == mp.MOVE_FORWARD) & collides(fwd)
     xy = jnp.where((action == mp.MOVE_FORWARD) & ~blocked, fwd, pose[:2])
     dyaw = jnp.where(action == mp.TURN_LEFT, 1.0, jnp.where(action == mp.TURN_RIGHT, -1.0, 0.0))
-    yaw = mp._wrap(pose[2] + dyaw * math.radians(30.0))
+    yaw = mp.wrap_angle(pose[2] + dyaw * math.radians(30.0))
     return jnp.concatenate([xy, yaw[None]]), blocked
 
 

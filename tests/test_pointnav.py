@@ -329,8 +329,9 @@ def test_preprocess_depth_matches_numpy():
     cfg = pn.PointNavConfig(resize="cv2_area")
     depth = np.random.default_rng(2).uniform(0.0, 7.0, (2, 480, 640)).astype(np.float32)
     depth[:, :40] = 0.0  # no return
+    far = np.where(depth > 0, depth, 5.0)  # "no return" reads as the far end of the range
     ref = np.stack([cv2.resize((np.clip(d, 0.5, 5.0) - 0.5) / 4.5, (224, 224),
-                               interpolation=cv2.INTER_AREA) for d in depth])[..., None]
+                               interpolation=cv2.INTER_AREA) for d in far])[..., None]
     out = pn.preprocess_depth(depth, cfg)
     assert out.shape == (2, 224, 224, 1)
     np.testing.assert_allclose(out, ref, atol=2e-6)
