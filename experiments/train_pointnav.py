@@ -137,6 +137,7 @@ def _apply(pcfg):
     return apply
 
 
+@functools.partial(jax.jit, static_argnames="cfg")
 def initial_carry(env: Env, cfg: Programs, key) -> ppo.Carry:
     n = env.pool.start_pose.shape[0]
     s = jax.vmap(pt.reset, (0, 0, None))(env.pool, jax.random.split(key, n), env.res)
@@ -221,8 +222,11 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     if mgr.latest_step() is not None:
         state = mgr.restore(mgr.latest_step(), args=ocp.args.StandardRestore(state))
     start_it = int(state["iteration"])
-    # Donated buffers must be distinct, and eager construction shares some (d0 and dtg).
-    state = jax.tree.map(jnp.copy, state)
+    # Donated buffers must be distinct (eager construction shares some: d0 and dtg), and all
+    # committed to one device: a fresh and a restored state then hit the same compiled program.
+    device = jax.devices()[0]
+    state = jax.device_put(jax.tree.map(jnp.copy, state), device)
+    env = jax.device_put(env, device)
     params, opt_state, carry, key = (state[k] for k in ("params", "opt_state", "carry", "key"))
     log_path = os.path.join(out, "log.jsonl")
     steps_per_it = cfg.envs * cfg.ppo.rollout_steps
@@ -265,7 +269,7 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
                "steps_per_s": steps_per_it / float(np.median(times)) if times else None,
                "device": jax.devices()[0].device_kind}
     if it >= cfg.iterations and cfg.eval_houses:
-        held_out = make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses)
+        held_out = jax.device_put(make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses), device)
         scores = evaluate(params, held_out, cfg.programs)
         summary.update({"eval/episodes": int(scores["success"].size),
                         "eval/success": float(scores["success"].mean()),

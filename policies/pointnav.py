@@ -21,6 +21,7 @@ Everything is pure: ``step`` and ``unroll`` take ``cfg`` as a static argument un
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import flax.linen as nn
@@ -353,8 +354,11 @@ class PointNavPolicy(nn.Module):
 # Pure functions
 
 
+@functools.partial(jax.jit, static_argnames="cfg")
 def init_params(key, cfg: PointNavConfig):
-    """Random parameters (flax's initialisers; real weights come from ``pointnav_convert``)."""
+    """Random parameters (flax's initialisers; real weights come from ``pointnav_convert``).
+
+    Jitted: run eagerly, flax's init dispatches every layer op by op (~25 s on a CPU)."""
     s = cfg.input_size
     return PointNavPolicy(cfg).init(
         key, jnp.zeros((1, s, s, 1)), jnp.zeros((1, 2)), jnp.zeros((1,), jnp.int32),

@@ -1,0 +1,49 @@
+"""experiments.train_pointnav: a tiny run, resumed, with its log, curves, weights and eval."""
+import dataclasses
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import cli
+from experiments import train_pointnav as tp
+from policies import pointnav, ppo
+from policies.pointnav_convert import load_params
+from sims import pointnav_task as pt
+from sims.render import Camera
+
+TINY = tp.TrainConfig(
+    envs=2, iterations=1, minutes=5, checkpoint_every=1, eval_houses=1,
+    policy=pointnav.PointNavConfig(input_size=64, base_planes=8, norm_groups=4, hidden_size=16),
+    task=pt.PointNavTaskConfig(camera=Camera(width=64, height=64), max_steps=8,
+                               episodes_per_house=2),
+    ppo=ppo.PPOConfig(rollout_steps=4, minibatches=2))
+
+
+def test_train_resume_log_weights_and_eval(tmp_path):
+    out = str(tmp_path / "run")
+    first = tp.train(TINY, out, progress=False)
+    assert first["iterations"] == 1 and first["eval/episodes"] == 2
+    w1, _ = load_params(out + "/weights")
+    # A second run with a larger target resumes from the checkpoint instead of starting over.
+    second = tp.train(dataclasses.replace(TINY, iterations=3), out, progress=False)
+    assert second["iterations"] == 3 and second["this_run_iterations"] == 2
+    assert second["env_steps"] == 3 * TINY.envs * TINY.ppo.rollout_steps
+    rows = [json.loads(line) for line in open(out + "/log.jsonl")]
+    assert [r["iteration"] for r in rows] == [1, 2, 3]
+    assert all(np.isfinite(r["loss/value"]) and 0 <= r["nav/success"] <= 1 for r in rows)
+    w3, cfg = load_params(out + "/weights")
+    assert cfg == TINY.policy
+    assert any(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(w1), jax.tree.leaves(w3)))
+    assert (tmp_path / "run" / "curves.png").stat().st_size > 1000
+    assert 0.0 <= second["eval/success"] <= 1.0 and 0.0 <= second["eval/spl"] <= 1.0
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--input-size", "200"], "exceeds the sensor"),
+    (["--resolution", "abc"], "bad --resolution"),
+    (["--envs", "0"], "must be positive")])
+def test_bad_training_flags(tmp_path, capsys, flags, match):
+    assert cli.main(["pointnav", "train", "--out", str(tmp_path)] + flags) == 2
+    assert match in capsys.readouterr().err
