@@ -354,11 +354,12 @@ class PointNavPolicy(nn.Module):
 # Pure functions
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
+# Jitted (run eagerly, flax's init dispatches every layer op by op: ~25 s on a CPU) without
+# backend optimisation: the program runs once, and optimising it took ~17 s of a CPU's compile.
+@functools.partial(jax.jit, static_argnames="cfg",
+                   compiler_options={"xla_backend_optimization_level": 0})
 def init_params(key, cfg: PointNavConfig):
-    """Random parameters (flax's initialisers; real weights come from ``pointnav_convert``).
-
-    Jitted: run eagerly, flax's init dispatches every layer op by op (~25 s on a CPU)."""
+    """Random parameters (flax's initialisers; real weights come from ``pointnav_convert``)."""
     s = cfg.input_size
     return PointNavPolicy(cfg).init(
         key, jnp.zeros((1, s, s, 1)), jnp.zeros((1, 2)), jnp.zeros((1,), jnp.int32),
