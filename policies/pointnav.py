@@ -354,16 +354,23 @@ class PointNavPolicy(nn.Module):
 # Pure functions
 
 
-# Jitted (run eagerly, flax's init dispatches every layer op by op: ~25 s on a CPU) without
-# backend optimisation: the program runs once, and optimising it took ~17 s of a CPU's compile.
-@functools.partial(jax.jit, static_argnames="cfg",
-                   compiler_options={"xla_backend_optimization_level": 0})
-def init_params(key, cfg: PointNavConfig):
+def _init(key, cfg: PointNavConfig):
     """Random parameters (flax's initialisers; real weights come from ``pointnav_convert``)."""
     s = cfg.input_size
     return PointNavPolicy(cfg).init(
         key, jnp.zeros((1, s, s, 1)), jnp.zeros((1, 2)), jnp.zeros((1,), jnp.int32),
         jnp.zeros((1,)), initial_state(1, cfg))["params"]
+
+
+# Jitted (run eagerly, flax's init dispatches every layer op by op: ~25 s on a CPU) without
+# backend optimisation: the program runs once, and optimising it took ~17 s of a CPU's compile.
+init_params = jax.jit(_init, static_argnames="cfg",
+                      compiler_options={"xla_backend_optimization_level": 0})
+
+
+def abstract_params(cfg: PointNavConfig):
+    """The parameter tree's shapes and dtypes (jax.ShapeDtypeStruct leaves), computing nothing."""
+    return jax.eval_shape(functools.partial(_init, cfg=cfg), jax.random.key(0))
 
 
 def step(params, obs_depth, pointgoal, prev_action, mask, hidden, cfg: PointNavConfig):

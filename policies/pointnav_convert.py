@@ -23,7 +23,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from policies.pointnav import BACKBONES, EXPANSION, PointNavConfig, init_params
+from policies.pointnav import BACKBONES, EXPANSION, PointNavConfig, abstract_params
 
 _GATES = ("i", "f", "g", "o")  # torch's order of the stacked LSTM gates
 _BACKBONE = "net.visual_encoder.backbone"
@@ -253,6 +253,6 @@ def load_params(out_dir: str) -> tuple[dict, PointNavConfig]:
             cfg = PointNavConfig(**json.load(f))
     except (TypeError, ValueError) as e:
         raise ValueError(f"bad {config_path}: {e}") from None
-    abstract = jax.eval_shape(lambda: init_params(jax.random.key(0), cfg))
+    abstract = abstract_params(cfg)
     params = ocp.StandardCheckpointer().restore(os.path.join(out_dir, "params"), abstract)
     return params, cfg

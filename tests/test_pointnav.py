@@ -131,7 +131,7 @@ def test_param_counts_and_converted_tree(backbone):
     sd = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     assert pc.habitat_shapes(cfg) == sd
     assert sum(math.prod(s) for s in sd.values()) == TORCH_PARAMS[backbone]
-    init = jax.eval_shape(lambda: pn.init_params(jax.random.key(0), cfg))
+    init = pn.abstract_params(cfg)
     assert pn.param_count(init) == FLAX_PARAMS[backbone]
     converted = pc.torch_to_flax({k: np.zeros(s, np.float32) for k, s in sd.items()}, cfg)
     assert shapes_of(converted) == shapes_of(init)

@@ -63,8 +63,8 @@ def test_vmaps_over_episodes(weights):
     goals = jnp.array([[3.0, 0.0], [0.0, 3.0], [-3.0, 0.0]])
     batched = jax.jit(jax.vmap(lambda s, d, p, g: pc.act(weights, s, d, p, g, 0.0, False, CFG)))
     s, actions, _ = batched(s, depth, poses, goals)
-    single = [pc.act(weights, pc.init(CFG), depth[i], poses[i], goals[i], 0.0, False, CFG)
-              for i in range(n)]
+    one = jax.jit(lambda s, d, p, g: pc.act(weights, s, d, p, g, 0.0, False, CFG))
+    single = [one(pc.init(CFG), depth[i], poses[i], goals[i]) for i in range(n)]
     assert [int(a) for a in actions] == [int(x[1]) for x in single]
     for i in range(n):
         np.testing.assert_allclose(np.asarray(s.hidden[i]), np.asarray(single[i][0].hidden),

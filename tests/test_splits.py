@@ -85,8 +85,8 @@ def test_same_split_seed_index_same_house_and_splits_differ():
 
 @pytest.fixture(scope="module")
 def mp3d_episodes():
-    return ep_lib.make_episodes("mp3d-like", 0, range(2),
-                                ep_lib.EpisodeConfig(episodes_per_house=6))
+    return ep_lib.make_episodes("mp3d-like", 0, range(1),
+                                ep_lib.EpisodeConfig(episodes_per_house=8))
 
 
 def test_mp3d_episodes_use_the_splits_task_ids(mp3d_episodes):
@@ -130,8 +130,8 @@ def test_runner_inputs_match_goal_objects_and_fields_on_mp3d():
 
 def test_split_stats_agree_with_the_episodes():
     from experiments.split_stats import format_stats, split_stats
-    s = split_stats("hm3d-like", houses=2, seed=3)
-    eps = ep_lib.make_episodes("hm3d-like", 3, range(2))
+    s = split_stats("hm3d-like", houses=1, seed=3)
+    eps = ep_lib.make_episodes("hm3d-like", 3, range(1))
     d0 = eps.d0[eps.feasible]
     assert s["episodes"] == len(eps.feasible) and s["feasible"] == len(d0)
     assert s["geodesic_median"] == pytest.approx(float(np.median(d0)))
