@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--vlm-history", type=int, default=0,
                      help="past keyframes sent with each frontier query (the paper's "
                           "history-augmented variant; use --prompt-set paper_history)")
+    run.add_argument("--vlm-service", action="store_true",
+                     help="ask a simulated VLM through the VLM service (queue, set-of-marks "
+                          "images, answer parsing) instead of inside the compiled loop")
     run.add_argument("--controller", default="map", choices=("map", "pointnav"),
                      help="point-goal controller: map (occupancy grid + shortest path) or "
                           "pointnav (the learned PointNav policy in --weights)")
@@ -176,7 +179,8 @@ def _cmd_run(args):
                                vlm_mode=args.vlm_mode, prompt_set=args.prompt_set,
                                vlm_concurrency=args.vlm_concurrency, vlm_cache=args.vlm_cache,
                                vlm_timeout=args.vlm_timeout, vlm_history=args.vlm_history,
-                               controller=args.controller, weights=args.weights)
+                               vlm_service=args.vlm_service, controller=args.controller,
+                               weights=args.weights)
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:

@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from experiments import loop, plots, report, vlm_loop
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
+from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax.manager import default_params
 from ofjax.prompts import available_prompt_sets, load_prompt_set
 from ofjax.serving.cache import AnswerCache
@@ -63,6 +64,7 @@ class RunConfig:
     vlm_cache: str = DEFAULT_VLM_CACHE  # answers shared across runs; "" for none
     vlm_timeout: float = 120.0  # s per query attempt
     vlm_history: int = 0  # past keyframes sent with each frontier query (prompt set paper_history)
+    vlm_service: bool = False  # a simulated VLM answers through ofjax.serving (queue, parser)
     controller: str = "map"  # or "pointnav": the learned policy in ``weights``
     weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train)
 
@@ -100,12 +102,16 @@ class RunConfig:
 
     @property
     def external(self) -> bool:
-        """A real VLM answers (through ofjax.serving), not a simulated backend."""
-        return self.vlm[0] in EXTERNAL_VLMS
+        """The VLM is asked through ofjax.serving: a real model, or a simulated one with
+        ``vlm_service``; not inside the compiled loop."""
+        return self.vlm[0] in EXTERNAL_VLMS or self.vlm_service
 
     def _check_external(self) -> None:
         if len(self.vlm) > 1:
             raise ValueError(f"--vlm {self.vlm[0]} runs alone, not beside other backends")
+        if self.vlm_service and self.vlm[0] in EXTERNAL_VLMS:
+            raise ValueError(f"--vlm-service is for the simulated VLMs; --vlm {self.vlm[0]} is "
+                             f"always asked through the service")
         if self.vlm[0] == "openai" and not (self.vlm_url and self.vlm_model):
             raise ValueError("--vlm openai needs --vlm-url and --vlm-model")
         if self.vlm[0] == "hf" and not self.vlm_model:
@@ -256,6 +262,10 @@ def program_memory(compiled, slots: int) -> dict | None:
 
 def make_queue(cfg: RunConfig) -> VLMQueue:
     """The VLM queue of an external-VLM run: its backend, cache and concurrency."""
+    if cfg.vlm_service:  # simulated answers cost nothing: no cache, which would replay noise
+        return VLMQueue(SimulatedBackend(cfg.vlm[0]),
+                        QueueConfig(max_concurrency=cfg.vlm_concurrency, timeout=cfg.vlm_timeout),
+                        None, prompt_set=load_prompt_set(cfg.prompt_set).id)
     if cfg.vlm[0] == "openai":
         from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
         backend = OpenAIBackend(OpenAIConfig(cfg.vlm_url, cfg.vlm_model,
@@ -299,7 +309,7 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None
     timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
                smoothing=0.0)
-    programs = reset_fn = memory = None
+    programs = reset_fn = memory = sim_fn = None
     for lo in range(0, n, bsz):
         hi = min(lo + bsz, n)
         tr = _slice(truth, lo, hi, bsz)
@@ -330,10 +340,13 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None
             s, path = _sim_batch(programs, model, tr, s, params, lcfg, on_step)
         else:
             names = list(targets[lo:hi]) + [targets[hi - 1]] * (bsz - (hi - lo))
+            simulated = queue.backend if isinstance(queue.backend, SimulatedBackend) else None
             service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
-                                           cfg.vlm_mode, cfg.vlm_history)
+                                           cfg.vlm_mode, cfg.vlm_history, simulated)
+            if simulated is not None and sim_fn is None:
+                sim_fn = batched_sim_answers(lcfg)
             s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
-                                            cfg.max_steps, on_step)[:2]
+                                            cfg.max_steps, on_step, sim_fn)[:2]
             stats.append(service.stats)
         jax.block_until_ready(s)
         loop_s = time.perf_counter() - t0
@@ -450,7 +463,9 @@ def run(cfg: RunConfig, inputs=None) -> dict:
     summary["program_memory"] = memory
     if queue is not None:
         summary["vlm_service"] = dict(
-            backend=cfg.vlm[0], model=cfg.vlm_model, mode=cfg.vlm_mode, history=cfg.vlm_history,
+            backend="sim" if cfg.vlm_service else cfg.vlm[0],
+            model=cfg.vlm[0] if cfg.vlm_service else cfg.vlm_model, mode=cfg.vlm_mode,
+            history=cfg.vlm_history,
             prompt_set=load_prompt_set(cfg.prompt_set).id, queue=queue_metrics,
             loop=asked.summary())
     summary["controller"] = cfg.controller

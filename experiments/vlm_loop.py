@@ -27,6 +27,7 @@ import jax
 import numpy as np
 
 from experiments import loop
+from experiments.sim_backend import SimulatedBackend, frontier_text, presence_text
 from ofjax.answers import parse_frontier, parse_presence, presence_schema
 from ofjax.frontiers import Frontiers
 from ofjax.prompts import PromptSet, presence_prompt
@@ -97,19 +98,26 @@ class ExternalVLM:
       mode: "lockstep" or "overlapped".
       history: keyframes of the episode's past sent with each frontier query (the paper's
         history-augmented variant; needs a prompt set with a history add-on); 0 for none.
+      simulated: the queue's backend when it is ``sim_backend.SimulatedBackend``: each query's
+        answer (``answers``' ``sim``) is filed with it before the query is submitted.
     """
 
     def __init__(self, queue: VLMQueue, prompts: PromptSet, targets, mode: str = "lockstep",
-                 history: int = 0):
+                 history: int = 0, simulated: SimulatedBackend | None = None):
         if mode not in MODES:
             raise ValueError(f"unknown VLM mode {mode!r}; choose from {', '.join(MODES)}")
         self.queue, self.prompts, self.targets, self.mode = queue, prompts, list(targets), mode
-        self.history = history
+        self.history, self.simulated = history, simulated
         self.stats = ServiceStats()
         self.pending: dict = {}  # episode -> (future, request, proposals (numpy), step)
         self.recent = collections.defaultdict(lambda: collections.deque(maxlen=history))
 
-    def _ask_frontiers(self, e: int, rgb, fr):
+    def _submit(self, query: Query, answer_text=None):
+        if self.simulated is not None:
+            self.simulated.expect(query, answer_text())
+        return self.queue.submit(query)
+
+    def _ask_frontiers(self, e: int, rgb, fr, sim_probs):
         # The history-augmented variant: the episode's last keyframes, oldest first.
         past = tuple(self.recent[e]) if self.history else ()
         request = frontier_request(rgb, fr.pix, fr.valid, self.targets[e], self.prompts,
@@ -117,11 +125,14 @@ class ExternalVLM:
         if self.history:
             self.recent[e].append(rgb)
         self.stats.frontier_queries += 1
-        future = self.queue.submit(Query(request.prompt, request.images, request.schema))
+        future = self._submit(Query(request.prompt, request.images, request.schema),
+                              lambda: frontier_text(request.labels, sim_probs[e, request.slots]))
         return future, request
 
-    def answers(self, obs: loop.Observation, done, t: int):
-        """This step's (proposals, probs (B, K), merge (B,), presence (B,)) as device arrays."""
+    def answers(self, obs: loop.Observation, done, t: int, sim=None):
+        """This step's (proposals, probs (B, K), merge (B,), presence (B,)) as device arrays.
+
+        sim: with a simulated backend, its answers (probs (B, K), presence (B,)) NumPy."""
         keyframe, wanted = np.asarray(obs.keyframe), np.asarray(obs.presence_wanted)
         fr = jax.tree.map(np.asarray, obs.frontiers)
         live = ~np.asarray(done)
@@ -132,20 +143,23 @@ class ExternalVLM:
         probs = np.full((b, k), 0.5, np.float32)
         presence = np.zeros(b, np.float32)
         one = lambda e: jax.tree.map(lambda v: v[e], fr)  # noqa: E731
-        checks = {e: self.queue.submit(Query(presence_prompt(self.targets[e], self.prompts),
-                                             (encode_jpeg(rgb[e]),), presence_schema(),
-                                             "presence"))
+        sim_probs, sim_presence = sim if sim is not None else (None, None)
+        checks = {e: self._submit(Query(presence_prompt(self.targets[e], self.prompts),
+                                        (encode_jpeg(rgb[e]),), presence_schema(), "presence"),
+                                  lambda e=e: presence_text(sim_presence[e]))
                   for e in np.flatnonzero(verify)}
         self.stats.presence_queries += len(checks)
         if self.mode == "lockstep":
-            asked = {e: self._ask_frontiers(e, rgb[e], one(e)) for e in np.flatnonzero(ask)}
+            asked = {e: self._ask_frontiers(e, rgb[e], one(e), sim_probs)
+                     for e in np.flatnonzero(ask)}
             for e, (future, request) in asked.items():
                 probs[e] = _frontier_probs(future.result(), request, k, self.stats)
             proposals, merge = obs.frontiers, keyframe
         else:
             for e in np.flatnonzero(ask):
                 if e not in self.pending:
-                    self.pending[e] = (*self._ask_frontiers(e, rgb[e], one(e)), one(e), t)
+                    self.pending[e] = (*self._ask_frontiers(e, rgb[e], one(e), sim_probs),
+                                       one(e), t)
             merge = np.zeros(b, bool)
             arrived = [e for e, (f, *_) in self.pending.items() if f.done() or not live[e]]
             for e in arrived:
@@ -216,14 +230,15 @@ def compile_halves(programs, model, tr, s, params) -> None:
 
 
 def run_episodes(model, tr, s, params, obs_fn, act_fn, service: ExternalVLM, max_steps: int,
-                 on_step=None):
+                 on_step=None, sim_fn=None):
     """Steps one batch until every episode is done; returns (state, poses (B, T + 1, 3),
-    loop seconds)."""
+    loop seconds). ``sim_fn``: ``sim_backend.batched_sim_answers`` for a simulated backend."""
     t0 = time.perf_counter()
     poses = [np.asarray(s.pose)]
     for t in range(max_steps):
         obs = obs_fn(tr, s, params)
-        proposals, probs, merge, presence = service.answers(obs, s.done, t)
+        sim = None if sim_fn is None else jax.tree.map(np.asarray, sim_fn(tr, s, obs))
+        proposals, probs, merge, presence = service.answers(obs, s.done, t, sim)
         s = act_fn(model, tr, s, obs, proposals, probs, merge, presence, params)
         poses.append(np.asarray(s.pose))
         if on_step is not None:

@@ -81,3 +81,19 @@ def test_external_vlm_flags_are_checked(capsys):
     assert "paper" in capsys.readouterr().err
     assert cli.main(RUN + ["--vlm", "hf", "--vlm-model", "m", "--vlm-history", "2"]) == 2
     assert "paper_history" in capsys.readouterr().err
+
+
+def test_simulated_vlm_through_the_service_reproduces_the_compiled_loop(tmp_path):
+    """The simulated backend behind the serving interface: the same answers, now as model text
+    through the queue and the parser, give the compiled loop's results exactly."""
+    args = RUN + ["--vlm", "semantic"]
+    assert cli.main(args + ["--out", str(tmp_path / "compiled")]) == 0
+    assert cli.main(args + ["--vlm-service", "--out", str(tmp_path / "service")]) == 0
+    compiled, service = _rows(tmp_path / "compiled"), _rows(tmp_path / "service")
+    drop = lambda rows: [{k: v for k, v in r.items() if k not in ("vlm_model", "prompt_set")}
+                         for r in rows]  # noqa: E731
+    assert drop(service) == drop(compiled)
+    svc = _summary(tmp_path / "service")["vlm_service"]
+    assert svc["backend"] == "sim" and svc["model"] == "semantic"
+    assert svc["queue"]["answered"] == svc["queue"]["queries"] > 0
+    assert svc["loop"]["unreadable"] == 0 and svc["loop"]["failed"] == 0
