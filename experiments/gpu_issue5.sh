@@ -2,6 +2,11 @@
 # PointNav training on the device machine (issue 5), one call of at most 10 minutes. Run from
 # the repo root with the mujoco wheels in .whl/. The run folder lives on the device's disk
 # (RUN, default /tmp/pointnav), so back-to-back calls on a warm machine resume one another.
+# Stages, each optional:
+#   T > 0 (default 540 s): train (resume) for MINUTES with ENVS environments.
+#   EVAL=1: score the current weights on the held-out houses (EVAL_HOUSES) without training.
+#   COMPARE=N: ofjax run on the same N ObjectNav episodes with the map-based controller and
+#     with the trained policy; both summaries land in $OUT.
 # Returned in $OUT: log.jsonl, curves.png, summary.json, and (WEIGHTS=1) the weights folder as
 # a tarball cut in 15 MB pieces (cat weights.tgz.* | tar xz).
 set -o pipefail
@@ -10,12 +15,31 @@ python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upg
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 run=${RUN:-/tmp/pointnav}
 out=${OUT:-/tmp/gpu_issue5}; mkdir -p "$out"
+ofjax="python3 -m experiments.cli"
+quiet() { grep -v -e "Failed to import" -e "rematerialization" -e "bfc_allocator"; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-timeout "${T:-540}" python3 -m experiments.cli pointnav train --out "$run" --no-progress \
-  --envs "${ENVS:-256}" --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" \
-  2>&1 | grep -v -e "Failed to import" | tail -40
+if [ "${T:-540}" -gt 0 ]; then
+  timeout "${T:-540}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
+    --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" 2>&1 | quiet | tail -20
+  tail -2 "$run/log.jsonl"
+  cp "$run/summary.json" "$out/train_summary.json"
+fi
+if [ -n "$EVAL" ]; then
+  # --iterations = the iterations done: no training, straight to the held-out evaluation
+  done_its=$(tail -1 "$run/log.jsonl" | python3 -c "import json,sys; print(json.load(sys.stdin)['iteration'])")
+  timeout "${TE:-240}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
+    --iterations "$done_its" --eval-houses "${EVAL_HOUSES:-64}" 2>&1 | quiet | tail -14
+fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
-tail -3 "$run/log.jsonl"
+if [ -n "$COMPARE" ]; then
+  for c in map pointnav; do
+    echo "== ObjectNav, $COMPARE episodes, controller $c"
+    w=; [ $c = pointnav ] && w="--weights $run/weights"
+    timeout "${TC:-200}" $ofjax run --episodes "$COMPARE" --batch "$COMPARE" --controller $c $w \
+      --out "/tmp/objnav_$c" --no-progress --plots 0 2>&1 | quiet | tail -4
+    cp "/tmp/objnav_$c/summary.json" "$out/objnav_$c.json"
+  done
+fi
 if [ -n "$WEIGHTS" ]; then
   tar czf - -C "$run" weights train_config.json | split -b 15m - "$out/weights.tgz."
 fi
