@@ -3,7 +3,8 @@
 # the repo root with the mujoco wheels in .whl/. The run folder lives on the device's disk
 # (RUN, default /tmp/pointnav), so back-to-back calls on a warm machine resume one another.
 # Stages, each optional:
-#   T > 0 (default 540 s): train (resume) for MINUTES with ENVS environments.
+#   T > 0 (default 540 s): train (resume) for MINUTES with ENVS environments (INIT: a weights
+#     folder to start from when RUN holds no checkpoint).
 #   EVAL=1: score the current weights on the held-out houses (EVAL_HOUSES) without training.
 #   COMPARE=N: ofjax run on the same N ObjectNav episodes with the map-based controller and
 #     with the trained policy; both summaries land in $OUT.
@@ -20,7 +21,7 @@ quiet() { grep -v -e "Failed to import" -e "rematerialization" -e "bfc_allocator
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 if [ "${T:-540}" -gt 0 ]; then
   timeout "${T:-540}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
-    --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" 2>&1 | quiet | tail -20
+    --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" ${INIT:+--init "$INIT"} 2>&1 | quiet | tail -20
   tail -2 "$run/log.jsonl"
   cp "$run/summary.json" "$out/train_summary.json"
 fi

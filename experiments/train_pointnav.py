@@ -34,7 +34,7 @@ from tqdm import tqdm
 from experiments.plots import draw_curves
 from policies import ppo
 from policies import pointnav
-from policies.pointnav_convert import save_params
+from policies.pointnav_convert import load_params, save_params
 from sims import pointnav_task as pt
 from sims.house import HouseSpec
 from sims.render import Camera
@@ -53,6 +53,8 @@ class TrainConfig:
       minutes: wall-clock budget of this run (checkpointed before it ends).
       checkpoint_every: iterations between checkpoints.
       eval_houses: held-out houses scored at the end (one episode per pool entry).
+      init: a weights folder (``save_params``) to start from instead of random params, when
+        the run folder holds no checkpoint yet (warm start: fresh optimiser state).
       policy: network settings.  task: PointNav task settings.  ppo: PPO settings.
     """
 
@@ -63,6 +65,7 @@ class TrainConfig:
     minutes: float = 9.0
     checkpoint_every: int = 25
     eval_houses: int = 64
+    init: str = ""
     # The loop's default sensor (160 x 120, HFOV 79) and a network input that fits inside it.
     policy: pointnav.PointNavConfig = pointnav.PointNavConfig(input_size=112)
     task: pt.PointNavTaskConfig = pt.PointNavTaskConfig(camera=Camera(width=160, height=120))
@@ -215,7 +218,13 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     env = make_env(cfg, 0, cfg.envs)
     tx = ppo.optimizer(cfg.ppo)  # the same transformation ``iteration`` builds from cfg
     key = jax.random.PRNGKey(cfg.seed)
-    params = pointnav.init_params(key, cfg.policy)
+    if cfg.init:
+        params, init_cfg = load_params(cfg.init)
+        if init_cfg != cfg.policy:
+            raise ValueError(f"--init {cfg.init} holds a {init_cfg} policy, not the {cfg.policy} "
+                             f"this run trains")
+    else:
+        params = pointnav.init_params(key, cfg.policy)
     state = _state(params, tx.init(params), initial_carry(env, cfg.programs, key), key, 0)
     mgr = ocp.CheckpointManager(os.path.abspath(os.path.join(out, "checkpoints")),
                                 options=ocp.CheckpointManagerOptions(max_to_keep=2))
@@ -261,9 +270,10 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     weights = os.path.join(out, "weights")
     shutil.rmtree(weights, ignore_errors=True)
     save_params(params, cfg.policy, weights)
-    rows = [json.loads(line) for line in open(log_path)]
-    draw_curves(rows, ("nav/success", "nav/spl", "reward/mean", "loss/entropy"),
-                os.path.join(out, "curves.png"))
+    if os.path.exists(log_path):  # no log yet when a run is asked for no iterations
+        rows = [json.loads(line) for line in open(log_path)]
+        draw_curves(rows, ("nav/success", "nav/spl", "reward/mean", "loss/entropy"),
+                    os.path.join(out, "curves.png"))
     summary = {"iterations": it, "env_steps": it * steps_per_it, "this_run_iterations":
                it - start_it, "compile_seconds": compile_s,
                "steps_per_s": steps_per_it / float(np.median(times)) if times else None,
@@ -289,6 +299,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--minutes", type=float, default=d.minutes, help="this run's time budget")
     p.add_argument("--eval-houses", type=int, default=d.eval_houses,
                    help="held-out houses scored when training is complete")
+    p.add_argument("--init", default=d.init,
+                   help="weights folder to start from when RUN_DIR has no checkpoint yet")
     p.add_argument("--rollout-steps", type=int, default=d.ppo.rollout_steps)
     p.add_argument("--resolution", default="160x120", help="WxH of the depth sensor")
     p.add_argument("--input-size", type=int, default=d.policy.input_size,
@@ -311,7 +323,7 @@ def config_from_args(args) -> TrainConfig:
     d = TrainConfig()
     return TrainConfig(
         envs=args.envs, iterations=args.iterations, minutes=args.minutes,
-        eval_houses=args.eval_houses,
+        eval_houses=args.eval_houses, init=args.init,
         policy=pointnav.PointNavConfig(backbone=args.backbone, input_size=args.input_size),
         task=dataclasses.replace(d.task, camera=Camera(width=width, height=height)),
         ppo=dataclasses.replace(d.ppo, rollout_steps=args.rollout_steps))
