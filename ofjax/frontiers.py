@@ -272,6 +272,32 @@ def kmeans(f, mask, cfg: FrontierConfig):
     return jnp.where(mask, _assign(f, centres, active), k), active
 
 
+def cluster_centres(u, v, assign, k: int):
+    """Centre row of each of K clusters: the member nearest the mean (u, v), ties to the lowest
+    row; and the member counts.
+
+    Args:
+      u, v: (M,) int32 pixel column / row of each row.  assign: (M,) int32 cluster, K = none.
+    Returns:
+      centre: (K,) int32 row (any row for an empty cluster).  n: (K,) int32 members.
+    """
+    seg = functools.partial(jax.ops.segment_sum, segment_ids=assign, num_segments=k)
+    member = assign < k
+    own = jnp.minimum(assign, k - 1)  # gather index of a row's cluster
+    n = seg(member.astype(jnp.int32))
+    nf = jnp.maximum(n, 1).astype(jnp.float32)
+    mu = seg(u).astype(jnp.float32) / nf
+    mv = seg(v).astype(jnp.float32) / nf
+    du = u.astype(jnp.float32) - mu[own]
+    dv = v.astype(jnp.float32) - mv[own]
+    dist = jnp.where(member, du * du + dv * dv, jnp.inf)
+    best = jax.ops.segment_min(dist, assign, num_segments=k)
+    m = u.shape[0]
+    centre = jax.ops.segment_min(jnp.where(member & (dist == best[own]), jnp.arange(m), m),
+                                 assign, num_segments=k)
+    return jnp.clip(centre, 0, m - 1), n
+
+
 def _summarise(pf: PixelFrontiers, rows, assign, active, T_wc, cfg: FrontierConfig, g_min):
     """Per-cluster centre, position, heading, gain and validity (unsorted K slots).
 
@@ -282,22 +308,9 @@ def _summarise(pf: PixelFrontiers, rows, assign, active, T_wc, cfg: FrontierConf
     """
     k = cfg.max_clusters
     seg = functools.partial(jax.ops.segment_sum, segment_ids=assign, num_segments=k)
-    member = assign < k
-    own = jnp.minimum(assign, k - 1)  # gather index of a row's cluster
     u = pf.u.reshape(-1)[rows]
     v = pf.v.reshape(-1)[rows]
-    n = seg(member.astype(jnp.int32))
-    nf = jnp.maximum(n, 1).astype(jnp.float32)
-    mu = seg(u).astype(jnp.float32) / nf
-    mv = seg(v).astype(jnp.float32) / nf
-    du = u.astype(jnp.float32) - mu[own]
-    dv = v.astype(jnp.float32) - mv[own]
-    dist = jnp.where(member, du * du + dv * dv, jnp.inf)
-    best = jax.ops.segment_min(dist, assign, num_segments=k)
-    m = rows.shape[0]
-    centre = jax.ops.segment_min(jnp.where(member & (dist == best[own]), jnp.arange(m), m),
-                                 assign, num_segments=k)
-    centre = jnp.clip(centre, 0, m - 1)  # empty clusters: any row, zeroed later
+    centre, n = cluster_centres(u, v, assign, k)
 
     points = pf.points.reshape(-1, 3)[rows]
     bearing = points[:, :2] - jnp.asarray(T_wc, jnp.float32)[:2, 3]

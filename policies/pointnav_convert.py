@@ -9,20 +9,15 @@
   ``i{gate}`` / ``h{gate}`` (in, H); ``bias_ih + bias_hh`` -> the ``h{gate}`` biases.
 
 ``save_params`` / ``load_params`` keep the params (orbax) and the config (config.json) in one
-directory; loading needs neither torch nor habitat.
+directory (``weightio``); loading needs neither torch nor habitat.
 """
 from __future__ import annotations
 
-import dataclasses
-import json
-import os
-import pickle
 import re
 
-import jax
 import numpy as np
-import orbax.checkpoint as ocp
 
+import weightio
 from policies.pointnav import BACKBONES, EXPANSION, PointNavConfig, abstract_params
 
 _GATES = ("i", "f", "g", "o")  # torch's order of the stacked LSTM gates
@@ -180,79 +175,26 @@ def torch_to_flax(state_dict: dict[str, np.ndarray], cfg: PointNavConfig) -> dic
     return params
 
 
-class _Inert:
-    """Stands in for every non-tensor object of a checkpoint (habitat's omegaconf config)."""
-
-    def __new__(cls, *args, **kwargs):
-        return object.__new__(cls)
-
-    def __init__(self, *args, **kwargs):
-        pass
-
-    def __setstate__(self, state):
-        pass
-
-
 def load_checkpoint(path: str) -> dict[str, np.ndarray]:
     """The ``state_dict`` of a habitat checkpoint {"config": ..., "state_dict": ...} as numpy.
 
-    Loaded with torch's weights_only unpickler, so the file cannot run code. habitat's
-    "config" is an omegaconf object that unpickler refuses, so every class or function the
-    file names outside torch's allow-list is replaced by an inert placeholder: the config is
-    not read (the architecture comes from ``PointNavConfig``), nothing in it is imported or
-    called. Globals from modules torch blocks outright (os, sys, subprocess, ...) still fail.
-    The state dict's keys are returned exactly as stored (no prefix is stripped).
+    Read with ``weightio.read_torch_file`` (no code in the file runs; habitat's omegaconf
+    "config" is replaced by inert placeholders and not read: the architecture comes from
+    ``PointNavConfig``). The state dict's keys are returned exactly as stored.
     """
-    try:
-        import torch
-    except ImportError:
-        raise ImportError("reading a .pth checkpoint needs torch: "
-                          "pip install 'ofjax[convert]'") from None
-
-    try:
-        names = torch.serialization.get_unsafe_globals_in_checkpoint(path)
-        with torch.serialization.safe_globals([(_Inert, n) for n in names]):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, RuntimeError, ValueError) as e:
-        first = str(e).strip().splitlines() or [type(e).__name__]
-        raise ValueError(f"cannot read {path} as a torch checkpoint: {first[-1]}") from None
+    ckpt = weightio.read_torch_file(path)
     if not isinstance(ckpt, dict) or "state_dict" not in ckpt:
         raise ValueError(f"{path} is not a habitat checkpoint: expected a dict with a "
                          f"'state_dict' entry")
-    out = {}
-    for key, value in ckpt["state_dict"].items():
-        if not isinstance(value, torch.Tensor):
-            raise ValueError(f"{path}: state_dict entry {key!r} is not a tensor")
-        out[key] = value.detach().to(torch.float32).numpy()
-    return out
+    return weightio.tensors_to_numpy(ckpt["state_dict"], path)
 
 
 def save_params(params, cfg: PointNavConfig, out_dir: str) -> None:
     """Writes ``out_dir``/params (orbax) and ``out_dir``/config.json; out_dir/params must not
     exist yet."""
-    out_dir = os.path.abspath(out_dir)
-    target = os.path.join(out_dir, "params")
-    if os.path.exists(target):
-        raise ValueError(f"{out_dir} already holds a checkpoint")
-    os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "config.json"), "w") as f:
-        json.dump(dataclasses.asdict(cfg), f, indent=1)
-    ckptr = ocp.StandardCheckpointer()
-    ckptr.save(target, jax.tree.map(np.asarray, params))
-    ckptr.wait_until_finished()
+    weightio.save_params(params, cfg, out_dir)
 
 
 def load_params(out_dir: str) -> tuple[dict, PointNavConfig]:
     """(params, cfg) from a ``save_params`` directory; the tree must match the config's."""
-    out_dir = os.path.abspath(out_dir)
-    config_path = os.path.join(out_dir, "config.json")
-    if not os.path.isfile(config_path):
-        raise ValueError(f"{out_dir} holds no PointNav weights (no config.json)")
-    try:
-        with open(config_path) as f:
-            cfg = PointNavConfig(**json.load(f))
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"bad {config_path}: {e}") from None
-    abstract = abstract_params(cfg)
-    params = ocp.StandardCheckpointer().restore(os.path.join(out_dir, "params"), abstract)
-    return params, cfg
+    return weightio.load_params(out_dir, PointNavConfig, abstract_params, "PointNav")
