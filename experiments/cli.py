@@ -6,14 +6,29 @@ import contextlib
 import io
 import os
 import sys
+import zipfile
 
-from experiments import pointnav_cli
+import numpy as np
+
+from experiments import frontiernet_cli, pointnav_cli
 from experiments.backends import VLM_KINDS
 from sims import splits
 
 
 class UsageError(Exception):
     """Bad user input: reported as one line and exit status 2, never as a traceback."""
+
+
+def read_npz(path: str) -> dict[str, np.ndarray]:
+    """Every array of an .npz file; ValueError (one line) when it cannot be read as one."""
+    try:
+        f = np.load(path)
+        if not isinstance(f, np.lib.npyio.NpzFile):
+            raise ValueError("not an .npz archive")
+        with f:
+            return {k: f[k] for k in f.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise ValueError(f"cannot read {path}: {e}") from None
 
 
 def parse_resolution(text: str) -> tuple[int, int]:
@@ -158,6 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--distinct", type=_positive, default=4096,
                      help="distinct houses; larger batches repeat them")
     pointnav_cli.add_parser(sub)
+    frontiernet_cli.add_parser(sub)
     return p
 
 
@@ -239,7 +255,7 @@ def main(argv=None) -> int:
     with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
         from mujoco import mjx  # noqa: F401
     handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench,
-                "pointnav": pointnav_cli.handle}
+                "pointnav": pointnav_cli.handle, "frontiernet": frontiernet_cli.handle}
     try:
         handlers[args.command](args)
     except UsageError as e:

@@ -12,8 +12,6 @@ values (T, N) and the final hidden state (N, 2 L, H).
 """
 from __future__ import annotations
 
-import zipfile
-
 import numpy as np
 
 
@@ -76,14 +74,9 @@ def _convert(args) -> None:
 
 def _load_inputs(path: str, cfg) -> dict[str, np.ndarray]:
     """IN.npz's four arrays, checked; ValueError names the first bad one."""
-    try:
-        f = np.load(path)
-        if not isinstance(f, np.lib.npyio.NpzFile):
-            raise ValueError("not an .npz archive")
-        with f:
-            arrays = {k: f[k] for k in f.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
-        raise ValueError(f"cannot read {path}: {e}") from None
+    from experiments.cli import read_npz
+
+    arrays = read_npz(path)
     missing = [k for k in ("depth", "pointgoal", "masks", "prev_actions") if k not in arrays]
     if missing:
         raise ValueError(f"{path} lacks {', '.join(missing)}")

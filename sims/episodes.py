@@ -45,7 +45,8 @@ class EpisodeConfig:
         ``sims.goals``); 0 gives the benchmarks' category-only goals.
       max_tries: start cells drawn before an episode is declared infeasible.
       house_batch: houses per device call (the last call is padded): one compilation for any
-        number of houses, and bounded device memory (the view-point rays of a house hold
+        number of houses from house_batch on (fewer go in one call of their size), and bounded
+        device memory (the view-point rays of a house hold
         ~0.2 GB of hit distances).
       nav: grid settings.  house: house capacities. None (the default) takes each from the
         split's layout (``for_split``): a split's houses decide the grid and the capacities.
@@ -181,8 +182,11 @@ def _instance_distances(nav, vp, start_cell, res):
 
 def _chunked(fn, args, size):
     """fn over the leading axis of the pytree ``args`` in calls of exactly ``size`` rows (the last
-    call padded by repeating its last row); NumPy outputs concatenated and trimmed to the input."""
+    call padded by repeating its last row); NumPy outputs concatenated and trimmed to the input.
+    Fewer than ``size`` rows go in one call of their own size: a compilation is cheaper than
+    computing padding rows (the geodesic fields are most of episode generation's time)."""
     n = jax.tree.leaves(args)[0].shape[0]
+    size = min(size, n)
     outs = []
     for s in range(0, n, size):
         idx = np.minimum(np.arange(s, s + size), n - 1)

@@ -125,12 +125,17 @@ class RunOutput:
 @pytest.fixture(scope="module")
 def run_out(tmp_path_factory) -> RunOutput:
     base = tmp_path_factory.mktemp("cli_runs")
-    dirs, results = {}, {}
-    for name in ("a", "b"):
-        dirs[name] = base / f"run_{name}"
-        results[name] = Job(RUN_FLAGS + ["--out", str(dirs[name])], base / "logs",
-                            f"run_{name}").wait(RUN_TIMEOUT_S)
-        _check_ok(results[name], f"ofjax {' '.join(RUN_FLAGS)} (run {name})")
+    dirs = {name: base / f"run_{name}" for name in "ab"}
+    # Both at once: each is mostly one-threaded compilation, and CI has two cores.
+    jobs = {name: Job(RUN_FLAGS + ["--out", str(d)], base / "logs", f"run_{name}")
+            for name, d in dirs.items()}
+    try:
+        results = {name: job.wait(RUN_TIMEOUT_S) for name, job in jobs.items()}
+    finally:
+        for job in jobs.values():
+            job.kill()
+    for name, result in results.items():
+        _check_ok(result, f"ofjax {' '.join(RUN_FLAGS)} (run {name})")
     a = dirs["a"]
     rows = [json.loads(line) for line in (a / "results.jsonl").read_text().splitlines()]
     return RunOutput(dirs=dirs, results=results, rows=rows,
