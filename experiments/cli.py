@@ -31,6 +31,18 @@ def read_npz(path: str) -> dict[str, np.ndarray]:
         raise ValueError(f"cannot read {path}: {e}") from None
 
 
+def convert_checkpoint(args, converter, make_config) -> None:
+    """`ofjax ... convert CKPT OUT_DIR`: ``converter`` is a module with load_checkpoint,
+    torch_to_flax and save_params; ``make_config()`` builds the network's config."""
+    try:
+        cfg = make_config()
+        state_dict = converter.load_checkpoint(args.checkpoint)
+        converter.save_params(converter.torch_to_flax(state_dict, cfg), cfg, args.out_dir)
+    except (ImportError, OSError, ValueError) as e:
+        raise UsageError(str(e)) from None
+    print(args.out_dir)
+
+
 def parse_resolution(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))

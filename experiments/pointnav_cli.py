@@ -58,18 +58,11 @@ def _train(args) -> None:
 
 
 def _convert(args) -> None:
-    from experiments.cli import UsageError
+    from experiments.cli import convert_checkpoint
     from policies import pointnav_convert
     from policies.pointnav import PointNavConfig
 
-    try:
-        cfg = PointNavConfig(backbone=args.backbone)
-        state_dict = pointnav_convert.load_checkpoint(args.checkpoint)
-        params = pointnav_convert.torch_to_flax(state_dict, cfg)
-        pointnav_convert.save_params(params, cfg, args.out_dir)
-    except (ImportError, OSError, ValueError) as e:
-        raise UsageError(str(e)) from None
-    print(args.out_dir)
+    convert_checkpoint(args, pointnav_convert, lambda: PointNavConfig(backbone=args.backbone))
 
 
 def _load_inputs(path: str, cfg) -> dict[str, np.ndarray]:

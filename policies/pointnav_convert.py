@@ -96,21 +96,6 @@ def habitat_shapes(cfg: PointNavConfig) -> dict[str, tuple[int, ...]]:
     return out
 
 
-def _check(state_dict: dict, cfg: PointNavConfig) -> None:
-    """ValueError naming every unknown key, missing key and wrong shape at once."""
-    expected = habitat_shapes(cfg)
-    unknown = sorted(set(state_dict) - set(expected))
-    missing = sorted(set(expected) - set(state_dict))
-    wrong = [f"{k} {tuple(np.shape(state_dict[k]))} (expected {expected[k]})"
-             for k in expected if k in state_dict and np.shape(state_dict[k]) != expected[k]]
-    problems = [f"{label}: {', '.join(items)}" for label, items in
-                (("unknown keys", unknown), ("missing keys", missing), ("wrong shapes", wrong))
-                if items]
-    if problems:
-        raise ValueError(f"state dict does not fit habitat's PointNavResNetPolicy "
-                         f"({cfg.backbone}): " + "; ".join(problems))
-
-
 def _flax_module(module: str) -> tuple[str, ...]:
     """habitat module name (a checked key without .weight / .bias) -> flax module path."""
     if module in _MODULES:
@@ -142,7 +127,8 @@ def torch_to_flax(state_dict: dict[str, np.ndarray], cfg: PointNavConfig) -> dic
 
     Raises ValueError listing all unknown keys, missing keys and wrong shapes.
     """
-    _check(state_dict, cfg)
+    weightio.check_state_dict(state_dict, habitat_shapes(cfg),
+                              f"habitat's PointNavResNetPolicy ({cfg.backbone})")
     params: dict = {}
 
     def put(path, name, value):

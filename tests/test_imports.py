@@ -1,7 +1,8 @@
 """The one-way import graph of docs/DESIGN.md, checked statically (AST) and at runtime.
 
 ofjax (the method) never imports sims, policies or experiments; sims and policies never import
-ofjax or experiments; policies never imports sims. Imports anywhere in a file count (inside
+ofjax or experiments; policies never imports sims; weightio (shared by ofjax and policies)
+imports none of the four. Imports anywhere in a file count (inside
 functions, under ``if TYPE_CHECKING``), and so do ``importlib.import_module("...")`` and
 ``__import__("...")`` with a literal name.
 """
@@ -19,6 +20,7 @@ FORBIDDEN = {
     "ofjax": {"sims", "policies", "experiments"},
     "sims": {"ofjax", "experiments"},
     "policies": {"ofjax", "experiments", "sims"},
+    "weightio": {"ofjax", "experiments", "sims", "policies"},
 }
 OUTSIDE = "<beyond top level>"
 

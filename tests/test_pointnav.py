@@ -229,17 +229,23 @@ def test_load_checkpoint_is_safe_and_exact(tmp_path):
         pc.load_checkpoint(str(path))
 
 
+def assert_round_trip(convert, tree, cfg, folder: str) -> None:
+    """``convert``'s save_params / load_params give back the tree and config exactly, and
+    refuse to overwrite."""
+    convert.save_params(tree, cfg, folder)
+    loaded, cfg2 = convert.load_params(folder)
+    assert cfg2 == cfg and hash(cfg2) == hash(cfg)  # still usable as a jit-static argument
+    assert jax.tree.structure(loaded) == jax.tree.structure(tree)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(loaded),
+                                                    jax.tree.leaves(tree)))
+    with pytest.raises(ValueError, match="already holds"):
+        convert.save_params(tree, cfg, folder)
+
+
 def test_save_load_round_trip(tmp_path, r18):
     _, params, _, _ = r18
     cfg = dataclasses.replace(pn.PointNavConfig(), depth_max=4.0, resize="cv2_area")
-    pc.save_params(params, cfg, str(tmp_path / "w"))
-    loaded, cfg2 = pc.load_params(str(tmp_path / "w"))
-    assert cfg2 == cfg
-    assert jax.tree.structure(loaded) == jax.tree.structure(params)
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(loaded),
-                                                    jax.tree.leaves(params)))
-    with pytest.raises(ValueError, match="already holds"):
-        pc.save_params(params, cfg, str(tmp_path / "w"))
+    assert_round_trip(pc, params, cfg, str(tmp_path / "w"))
 
 
 # --- CLI -------------------------------------------------------------------------------------

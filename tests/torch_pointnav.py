@@ -137,14 +137,18 @@ class PointNavResNetPolicy(nn.Module):
 
 
 def randomize(model: nn.Module, seed: int) -> nn.Module:
-    """Random weights everywhere, GroupNorm affines included (torch's default 1 / 0 would hide
-    a scale / bias mix-up)."""
+    """Random weights everywhere, norm affines and BatchNorm running statistics included
+    (torch's defaults 1 / 0 would hide a scale / bias or mean / var mix-up); eval mode."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.modules():
-            if isinstance(m, nn.GroupNorm):
+            if isinstance(m, (nn.GroupNorm, nn.BatchNorm2d)):
                 m.weight.copy_(0.5 + torch.rand(m.weight.shape, generator=g))
                 m.bias.copy_(0.2 * torch.randn(m.bias.shape, generator=g))
+                if isinstance(m, nn.BatchNorm2d):
+                    m.running_mean.copy_(0.2 * torch.randn(m.running_mean.shape, generator=g))
+                    m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=g))
+                    m.num_batches_tracked.fill_(7)
             elif isinstance(m, (nn.Conv2d, nn.Linear)):
                 fan_in = m.weight[0].numel()
                 m.weight.copy_(torch.randn(m.weight.shape, generator=g) * math.sqrt(2 / fan_in))

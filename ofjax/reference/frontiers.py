@@ -176,12 +176,19 @@ def detect(depth, T_wc, K, cfg: FrontierConfig = FrontierConfig(), g_min=0.5) ->
         slots.append(dict(pix=[u[centre], v[centre]], pos=points[centre],
                           heading=np.arctan2(bearing[:, 1].sum(), bearing[:, 0].sum()),
                           gain=gain))
-    slots.sort(key=lambda s: -s["gain"])  # Python's sort is stable, like the jitted argsort
+    out = pack_slots(slots, k)
+    out["pixels"] = pf
+    return out
+
+
+def pack_slots(slots: list[dict], k: int) -> dict:
+    """Valid clusters [{pix, pos, heading, gain}] -> the K zero-padded slot arrays, sorted by
+    gain descending (Python's sort is stable, like the jitted argsort)."""
+    slots = sorted(slots, key=lambda s: -s["gain"])
     out = dict(pix=np.zeros((k, 2)), pos=np.zeros((k, 3)), heading=np.zeros(k),
                gain=np.zeros(k), valid=np.zeros(k, bool))
     for i, s in enumerate(slots):
         for key in ("pix", "pos", "heading", "gain"):
             out[key][i] = s[key]
         out["valid"][i] = True
-    out["pixels"] = pf
     return out
