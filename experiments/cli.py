@@ -122,6 +122,11 @@ def build_parser() -> argparse.ArgumentParser:
                           "pointnav (the learned PointNav policy in --weights)")
     run.add_argument("--weights", default="",
                      help="pointnav weights folder (ofjax pointnav convert / train)")
+    run.add_argument("--frontiers", default="geometric", choices=("geometric", "learned"),
+                     help="frontier detector: geometric (depth edges against the floor) or "
+                          "learned (FrontierNet in --frontier-weights)")
+    run.add_argument("--frontier-weights", default="",
+                     help="FrontierNet weights folder (ofjax frontiernet convert)")
     run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
     run.add_argument("--split", default="hm3d-like", choices=splits.available(),
                      help="benchmark-like split (sims/splits/*.json)")
@@ -208,7 +213,8 @@ def _cmd_run(args):
                                vlm_concurrency=args.vlm_concurrency, vlm_cache=args.vlm_cache,
                                vlm_timeout=args.vlm_timeout, vlm_history=args.vlm_history,
                                vlm_service=args.vlm_service, controller=args.controller,
-                               weights=args.weights)
+                               weights=args.weights, frontiers=args.frontiers,
+                               frontier_weights=args.frontier_weights)
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:

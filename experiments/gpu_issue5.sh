@@ -9,7 +9,7 @@
 #   COMPARE=N: ofjax run on the same N ObjectNav episodes with the map-based controller and
 #     with the trained policy; both summaries land in $OUT.
 # LOCAL=1 skips installing the wheels (already in /tmp/site).
-# Returned in $OUT: log.jsonl, curves.png, summary.json, and (WEIGHTS=1) the weights folder as
+# Returned in $OUT: log.jsonl, curves.png, summary.json (the last stage's), and (WEIGHTS=1) the weights folder as
 # a tarball cut in 15 MB pieces (cat weights.tgz.* | tar xz).
 set -o pipefail
 [ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -24,7 +24,8 @@ if [ "${T:-540}" -gt 0 ]; then
   timeout "${T:-540}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
     --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" ${INIT:+--init "$INIT"} 2>&1 | quiet | tail -20
   tail -2 "$run/log.jsonl"
-  cp "$run/summary.json" "$out/train_summary.json"
+  # before the slower stages, so a call cut short still brings the weights back
+  [ -n "$WEIGHTS" ] && tar czf - -C "$run" weights train_config.json | split -b 15m - "$out/weights.tgz."
 fi
 if [ -n "$EVAL" ]; then
   # --iterations = the iterations done: no training, straight to the held-out evaluation
@@ -41,8 +42,5 @@ if [ -n "$COMPARE" ]; then
       --out "/tmp/objnav_$c" --no-progress --plots 0 2>&1 | quiet | tail -4
     cp "/tmp/objnav_$c/summary.json" "$out/objnav_$c.json"
   done
-fi
-if [ -n "$WEIGHTS" ]; then
-  tar czf - -C "$run" weights train_config.json | split -b 15m - "$out/weights.tgz."
 fi
 exit 0

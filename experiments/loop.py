@@ -9,7 +9,9 @@ Keyframes (detection + set-of-marks query) come every `keyframe_interval` steps 
 and also whenever the agent has just turned to face an emergency rotation frontier: such a
 frontier exists only to look in a new direction, which is worthless without a detection there.
 Under vmap a per-episode keyframe cannot skip work (a `cond` becomes a `select`), so detection is
-computed every step and used on keyframes only; it is a small part of a step.
+computed every step and used on keyframes only. The geometric detector is a small part of a step;
+the learned one (``AgentConfig.frontiers == "learned"``) runs FrontierNet, a U-Net, on every
+step's batch of frames, which costs far more.
 """
 from __future__ import annotations
 
@@ -43,10 +45,13 @@ class LoopParams:
       manager: frontier-manager thresholds (a sweep gives each episode its own: vmap axis 0).
       controller: the pointnav controller's network params (shared by all episodes); None for
         the map-based controller.
+      frontiers: FrontierNet variables of the learned frontier detector (shared by all
+        episodes); None for the geometric detector.
     """
 
     manager: ManagerParams
     controller: object = None
+    frontiers: object = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +60,8 @@ class LoopConfig:
 
     Attributes:
       camera: sensor settings (resolution, HFOV, range).
-      agent: OpenFrontier agent settings (keyframe interval = the paper's 6 steps).
+      agent: OpenFrontier agent settings (keyframe interval = the paper's 6 steps; the
+        frontier detector, whose learned weights come in ``LoopParams.frontiers``).
       controller: "map" (``policies.mapping_planner``) or "pointnav" (the learned policy,
         ``policies.pointnav_controller``; its weights come in ``LoopParams.controller``).
       planner, pointnav: the two controllers' settings.
@@ -167,7 +173,7 @@ def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     frame = (render(truth.house, s.pose, cam) if truth.mesh is None
              else render_mesh(truth.mesh, s.pose, cam))
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, mp)
-    fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, mp)
+    fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, mp, params.frontiers)
     wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
@@ -251,7 +257,7 @@ def batched(model_axes, cfg: LoopConfig, params_axis=None):
     Args:
       model_axes: in_axes pytree of the batched mjx.Model (from ``World.batched_model``).
       params_axis: None to share the manager's params across episodes, 0 for one set per
-        episode (LoopParams.manager); the controller's weights are always shared.
+        episode (LoopParams.manager); the networks' weights are always shared.
     Returns:
       (reset_fn(truth, start_pose, key), chunk_fn(model, truth, state, params)).
     """
@@ -264,7 +270,7 @@ def batched(model_axes, cfg: LoopConfig, params_axis=None):
 
 def params_axes(manager_axis=None) -> LoopParams:
     """vmap in_axes of LoopParams over episodes."""
-    return LoopParams(manager=manager_axis, controller=None)
+    return LoopParams(manager=manager_axis, controller=None, frontiers=None)
 
 
 def finalize(s: EpisodeState, cfg: LoopConfig) -> dict:

@@ -16,6 +16,8 @@ from tqdm import tqdm
 from experiments import loop, plots, report, vlm_loop
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
+from ofjax import agent as ofa
+from ofjax import frontiernet_convert
 from ofjax.manager import default_params
 from ofjax.prompts import available_prompt_sets, load_prompt_set
 from ofjax.serving.cache import AnswerCache
@@ -67,6 +69,8 @@ class RunConfig:
     vlm_service: bool = False  # a simulated VLM answers through ofjax.serving (queue, parser)
     controller: str = "map"  # or "pointnav": the learned policy in ``weights``
     weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train)
+    frontiers: str = "geometric"  # or "learned": FrontierNet in ``frontier_weights``
+    frontier_weights: str = ""  # learned: a FrontierNet weights folder (ofjax frontiernet convert)
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
@@ -96,6 +100,13 @@ class RunConfig:
             if min(self.width, self.height) < side:
                 raise ValueError(f"the policy in {self.weights} takes {side}x{side} depth; "
                                  f"--resolution {self.width}x{self.height} is smaller")
+        if self.frontiers not in ofa.DETECTORS:
+            raise ValueError(f"unknown --frontiers {self.frontiers!r}; choose from "
+                             f"{', '.join(ofa.DETECTORS)}")
+        if (self.frontiers == "learned") != bool(self.frontier_weights):
+            raise ValueError("--frontiers learned and --frontier-weights go together")
+        if self.frontier_weights:  # load now: a bad folder fails before compiling
+            detector_weights(self.frontier_weights)
         given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
@@ -139,7 +150,10 @@ class RunConfig:
         cells = 2 * max(grid_shape)
         pointnav = (pointnav_controller.ControllerConfig(controller_weights(self.weights)[1])
                     if self.weights else pointnav_controller.ControllerConfig())
-        return loop.LoopConfig(camera=Camera(width=self.width, height=self.height),
+        agent = (ofa.AgentConfig(frontiers="learned",
+                                 frontiernet=detector_weights(self.frontier_weights)[1])
+                 if self.frontier_weights else ofa.AgentConfig())
+        return loop.LoopConfig(camera=Camera(width=self.width, height=self.height), agent=agent,
                                controller=self.controller, pointnav=pointnav,
                                planner=planner.PlannerConfig(map_size=cells),
                                vlm=SimVLM(split=self.split), max_steps=self.max_steps,
@@ -150,6 +164,18 @@ class RunConfig:
 def controller_weights(path: str):
     """(params, PointNavConfig) of a weights folder, loaded once per process."""
     return load_params(path)
+
+
+@functools.lru_cache(maxsize=2)
+def detector_weights(path: str):
+    """(variables, FrontierNetConfig) of a FrontierNet weights folder, loaded once per process.
+
+    Raises ValueError (one line, naming the flag) for a folder that holds no FrontierNet
+    weights: no or another network's config.json, no params, or params of another shape."""
+    try:
+        return frontiernet_convert.load_params(path)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"--frontier-weights {path}: {e}") from None
 
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
@@ -303,8 +329,9 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None
     n = start.shape[0]
     bsz = min(cfg.batch or MAX_BATCH, n)
     world = World.for_houses(truth.house)
-    params = loop.LoopParams(default_params(),
-                             controller_weights(cfg.weights)[0] if cfg.weights else None)
+    params = loop.LoopParams(
+        default_params(), controller_weights(cfg.weights)[0] if cfg.weights else None,
+        detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
     outs, trajs, mgrs = [], [], []
     timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
@@ -469,6 +496,7 @@ def run(cfg: RunConfig, inputs=None) -> dict:
             prompt_set=load_prompt_set(cfg.prompt_set).id, queue=queue_metrics,
             loop=asked.summary())
     summary["controller"] = cfg.controller
+    summary["frontiers"] = cfg.frontiers
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
     # A full batch's own rate is the throughput figure; a padded last batch dilutes the total.
     summary["batches"] = [dict(b, agent_steps_per_second=b["agent_steps"] / b["loop_seconds"])

@@ -10,7 +10,10 @@ how the asking happens (a simulated backend inside one compiled loop, or an asyn
   state     = update(state, obs, frontiers, probs, masks, presence, controller flags, ...)
   goal      = goal(state, pose) -> point-goal controller
 
-Only RGB-D, the camera pose T_wc and the intrinsics K come in, as on a robot.
+Only RGB-D, the camera pose T_wc and the intrinsics K come in, as on a robot. The frontier
+detector is either geometric (``ofjax.frontiers``: depth edges against the floor) or learned
+(``ofjax.learned_frontiers``: FrontierNet, whose variables the caller passes to ``perceive``);
+both give the same fixed-shape ``Frontiers``, so nothing after ``perceive`` knows which ran.
 """
 from __future__ import annotations
 
@@ -20,10 +23,14 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from ofjax import learned_frontiers
 from ofjax import manager as mgr
 from ofjax.camera import yaw_of
+from ofjax.frontiernet import FrontierNetConfig
 from ofjax.frontiers import FrontierConfig, Frontiers, detect
 from ofjax.targets import mask_centroids
+
+DETECTORS = ("geometric", "learned")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,18 +38,30 @@ class AgentConfig:
     """Static agent settings.
 
     Attributes:
-      frontier: detector settings (K = 11 slots).
+      frontiers: the frontier detector, "geometric" or "learned" (FrontierNet).
+      frontier: geometric detector settings (K = 11 slots).
+      frontiernet: the network's settings (from its weights folder's config.json): input size,
+        encoder, decoding.
+      learned: the learned detector's post-processing (K = 11 slots).
       manager: frontier / cleared / object slot capacities.
       keyframe_interval: steps between detections and VLM reasoning (paper: 6).
       max_masks: M, target masks per frame from the segmenter.
       min_mask_pixels: smaller masks are ignored (too few depth points for a centroid).
     """
 
+    frontiers: str = "geometric"
     frontier: FrontierConfig = FrontierConfig()
+    frontiernet: FrontierNetConfig = FrontierNetConfig()
+    learned: learned_frontiers.LearnedFrontierConfig = learned_frontiers.LearnedFrontierConfig()
     manager: mgr.ManagerConfig = mgr.ManagerConfig()
     keyframe_interval: int = 6
     max_masks: int = 4
     min_mask_pixels: int = 4
+
+    def __post_init__(self):
+        if self.frontiers not in DETECTORS:
+            raise ValueError(f"unknown frontier detector {self.frontiers!r}: expected one of "
+                             f"{', '.join(DETECTORS)}")
 
 
 @struct.dataclass
@@ -63,10 +82,27 @@ def robot_pose(T_wc):
 
 
 def perceive(rgb, depth, T_wc, K, state: AgentState, cfg: AgentConfig,
-             params: mgr.ManagerParams) -> Frontiers:
-    """Visual frontiers of a keyframe, filtered with the current (possibly relaxed) g_min."""
-    return detect(rgb, depth, T_wc, K, cfg.frontier, params.g_min * state.manager.g_min_scale)
+             params: mgr.ManagerParams, net=None) -> Frontiers:
+    """Visual frontiers of a keyframe, filtered with the current (possibly relaxed) g_min.
 
+    Args:
+      rgb: (H, W, 3) uint8.  depth: (H, W) z-depth, m (0 = no return).
+      T_wc: (4, 4) camera-to-world.  K: (3, 3) intrinsics.
+      net: FrontierNet variables {"params", "batch_stats"} (``frontiernet_convert.load_params``)
+        for ``cfg.frontiers == "learned"``, a traced argument; unused by the geometric detector.
+    Returns:
+      Frontiers with K slots, pix in the frame's pixels. Under vmap over episodes the network
+      runs once on the batch of frames (its convolutions fold the vmapped axis into theirs).
+    """
+    # Both detectors filter with the manager's threshold, so its relaxation works on either.
+    g_min = params.g_min * state.manager.g_min_scale
+    if cfg.frontiers == "geometric":
+        return detect(rgb, depth, T_wc, K, cfg.frontier, g_min)
+    if net is None:
+        raise ValueError("the learned frontier detector needs the FrontierNet variables (net)")
+    fr = learned_frontiers.detect(net, rgb[None], depth[None], T_wc[None], K, cfg.frontiernet,
+                                  cfg.learned, g_min)
+    return jax.tree.map(lambda x: x[0], fr)
 
 
 def update(state: AgentState, T_wc, K, depth, frontiers: Frontiers, probs, keyframe,

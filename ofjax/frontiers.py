@@ -1,8 +1,9 @@
 """Geometric visual frontiers of one RGB-D keyframe, found in the image (no map).
 
-This stands in for FrontierNet's learned distance field and gain head (a later issue brings the
-network); the post-processing after it (near-side / jump filters, clustering on weighted
-[u/W, v/H, cos, sin, depth], centre pixel, direction, gain, back-projection) follows FrontierNet.
+This stands in for FrontierNet's learned distance field and gain head (``ofjax.learned_frontiers``
+runs the network; ``AgentConfig.frontiers`` picks one of the two); the post-processing after it
+(near-side / jump filters, clustering on weighted [u/W, v/H, cos, sin, depth], centre pixel,
+direction, gain, back-projection) follows FrontierNet.
 
 Definition (the NumPy oracle ``ofjax.reference.frontiers`` implements the same, with loops):
   * Work grid: the depth image subsampled with stride s = ceil(W / max_width), taking pixel
@@ -341,8 +342,8 @@ def detect(rgb, depth, T_wc, K, cfg: FrontierConfig = FrontierConfig(), g_min=0.
     """Visual frontiers of one RGB-D keyframe.
 
     Args:
-      rgb: (H, W, 3) uint8 colour; unused by this geometric detector (the learned FrontierNet
-        that replaces it reads RGB-D), kept so callers do not change.
+      rgb: (H, W, 3) uint8 colour; unused by this geometric detector, taken so that it has the
+        learned detector's (``ofjax.learned_frontiers``) inputs.
       depth: (H, W) float z-depth, m (0 = no return).
       T_wc: (4, 4) camera-to-world transform.  K: (3, 3) intrinsics.
       cfg: static FrontierConfig.

@@ -138,7 +138,7 @@ def _edges(nav):
     return jnp.stack(masks)
 
 
-def _min_plus_scan(x, c):
+def min_plus_scan(x, c):
     """Left-to-right relaxation along the last axis: x_j <- min(x_j, x_{j-1} + c_j) in sequence.
 
     ``c_j`` is the cost of the edge (j-1 -> j), inf where there is none. Each element is the map
@@ -169,8 +169,8 @@ def _down_sweep(d, e, res):
         x = jnp.minimum(x, jnp.where(n, prev + res, inf))
         x = jnp.minimum(x, jnp.where(nw, from_nw + diag, inf))
         x = jnp.minimum(x, jnp.where(ne, from_ne + diag, inf))
-        x = _min_plus_scan(x, cw)
-        x = _min_plus_scan(x[::-1], ce[::-1])[::-1]
+        x = min_plus_scan(x, cw)
+        x = min_plus_scan(x[::-1], ce[::-1])[::-1]
         return x, x
 
     init = jnp.full(d.shape[1:], inf)
