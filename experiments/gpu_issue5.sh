@@ -22,7 +22,8 @@ quiet() { grep -v -e "Failed to import" -e "rematerialization" -e "bfc_allocator
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 if [ "${T:-540}" -gt 0 ]; then
   timeout "${T:-540}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
-    --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" ${INIT:+--init "$INIT"} 2>&1 | quiet | tail -20
+    --iterations "${ITERATIONS:-2000}" --minutes "${MINUTES:-8.5}" ${INIT:+--init "$INIT"} \
+    ${ROLLOUT:+--rollout-steps "$ROLLOUT"} 2>&1 | quiet | tail -20
   tail -2 "$run/log.jsonl"
   # before the slower stages, so a call cut short still brings the weights back
   [ -n "$WEIGHTS" ] && tar czf - -C "$run" weights train_config.json | split -b 15m - "$out/weights.tgz."
