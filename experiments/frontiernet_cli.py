@@ -2,11 +2,14 @@
 
   ofjax frontiernet convert CKPT.pth OUT_DIR [--encoder resnet34]
   ofjax frontiernet eval --weights OUT_DIR --inputs IN.npz --out OUT.npz [--batch B]
+  ofjax frontiernet train --out RUN_DIR [--houses N --batch B --iterations K --minutes M ...]
 
 IN.npz holds rgbd (N, S, S, 4) float32 in [0, 1], frames already preprocessed
 (``ofjax.frontiernet.preprocess``: RGB / 255, depth min-max per image, S = 320 for the
 original). OUT.npz gets df (N, S, S) float32, the raw distance-head output y (the distance to
 the nearest frontier is 10 exp(-y) m), and logits (N, S, S, 11) float32 of the gain classes.
+``train`` trains it on simulator ground truth (``experiments.train_frontiernet``); RUN_DIR/weights
+is an OUT_DIR for ``eval``.
 """
 from __future__ import annotations
 
@@ -28,13 +31,25 @@ def add_parser(sub) -> None:
     ev.add_argument("--inputs", required=True, help="npz with rgbd (N, S, S, 4) float32")
     ev.add_argument("--out", required=True, help="npz to write: df, logits")
     ev.add_argument("--batch", type=int, default=16, help="frames per network call")
+    from experiments import train_frontiernet
+    tr = fsub.add_parser("train", help="train on simulator ground truth (resumable; "
+                                       "RUN_DIR/weights is a --weights folder)")
+    train_frontiernet.add_arguments(tr)
 
 
 def handle(args) -> None:
     if args.frontiernet_command == "convert":
         _convert(args)
+    elif args.frontiernet_command == "train":
+        _train(args)
     else:
         _eval(args)
+
+
+def _train(args) -> None:
+    from experiments import train_frontiernet, training
+
+    training.train_command(train_frontiernet, args)
 
 
 def _convert(args) -> None:

@@ -44,17 +44,9 @@ def handle(args) -> None:
 
 
 def _train(args) -> None:
-    import json
+    from experiments import train_pointnav, training
 
-    from experiments import train_pointnav
-    from experiments.cli import UsageError
-
-    try:
-        cfg = train_pointnav.config_from_args(args)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    print(json.dumps(train_pointnav.train(cfg, args.out, progress=not args.no_progress),
-                     indent=1))
+    training.train_command(train_pointnav, args)
 
 
 def _convert(args) -> None:

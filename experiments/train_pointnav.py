@@ -19,28 +19,20 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
-import os
-import shutil
-import time
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import orbax.checkpoint as ocp
 from flax import struct
-from tqdm import tqdm
 
-from experiments.plots import draw_curves
+from experiments import training
+from experiments.training import EVAL_HOUSE_OFFSET
 from policies import ppo
 from policies import pointnav
 from policies.pointnav_convert import load_params, save_params
 from sims import pointnav_task as pt
-from sims.house import HouseSpec
 from sims.render import Camera
-from sims.world import World
-
-EVAL_HOUSE_OFFSET = 100_000  # held-out houses: k >= this is never a training house
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,20 +90,13 @@ class Env:
 
     def model(self):
         """(mjx.Model with the houses' fields, its vmap in_axes)."""
-        return _world(self.pool.house.box_pos.shape[-2]).batched_model(self.pool.house)
-
-
-@functools.lru_cache(maxsize=4)
-def _world(max_boxes: int) -> World:
-    """The template of houses with this many box slots; first built outside any trace (by
-    ``make_env``), since building it inside one would cache traced arrays."""
-    return World(HouseSpec(max_boxes=max_boxes))
+        return training.world(self.pool.house.box_pos.shape[-2]).batched_model(self.pool.house)
 
 
 def make_env(cfg: TrainConfig, first_house: int, count: int) -> Env:
     eps = pt.make_pointnav_episodes(cfg.split, cfg.seed, range(first_house, first_house + count),
                                     cfg.task)
-    _world(eps.houses.box_pos.shape[-2])
+    training.world(eps.houses.box_pos.shape[-2])
     return Env(pool=pt.HousePool.from_episodes(eps), res=eps.res)
 
 
@@ -204,17 +189,9 @@ def _eval_episode(env: Env, params, ep, cfg: Programs):
     return c[6], c[7]
 
 
-def _state(params, opt_state, carry, key, iterations_done):
-    return {"params": params, "opt_state": opt_state, "carry": carry, "key": key,
-            "iteration": jnp.int32(iterations_done)}
-
-
 def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     """Train (resuming from ``out``/checkpoints if present); returns the run's summary."""
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, "train_config.json"), "w") as f:
-        json.dump(dataclasses.asdict(cfg), f, indent=1)
-    t_start = time.perf_counter()
+    t_start = training.start(out, cfg)
     env = make_env(cfg, 0, cfg.envs)
     tx = ppo.optimizer(cfg.ppo)  # the same transformation ``iteration`` builds from cfg
     key = jax.random.PRNGKey(cfg.seed)
@@ -225,68 +202,35 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
                              f"this run trains")
     else:
         params = pointnav.init_params(key, cfg.policy)
-    state = _state(params, tx.init(params), initial_carry(env, cfg.programs, key), key, 0)
-    mgr = ocp.CheckpointManager(os.path.abspath(os.path.join(out, "checkpoints")),
-                                options=ocp.CheckpointManagerOptions(max_to_keep=2))
-    if mgr.latest_step() is not None:
-        state = mgr.restore(mgr.latest_step(), args=ocp.args.StandardRestore(state))
-    start_it = int(state["iteration"])
-    # Donated buffers must be distinct (eager construction shares some: d0 and dtg), and all
-    # committed to one device: a fresh and a restored state then hit the same compiled program.
-    device = jax.devices()[0]
-    state = jax.device_put(jax.tree.map(jnp.copy, state), device)
-    env = jax.device_put(env, device)
-    params, opt_state, carry, key = (state[k] for k in ("params", "opt_state", "carry", "key"))
-    log_path = os.path.join(out, "log.jsonl")
-    steps_per_it = cfg.envs * cfg.ppo.rollout_steps
-    budget = 60.0 * cfg.minutes
-    it, compile_s, times = start_it, None, []
-    bar = tqdm(total=cfg.iterations, initial=start_it, disable=not progress, unit="it")
-    while it < cfg.iterations:
-        key, sub = jax.random.split(key)
-        t0 = time.perf_counter()
-        params, opt_state, carry, stats = iteration(env, params, opt_state, carry, sub,
-                                                    cfg.programs)
-        stats = {k: float(v) for k, v in stats.items()}  # the iteration's one host sync
-        dt = time.perf_counter() - t0
-        compile_s = dt if compile_s is None else compile_s
-        if it > start_it:
-            times.append(dt)
-        it += 1
-        row = {"iteration": it, "env_steps": it * steps_per_it, "seconds": dt,
-               "steps_per_s": steps_per_it / dt, **stats}
-        with open(log_path, "a") as f:
-            f.write(json.dumps(row) + "\n")
-        bar.update(1)
-        bar.set_postfix(success=f"{stats['nav/success']:.2f}", spl=f"{stats['nav/spl']:.2f}")
-        # Leave room for one more iteration and the checkpoint write.
-        out_of_time = time.perf_counter() - t_start + 2 * max(times or [dt]) > budget
-        if it % cfg.checkpoint_every == 0 or it == cfg.iterations or out_of_time:
-            mgr.save(it, args=ocp.args.StandardSave(_state(params, opt_state, carry, key, it)))
-        if out_of_time:
-            break
-    bar.close()
-    mgr.wait_until_finished()
-    weights = os.path.join(out, "weights")
-    shutil.rmtree(weights, ignore_errors=True)
-    save_params(params, cfg.policy, weights)
-    if os.path.exists(log_path):  # no log yet when a run is asked for no iterations
-        rows = [json.loads(line) for line in open(log_path)]
-        draw_curves(rows, ("nav/success", "nav/spl", "reward/mean", "loss/entropy"),
-                    os.path.join(out, "curves.png"))
-    summary = {"iterations": it, "env_steps": it * steps_per_it, "this_run_iterations":
-               it - start_it, "compile_seconds": compile_s,
-               "steps_per_s": steps_per_it / float(np.median(times)) if times else None,
-               "device": jax.devices()[0].device_kind}
-    if it >= cfg.iterations and cfg.eval_houses:
-        held_out = jax.device_put(make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses), device)
+    state = {"params": params, "opt_state": tx.init(params),
+             "carry": initial_carry(env, cfg.programs, key), "key": key,
+             "iteration": jnp.int32(0)}
+    env = jax.device_put(env, jax.devices()[0])
+
+    def step(state, _):
+        key, sub = jax.random.split(state["key"])
+        params, opt_state, carry, stats = iteration(env, state["params"], state["opt_state"],
+                                                    state["carry"], sub, cfg.programs)
+        return {"params": params, "opt_state": opt_state, "carry": carry, "key": key}, stats
+
+    count = ("env_steps", cfg.envs * cfg.ppo.rollout_steps, "steps_per_s")
+    done = training.run(
+        out, state, step, iterations=cfg.iterations, minutes=cfg.minutes,
+        checkpoint_every=cfg.checkpoint_every, t_start=t_start, count=count,
+        postfix=lambda s: {"success": f"{s['nav/success']:.2f}", "spl": f"{s['nav/spl']:.2f}"},
+        progress=progress)
+    params = done.state["params"]
+    summary = training.finish(
+        out, lambda path: save_params(params, cfg.policy, path),
+        ("nav/success", "nav/spl", "reward/mean", "loss/entropy"), done, count)
+    if done.iterations >= cfg.iterations and cfg.eval_houses:
+        held_out = jax.device_put(make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses),
+                                  jax.devices()[0])
         scores = evaluate(params, held_out, cfg.programs)
         summary.update({"eval/episodes": int(scores["success"].size),
                         "eval/success": float(scores["success"].mean()),
                         "eval/spl": float(scores["spl"].mean())})
-    with open(os.path.join(out, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
-    return summary
+    return training.write_summary(out, summary)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -329,13 +273,5 @@ def config_from_args(args) -> TrainConfig:
         ppo=dataclasses.replace(d.ppo, rollout_steps=args.rollout_steps))
 
 
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_arguments(p)
-    args = p.parse_args(argv)
-    summary = train(config_from_args(args), args.out, progress=not args.no_progress)
-    print(json.dumps(summary, indent=1))
-
-
 if __name__ == "__main__":
-    main()
+    training.main(sys.modules[__name__])

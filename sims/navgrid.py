@@ -119,7 +119,7 @@ def navigable(house: House, cfg: NavGridConfig):
     return jnp.any(in_room, axis=-1) & (jnp.min(d, axis=-1) > cfg.agent_radius)
 
 
-def _shift(a, di, dj, fill):
+def shift(a, di, dj, fill):
     """b[i, j] = a[i + di, j + dj], ``fill`` where that index leaves the grid."""
     h, w = a.shape
     p = jnp.pad(a, 1, constant_values=fill)
@@ -131,9 +131,9 @@ def _edges(nav):
     neighbour when both ends are navigable and, for a diagonal, both cells it cuts past are."""
     masks = []
     for di, dj in _OFFSETS:
-        e = nav & _shift(nav, di, dj, False)
+        e = nav & shift(nav, di, dj, False)
         if di and dj:  # no corner cutting
-            e = e & _shift(nav, di, 0, False) & _shift(nav, 0, dj, False)
+            e = e & shift(nav, di, 0, False) & shift(nav, 0, dj, False)
         masks.append(e)
     return jnp.stack(masks)
 

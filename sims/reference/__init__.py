@@ -1,0 +1,1 @@
+"""Plain NumPy oracles of sims algorithms, written with loops from the modules' docstrings."""
