@@ -1,0 +1,110 @@
+"""`python -m experiments.bench_frontiers`: frontier detection throughput, geometric vs learned.
+
+For each batch size B: B keyframes rendered at the episodes' start poses (real houses of the
+split, ``runner.select_episodes`` as ``ofjax run`` builds them, at the sensor resolution), then
+timed as one jitted batched call each:
+
+  geometric   ofjax.frontiers.detect, vmapped over the frames
+  network     FrontierNet alone (crop + resize to S x S, the U-Net; ``frontiernet.predict``)
+  learned     ofjax.learned_frontiers.detect: the network, decoding and post-processing
+
+for each ``--encoders`` entry (random weights: the arithmetic does not depend on them, and the
+post-processing works on fixed-shape arrays). Each figure is the median of ``--repeats`` timed
+calls (``jax.block_until_ready``) after compilation and one warm-up call, as frames/s.
+
+Usage: ``python -m experiments.bench_frontiers --batch-sizes 256,1024 --resolution 160x120``.
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.runner import RunConfig, episode_inputs, select_episodes
+from ofjax import frontiernet as fnet
+from ofjax import frontiers as geo
+from ofjax import learned_frontiers
+from sims import episodes as ep_lib
+from sims.render import Camera, camera_pose, intrinsics, render
+
+
+def keyframes(batch: int, cam: Camera, seed: int = 0):
+    """(rgb (B, H, W, 3) uint8, depth (B, H, W) m, T_wc (B, 4, 4), K (3, 3)) at B start poses."""
+    cfg = RunConfig(episodes=batch, seed=seed)
+    chunks, rows, _ = select_episodes(cfg, ep_lib.EpisodeConfig())
+    truth, start, _ = episode_inputs(chunks, rows)
+    frame = jax.jit(jax.vmap(lambda h, p: render(h, p, cam)))(truth.house, jnp.asarray(start))
+    T_wc = jax.vmap(lambda p: camera_pose(p, cam))(jnp.asarray(start))
+    return frame.rgb, frame.depth, T_wc, jnp.asarray(intrinsics(cam))
+
+
+def _median_s(fn, args, repeats: int) -> tuple[float, float]:
+    """(compile + first call s, median s of ``repeats`` calls) of the jitted ``fn``."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return first, float(np.median(times))
+
+
+def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int) -> list[dict]:
+    """One row per (batch, path): {"batch", "path", "frames_per_s", "ms", "compile_s"}."""
+    rows = []
+    geometric = jax.jit(jax.vmap(lambda r, d, t, k: geo.detect(r, d, t, k),
+                                 in_axes=(0, 0, 0, None)))
+    nets = {e: fnet.FrontierNetConfig(encoder=e, input_size=input_size) for e in encoders}
+    variables = {e: fnet.init_variables(jax.random.key(0), c) for e, c in nets.items()}
+    for b in batch_sizes:
+        rgb, depth, T_wc, K = keyframes(b, cam)
+        paths = [("geometric", geometric, (rgb, depth, T_wc, K))]
+        for e, c in nets.items():
+            def network(v, r, d, c=c):
+                return fnet.predict(v, fnet.network_input(*fnet.crop_frames(r, d, c)), c)
+
+            def learned(v, r, d, t, k, c=c):
+                return learned_frontiers.detect(v, r, d, t, k, c)
+
+            paths += [(f"network {e}", jax.jit(network), (variables[e], rgb, depth)),
+                      (f"learned {e}", jax.jit(learned), (variables[e], rgb, depth, T_wc, K))]
+        for name, fn, args in paths:
+            first, s = _median_s(fn, args, repeats)
+            rows.append({"batch": b, "path": name, "frames_per_s": b / s, "ms": 1e3 * s,
+                         "compile_s": first})
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    out = ["| batch | path | frames/s | ms per batch | compile + first call (s) |",
+           "|---|---|---|---|---|"]
+    out += [f"| {r['batch']:,} | {r['path']} | {r['frames_per_s']:,.0f} | {r['ms']:.2f} | "
+            f"{r['compile_s']:.1f} |" for r in rows]
+    return "\n".join(out)
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--batch-sizes", default="256,1024")
+    p.add_argument("--resolution", default="160x120", help="WxH of the sensor")
+    p.add_argument("--encoders", default="resnet34,resnet18")
+    p.add_argument("--input-size", type=int, default=fnet.FrontierNetConfig().input_size)
+    p.add_argument("--repeats", type=int, default=5)
+    args = p.parse_args(argv)
+    width, height = (int(v) for v in args.resolution.lower().split("x"))
+    print(f"device: {jax.devices()[0].device_kind}, {args.resolution}, network input "
+          f"{args.input_size}")
+    rows = bench([int(b) for b in args.batch_sizes.split(",")],
+                 Camera(width=width, height=height), args.encoders.split(","), args.input_size,
+                 args.repeats)
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
