@@ -7,7 +7,7 @@
 # 3. ofjax run --vlm openai, EPISODES episodes, lockstep, twice against one server with faults,
 #    each run with its own fresh cache (so both ask the server): the results must be identical.
 # LOCAL=1 skips the wheels (a dry run here); RUN_ARGS adds flags to both runs; PARTS picks
-# sections (default hf,queue,runs); SERVER sets the runs' server (reproducibility does not need
+# sections (default hf,queue,runs); PARALLEL=1 makes the two runs at once; SERVER sets the runs' server (reproducibility does not need
 # its latency: a faster one keeps the pair inside one call).
 set -o pipefail
 [ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
@@ -37,12 +37,20 @@ episodes=${EPISODES:-256}
     --fault 429=0.03 --fault 500=0.03 > "$out/server.txt" &
   server=$!
   sleep 3; url=$(awk '{print $NF}' "$out/server.txt")
-  for r in a b; do
+  one_run() {
     timeout "${T3:-200}" $ofjax run --episodes "$episodes" --batch "$episodes" --vlm openai \
-      --vlm-url "$url" --vlm-model sim-vlm --vlm-cache "/tmp/cache_$r" --out "/tmp/run_$r" \
-      --no-progress --plots 0 $RUN_ARGS | tail -3
-    cp "/tmp/run_$r/summary.json" "$out/summary_$r.json"
-  done
+      --vlm-url "$url" --vlm-model sim-vlm --vlm-cache "/tmp/cache_$1" --out "/tmp/run_$1" \
+      --no-progress --plots 0 $RUN_ARGS > "/tmp/run_$1.txt" 2>&1
+    tail -3 "/tmp/run_$1.txt"
+  }
+  if [ -n "$PARALLEL" ]; then  # two processes sharing the GPU: the runs wait on the server
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.4
+    one_run a & a=$!
+    one_run b & b=$!
+    wait $a $b  # not a bare wait: the server is a background job too
+  else
+    one_run a; one_run b
+  fi
   kill $server
   python3 - <<'EOF'
 import json
