@@ -90,7 +90,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a count, or 'benchmark': the split's validation size (hm3d-like "
                           "2,000, mp3d-like 2,195)")
     run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--out", default="runs/default")
+    run.add_argument("--out", default="runs/default",
+                     help="the run folder; one that already holds a run is refused without "
+                          "--resume")
+    run.add_argument("--resume", action="store_true",
+                     help="continue the killed or finished run in --out (same flags) from its "
+                          "last finished batch; the results equal an uninterrupted run's")
     run.add_argument("--vlm", default="oracle",
                      help=f"simulated VLM: one of {', '.join(VLM_KINDS)}, or several "
                           "comma-separated to run the same episodes under each side by side; "
@@ -219,7 +224,10 @@ def _cmd_run(args):
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:
         raise UsageError(str(e)) from None
-    runner.run(cfg, inputs)
+    try:
+        runner.run(cfg, inputs, resume=args.resume)
+    except runner.RunFolderError as e:
+        raise UsageError(str(e)) from None
 
 
 def _cmd_world(args):

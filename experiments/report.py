@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import collections
 import json
+import os
 
 import numpy as np
 
@@ -84,7 +85,15 @@ def table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def write_jsonl(path, records: list[dict]):
-    with open(path, "w") as f:
-        for r in records:
-            f.write(json.dumps(r, sort_keys=True) + "\n")
+def append_jsonl(path, records: list[dict]):
+    """Appends one line per record and forces them to disk before returning, so that a killed
+    run keeps every batch it reported (a write torn by the kill is cut back on resume)."""
+    with open(path, "a") as f:
+        f.write("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_jsonl(path) -> list[dict]:
+    with open(path) as f:
+        return [json.loads(line) for line in f]

@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import importlib.metadata
 import json
 import os
+import subprocess
 import time
 
 import cv2
@@ -318,26 +320,33 @@ def _sim_batch(programs, model, tr, s, params, lcfg, on_chunk):
     return s, np.concatenate(poses, 1)
 
 
-def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None, queue=None):
-    """Runs all episodes in device batches. Returns (final metrics dict of (N,) arrays,
-    poses (N, T + 1, 3), manager states (N, ...), per-batch timing rows, compile seconds,
+def batch_size(cfg: RunConfig, n: int) -> int:
+    """Episodes per device batch of a run of ``n`` episodes (all VLM kinds together)."""
+    return min(cfg.batch or MAX_BATCH, n)
+
+
+def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, on_batch, first: int = 0,
+                targets=None, queue=None):
+    """Runs episodes ``first:`` (a multiple of the batch size) in device batches and hands each
+    finished batch to ``on_batch(lo, fin, poses, manager)``: its first episode's index, final
+    metrics dict of (b,) arrays, poses (b, T' + 1, 3) with T' <= T (a batch that finished early
+    stops short) and manager states (b, ...). Returns (per-batch timing rows, compile seconds,
     the compiled program's memory plan, the external VLM's stats or None).
 
     With ``queue`` (an external-VLM run) every step asks it the loop's questions
     (``experiments.vlm_loop``) about ``targets`` (goal text per episode)."""
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     n = start.shape[0]
-    bsz = min(cfg.batch or MAX_BATCH, n)
+    bsz = batch_size(cfg, n)
     world = World.for_houses(truth.house)
     params = loop.LoopParams(
         default_params(), controller_weights(cfg.weights)[0] if cfg.weights else None,
         detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
-    outs, trajs, mgrs = [], [], []
     timing, compile_s, stats = [], 0.0, []
-    bar = tqdm(total=n * cfg.max_steps, unit="step", disable=not progress, desc="episodes",
-               smoothing=0.0)
+    bar = tqdm(total=(n - first) * cfg.max_steps, unit="step", disable=not progress,
+               desc="episodes", smoothing=0.0)
     programs = reset_fn = memory = sim_fn = None
-    for lo in range(0, n, bsz):
+    for lo in range(first, n, bsz):
         hi = min(lo + bsz, n)
         tr = _slice(truth, lo, hi, bsz)
         model, axes = world.batched_model(tr.house)
@@ -379,18 +388,14 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, targets=None
         loop_s = time.perf_counter() - t0
         bar.update((hi - lo) * cfg.max_steps - done_steps[0])
         fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
-        outs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin))
+        fin = jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin)
         timing.append(dict(episodes=hi - lo, slots=bsz, loop_seconds=loop_s,
-                           agent_steps=int(outs[-1]["num_steps"].sum())))
-        path = path[: hi - lo]
-        # a batch that finished early stops short: hold its last pose so batches stack
-        length = 1 + (lcfg.num_chunks * lcfg.chunk_steps if queue is None else cfg.max_steps)
-        trajs.append(np.pad(path, ((0, 0), (0, length - path.shape[1]), (0, 0)), mode="edge"))
-        mgrs.append(jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
+                           agent_steps=int(fin["num_steps"].sum())))
+        on_batch(lo, fin, path[: hi - lo],
+                 jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
     bar.close()
-    cat = lambda xs: jax.tree.map(lambda *v: np.concatenate(v), *xs)  # noqa: E731
     merged = vlm_loop.ServiceStats.merge(stats) if queue is not None else None
-    return cat(outs), cat(trajs), cat(mgrs), timing, compile_s, memory, merged
+    return timing, compile_s, memory, merged
 
 
 def records(fin, trajs, meta) -> list[dict]:
@@ -413,19 +418,21 @@ def records(fin, trajs, meta) -> list[dict]:
     return rows
 
 
-def write_plots(out_dir, truth, trajs, mgrs, rows, count: int):
-    os.makedirs(os.path.join(out_dir, "trajectories"), exist_ok=True)
+def write_plots(out_dir, truth, lo, trajs, mgrs, rows, count: int):
+    """Trajectory pictures of the episodes among the first ``count`` of the run in one batch:
+    episodes lo:lo + b, with their poses (b, T' + 1, 3), manager states (b, ...) and rows."""
     res = navgrid.NavGridConfig.resolution
-    for i in range(min(count, len(rows))):
+    for j in range(max(0, min(count - lo, len(rows)))):
+        i = lo + j
         house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
-        m = jax.tree.map(lambda v: v[i], mgrs)
-        r = rows[i]
+        m = jax.tree.map(lambda v: v[j], mgrs)
+        r = rows[j]
         title = (f"episode {r['episode_id']}  {r['scene_id']}  goal: {r['goal_text']}  "
                  f"vlm: {r['vlm']}\n"
                  f"success {r['success']}  SPL {r['spl']:.2f}  steps {r['num_steps']}  "
                  f"({r['failure_mode']})")
         img = plots.draw_episode(
-            house, trajs[i][: r["num_steps"] + 1], np.asarray(truth.goal_mask[i]),
+            house, trajs[j][: r["num_steps"] + 1], np.asarray(truth.goal_mask[i]),
             np.asarray(truth.goal_field[i]) == 0.0, np.asarray(truth.grid_origin[i]), res,
             frontiers=m.pos[m.valid], cleared=m.cleared_pos[m.cleared_valid],
             target=m.target if m.has_target else None, title=title)
@@ -444,10 +451,103 @@ def with_backends(truth: EpisodeTruth, start, meta, vlms):
     return truth, tile(start), meta
 
 
-def run(cfg: RunConfig, inputs=None) -> dict:
+class RunFolderError(ValueError):
+    """``--out`` does not fit the invocation (one line): a run is there already and --resume is
+    not given, there is no run to resume, or the stored run has another config."""
+
+
+RUN_FILES = ("config.json", "results.jsonl", "summary.json")
+# Where a run is written and whether it draws a progress bar: free to change on --resume.
+UNCHECKED_FIELDS = ("run.out", "run.progress")
+
+
+def check_out(out: str, resume: bool) -> None:
+    """Refuses, before any work, to overwrite a run in ``out`` or to resume where none is."""
+    held = [f for f in RUN_FILES if os.path.exists(os.path.join(out, f))]
+    if resume and "config.json" not in held:
+        raise RunFolderError(f"--resume: {out} holds no run (no config.json)")
+    if held and not resume:
+        raise RunFolderError(f"{out} already holds a run ({held[0]}); pass --resume to "
+                             f"continue it or choose another --out")
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    """Nested dicts as {"a.b.c": leaf}."""
+    out = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
+def open_results(out: str, resolved: dict, resume: bool, bsz: int, total: int) -> int:
+    """Starts a run folder: writes config.json (``resolved``, JSON-ready); or, resuming,
+    checks the stored config.json against ``resolved`` and cuts results.jsonl back to its whole
+    batches of ``bsz`` rows (an unfinished batch is rerun: the same seed gives the same rows).
+    Returns the number of episodes (rows of ``total``) already done."""
+    config, results = os.path.join(out, "config.json"), os.path.join(out, "results.jsonl")
+    if not resume:
+        os.makedirs(out, exist_ok=True)
+        tmp = config + ".tmp"  # renamed into place: a config.json is always whole
+        with open(tmp, "w") as f:
+            json.dump(resolved, f, indent=1, sort_keys=True)
+        os.replace(tmp, config)
+        return 0
+    with open(config) as f:
+        stored = _flat(json.load(f))
+    new = _flat(resolved)
+    differ = [k for k in sorted(set(stored) | set(new))
+              if k not in UNCHECKED_FIELDS and stored.get(k) != new.get(k)]
+    if differ:
+        raise RunFolderError(f"--resume: the run in {out} has another config; differing: "
+                             f"{', '.join(differ)}")
+    if not os.path.exists(results):  # killed before its first batch finished
+        return 0
+    with open(results, "rb") as f:
+        lines = f.read().split(b"\n")[:-1]  # the last piece is empty or a line torn by a kill
+    done = total if len(lines) >= total else len(lines) // bsz * bsz
+    # cut in place: the rows kept are never rewritten, so a kill now loses nothing
+    os.truncate(results, sum(len(line) + 1 for line in lines[:done]))
+    return done
+
+
+def environment() -> dict:
+    """What produced a run: the device, package versions, and the git commit of the code
+    (None outside a checkout; ``git_dirty``: uncommitted changes to tracked files)."""
+    versions = {}
+    for name in ("jax", "jaxlib", "mujoco", "flax", "numpy", "ofjax"):
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+
+    def git(*args):
+        try:
+            r = subprocess.run(["git", *args], cwd=os.path.dirname(os.path.abspath(__file__)),
+                               capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return r.stdout.strip() if r.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    dirty = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    dev = jax.devices()[0]
+    return dict(platform=dev.platform, device=dev.device_kind, device_count=jax.device_count(),
+                versions=versions, git_commit=commit,
+                git_dirty=None if dirty is None else bool(dirty))
+
+
+def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
-    folder. ``inputs``: ``scene_inputs(cfg)`` when already loaded. Returns the summary."""
+    folder: each device batch's trajectory pictures and then its results.jsonl rows as it
+    finishes, summary.json from the whole results.jsonl at the end. ``resume``: continue the
+    run in ``cfg.out`` (RunFolderError where there is none or its config differs); without it
+    a folder holding a run is refused. ``inputs``: ``scene_inputs(cfg)`` when already loaded.
+    Returns the summary."""
     t_start = time.perf_counter()
+    check_out(cfg.out, resume)
     if cfg.scene:
         truth, start, meta, excluded = scene_inputs(cfg) if inputs is None else inputs
     else:
@@ -456,35 +556,52 @@ def run(cfg: RunConfig, inputs=None) -> dict:
         truth, start, meta = episode_inputs(chunks, rows)
     n_eps = len(meta)
     truth, start, meta = with_backends(truth, start, meta, cfg.vlm)
+    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
+    resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
+                    manager_params={k: np.asarray(v).item() for k, v in
+                                    dataclasses.asdict(default_params()).items()})
+    resolved = json.loads(json.dumps(resolved, default=str))  # as config.json stores it
+    done = open_results(cfg.out, resolved, resume, batch_size(cfg, len(meta)), len(meta))
+    results = os.path.join(cfg.out, "results.jsonl")
+    os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
     # Episode i draws the same backend noise under every VLM kind.
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
         jnp.arange(len(meta)) % n_eps))
     queue = make_queue(cfg) if cfg.external else None
+    prompt_set = load_prompt_set(cfg.prompt_set).id
+
+    def on_batch(lo, fin, poses, mgrs):
+        rows = records(fin, poses, meta[lo: lo + len(poses)])
+        if queue is not None:
+            rows = [dict(r, prompt_set=prompt_set, vlm_model=cfg.vlm_model) for r in rows]
+        # pictures first: once a batch's rows are on disk, so are its pictures
+        write_plots(cfg.out, truth, lo, poses, mgrs, rows, cfg.plots)
+        report.append_jsonl(results, rows)
+
     try:
-        fin, trajs, mgrs, timing, compile_s, memory, asked = run_batches(
-            truth, start, keys, cfg, cfg.progress, [m["goal_text"] for m in meta], queue)
+        timing, compile_s, memory, asked = run_batches(
+            truth, start, keys, cfg, cfg.progress, on_batch, done,
+            [m["goal_text"] for m in meta], queue)
     finally:
         queue_metrics = queue.metrics() if queue is not None else None
         if queue is not None:
             queue.close()
+    rows_out = report.read_jsonl(results)
     loop_s = sum(b["loop_seconds"] for b in timing)
-    rows_out = records(fin, trajs, meta)
-    if queue is not None:
-        prompt_set = load_prompt_set(cfg.prompt_set).id
-        rows_out = [dict(r, prompt_set=prompt_set, vlm_model=cfg.vlm_model) for r in rows_out]
-    os.makedirs(cfg.out, exist_ok=True)
-    report.write_jsonl(os.path.join(cfg.out, "results.jsonl"), rows_out)
-    agent_steps = int(sum(r["num_steps"] for r in rows_out))
-    device = jax.devices()[0].device_kind
+    # wall time, steps and rates are this invocation's; resumed_episodes says what it took over
+    agent_steps = sum(b["agent_steps"] for b in timing)
+    env = environment()
     wall = time.perf_counter() - t_start
     summary = report.summarize([r for r in rows_out if r["vlm"] == cfg.vlm[0]], wall,
-                               agent_steps, device, excluded)
+                               agent_steps, env["device"], excluded)
     if len(cfg.vlm) > 1:
         summary["per_vlm"] = {v: report.summarize([r for r in rows_out if r["vlm"] == v], wall,
-                                                  agent_steps, device, excluded)
+                                                  agent_steps, env["device"], excluded)
                               for v in cfg.vlm}
     summary["vlm"] = cfg.vlm[0]
     summary["episodes_total"] = len(rows_out)
+    summary["resumed_episodes"] = done
+    summary["environment"] = env
     summary["loop_seconds"] = loop_s
     summary["compile_seconds"] = compile_s
     summary["program_memory"] = memory
@@ -492,8 +609,7 @@ def run(cfg: RunConfig, inputs=None) -> dict:
         summary["vlm_service"] = dict(
             backend="sim" if cfg.vlm_service else cfg.vlm[0],
             model=cfg.vlm[0] if cfg.vlm_service else cfg.vlm_model, mode=cfg.vlm_mode,
-            history=cfg.vlm_history,
-            prompt_set=load_prompt_set(cfg.prompt_set).id, queue=queue_metrics,
+            history=cfg.vlm_history, prompt_set=prompt_set, queue=queue_metrics,
             loop=asked.summary())
     summary["controller"] = cfg.controller
     summary["frontiers"] = cfg.frontiers
@@ -503,13 +619,6 @@ def run(cfg: RunConfig, inputs=None) -> dict:
                           for b in timing]
     with open(os.path.join(cfg.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
-    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
-    resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
-                    manager_params={k: np.asarray(v).item() for k, v in
-                                    dataclasses.asdict(default_params()).items()})
-    with open(os.path.join(cfg.out, "config.json"), "w") as f:
-        json.dump(resolved, f, indent=1, sort_keys=True, default=str)
-    write_plots(cfg.out, truth, trajs, mgrs, rows_out, cfg.plots)
     for v, sub in summary.get("per_vlm", {cfg.vlm[0]: summary}).items():
         print(f"vlm: {v}")
         print(report.table(sub))

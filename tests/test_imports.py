@@ -2,7 +2,8 @@
 
 ofjax (the method) never imports sims, policies or experiments; sims and policies never import
 ofjax or experiments; policies never imports sims; weightio (shared by ofjax and policies)
-imports none of the four. Imports anywhere in a file count (inside
+imports none of the four; robot (the method on a real robot) imports ofjax and policies but
+never sims or experiments. Imports anywhere in a file count (inside
 functions, under ``if TYPE_CHECKING``), and so do ``importlib.import_module("...")`` and
 ``__import__("...")`` with a literal name.
 """
@@ -21,6 +22,7 @@ FORBIDDEN = {
     "sims": {"ofjax", "experiments"},
     "policies": {"ofjax", "experiments", "sims"},
     "weightio": {"ofjax", "experiments", "sims", "policies"},
+    "robot": {"sims", "experiments"},
 }
 OUTSIDE = "<beyond top level>"
 

@@ -1,0 +1,110 @@
+"""`ofjax run --resume`: a run killed with SIGKILL after its first batch resumes from its
+results.jsonl and ends byte-identical to an uninterrupted run, and the run folder is guarded.
+
+* One uninterrupted run (`ref`) and one that is killed as soon as its first batch's rows are on
+  disk run side by side; a torn half line is then appended to the killed run's results.jsonl
+  (what a kill inside the write leaves), and `--resume` continues it. Its results.jsonl equals
+  `ref`'s byte for byte; its summary.json is that of all rows and says what it took over; both
+  record the environment (device, versions, commit).
+* Refusals, one `error:` line each and no traceback: `--resume` with another config (naming the
+  differing fields), `--resume` of a folder holding no run, and a new run into a folder holding
+  one. The resumes share a JAX compilation cache with `ref`, so they do not compile again.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import pytest
+from test_cli import ENV, ERROR_LINE, RUN_TIMEOUT_S, Job, _check_ok
+
+FLAGS = ["run", "--episodes", "6", "--batch", "2", "--max-steps", "24", "--resolution",
+         "48x36", "--plots", "1", "--seed", "0", "--no-progress"]
+EPISODES, BATCH = 6, 2  # three batches: the kill lands after the first or second
+POLL_S = 0.05
+
+
+def _rows_on_disk(path) -> int:
+    return path.read_bytes().count(b"\n") if path.exists() else 0
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("resume")
+    # one compilation cache for all: the resumes reuse what `ref` compiled
+    ENV["JAX_COMPILATION_CACHE_DIR"] = str(base / "jax_cache")
+    ref, killed = base / "ref", base / "killed"
+    jobs = dict(ref=Job(FLAGS + ["--out", str(ref)], base, "ref"),
+                killed=Job(FLAGS + ["--out", str(killed)], base, "killed"))
+    try:
+        deadline = time.monotonic() + RUN_TIMEOUT_S
+        while _rows_on_disk(killed / "results.jsonl") < BATCH:
+            assert jobs["killed"].proc.poll() is None, jobs["killed"].err_path.read_text()
+            assert time.monotonic() < deadline, "no batch finished in time"
+            time.sleep(POLL_S)
+        jobs["killed"].kill()  # SIGKILL
+        rows_at_kill = _rows_on_disk(killed / "results.jsonl")
+        with open(killed / "results.jsonl", "ab") as f:
+            f.write(b'{"episode_id": "torn')
+        resumed = Job(FLAGS + ["--out", str(killed), "--resume"], base, "resumed")
+        res = dict(ref=jobs["ref"].wait(RUN_TIMEOUT_S), resumed=resumed.wait(RUN_TIMEOUT_S))
+        empty = base / "empty"
+        empty.mkdir()
+        errors = dict(
+            other_config=Job(FLAGS + ["--max-steps", "30", "--seed", "1", "--out", str(ref),
+                                      "--resume"], base, "other_config"),  # the last flag wins
+            empty=Job(FLAGS + ["--out", str(empty), "--resume"], base, "empty"),
+            overwrite=Job(FLAGS + ["--out", str(ref)], base, "overwrite"))
+        res.update({k: job.wait(RUN_TIMEOUT_S) for k, job in errors.items()})
+    finally:
+        del ENV["JAX_COMPILATION_CACHE_DIR"]
+        for job in jobs.values():
+            job.kill()
+    return dict(ref=ref, killed=killed, rows_at_kill=rows_at_kill, res=res)
+
+
+def test_killed_run_resumes_to_identical_results(runs):
+    _check_ok(runs["res"]["ref"], "the uninterrupted run")
+    _check_ok(runs["res"]["resumed"], "the resumed run")
+    assert BATCH <= runs["rows_at_kill"] < EPISODES, "the kill came after the run finished"
+    ref = (runs["ref"] / "results.jsonl").read_bytes()
+    assert ref.count(b"\n") == EPISODES
+    assert (runs["killed"] / "results.jsonl").read_bytes() == ref
+    assert (runs["killed"] / "config.json").read_bytes() == (
+        runs["ref"] / "config.json").read_bytes().replace(
+            str(runs["ref"]).encode(), str(runs["killed"]).encode())
+    assert len(list((runs["killed"] / "trajectories").glob("*.png"))) == 1
+
+
+def test_summary_is_of_all_rows_and_records_the_environment(runs):
+    ref = json.loads((runs["ref"] / "summary.json").read_text())
+    resumed = json.loads((runs["killed"] / "summary.json").read_text())
+    assert resumed["resumed_episodes"] == runs["rows_at_kill"] // BATCH * BATCH
+    assert ref["resumed_episodes"] == 0
+    for key in ("episodes", "success_rate", "spl", "soft_spl", "failure_modes",
+                "per_category", "vlm_queries"):
+        assert resumed[key] == ref[key], key
+    assert sum(b["episodes"] for b in resumed["batches"]) == EPISODES - resumed[
+        "resumed_episodes"]
+    for s in (ref, resumed):
+        env = s["environment"]
+        assert env["device"] == s["device"] and env["device_count"] >= 1
+        assert set(env["versions"]) == {"jax", "jaxlib", "mujoco", "flax", "numpy", "ofjax"}
+        assert all(isinstance(v, str) for k, v in env["versions"].items() if k != "ofjax")
+        assert env["git_commit"] is None or len(env["git_commit"]) == 40
+        assert s["wall_seconds"] > 0
+
+
+@pytest.mark.parametrize("case, needles", [
+    ("other_config", ["run.max_steps", "run.seed", "loop.max_steps"]),
+    ("empty", ["holds no run"]),
+    ("overwrite", ["already holds a run", "--resume"])])
+def test_run_folder_refusals(runs, case, needles):
+    res = runs["res"][case]
+    assert res.returncode == 2, f"{case}: exit {res.returncode}\n{res.stderr[-2000:]}"
+    assert "Traceback" not in res.stderr
+    lines = [line for line in res.stderr.splitlines() if ERROR_LINE.match(line)]
+    assert len(lines) == 1, res.stderr
+    for needle in needles:
+        assert needle in lines[0], (needle, lines[0])
+    assert (runs["ref"] / "results.jsonl").read_bytes().count(b"\n") == EPISODES
