@@ -6,6 +6,7 @@ import contextlib
 import io
 import os
 import sys
+import time
 import zipfile
 
 import numpy as np
@@ -90,9 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a count, or 'benchmark': the split's validation size (hm3d-like "
                           "2,000, mp3d-like 2,195)")
     run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--out", default="runs/default",
-                     help="the run folder; one that already holds a run is refused without "
-                          "--resume")
+    run.add_argument("--out", default=None,
+                     help="the run folder (default: a new runs/run-YYYYMMDD-HHMMSS); one that "
+                          "already holds a run is refused without --resume")
     run.add_argument("--resume", action="store_true",
                      help="continue the killed or finished run in --out (same flags) from its "
                           "last finished batch; the results equal an uninterrupted run's")
@@ -199,14 +200,27 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def new_run_dir(root: str = "runs") -> str:
+    """A run folder that does not exist yet, named by the local time: a repeated ``ofjax run``
+    never meets the previous run's folder."""
+    base = os.path.join(root, time.strftime("run-%Y%m%d-%H%M%S"))
+    out, k = base, 1
+    while os.path.exists(out):
+        k += 1
+        out = f"{base}-{k}"
+    return out
+
+
 def _cmd_run(args):
     from experiments import runner
 
     width, height = parse_resolution(args.resolution)
     categories = tuple(c for c in args.categories.split(",") if c)
+    if args.resume and args.out is None:
+        raise UsageError("--resume needs the --out of the run to continue")
     try:
         cfg = runner.RunConfig(episodes=episode_count(args.episodes, args.split), seed=args.seed,
-                               out=args.out,
+                               out=args.out or new_run_dir(),
                                vlm=args.vlm, width=width, height=height, split=args.split,
                                categories=categories, goal_context=args.goal_context,
                                batch=args.batch,

@@ -622,4 +622,5 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     for v, sub in summary.get("per_vlm", {cfg.vlm[0]: summary}).items():
         print(f"vlm: {v}")
         print(report.table(sub))
+    print(f"run folder: {cfg.out}")
     return summary

@@ -483,8 +483,22 @@ def test_progress_bar_and_closing_table(run_out):
         assert any(ln.split()[:1] == [cat] for ln in lines), f"no row for {cat}:\n{res.stdout}"
     modes = next((ln for ln in lines if "failure modes" in ln), None)
     assert modes is not None and all(m in modes for m in FAILURE_MODES), res.stdout
+    assert lines[-1] == f"run folder: {run_out.dirs['a']}", res.stdout
 
 
 def test_same_seed_same_results(run_out):
     a, b = (run_out.dirs[n] / "results.jsonl" for n in ("a", "b"))
     assert a.read_bytes() == b.read_bytes()
+
+
+def test_default_run_folders_are_new_and_resume_needs_one(tmp_path, capsys, monkeypatch):
+    from experiments import cli
+
+    monkeypatch.chdir(tmp_path)
+    first = cli.new_run_dir()
+    os.makedirs(first)
+    second = cli.new_run_dir()
+    assert first.startswith(os.path.join("runs", "run-")) and second != first
+    assert not os.path.exists(second)
+    assert cli.main(["run", "--resume"]) == 2
+    assert "--resume needs the --out" in capsys.readouterr().err
