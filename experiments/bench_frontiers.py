@@ -21,8 +21,8 @@ import time
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
+from experiments.bench_sim import median_seconds
 from experiments.runner import RunConfig, episode_inputs, select_episodes
 from ofjax import frontiernet as fnet
 from ofjax import frontiers as geo
@@ -41,18 +41,11 @@ def keyframes(batch: int, cam: Camera, seed: int = 0):
     return frame.rgb, frame.depth, T_wc, jnp.asarray(intrinsics(cam))
 
 
-def _median_s(fn, args, repeats: int) -> tuple[float, float]:
-    """(compile + first call s, median s of ``repeats`` calls) of the jitted ``fn``."""
+def _timed(fn, args, repeats: int) -> tuple[float, float]:
+    """(compile + first call s, median s of ``repeats`` later calls) of the jitted ``fn``."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
-    first = time.perf_counter() - t0
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return first, float(np.median(times))
+    return time.perf_counter() - t0, median_seconds(fn, args, repeats)
 
 
 def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int) -> list[dict]:
@@ -75,7 +68,7 @@ def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int) -> 
             paths += [(f"network {e}", jax.jit(network), (variables[e], rgb, depth)),
                       (f"learned {e}", jax.jit(learned), (variables[e], rgb, depth, T_wc, K))]
         for name, fn, args in paths:
-            first, s = _median_s(fn, args, repeats)
+            first, s = _timed(fn, args, repeats)
             rows.append({"batch": b, "path": name, "frames_per_s": b / s, "ms": 1e3 * s,
                          "compile_s": first})
     return rows

@@ -26,7 +26,7 @@ from sims.world import World, collides, collides_mjx, step_pose
 MEMORY_BUDGET = 80e9  # bytes: an H100's memory, for the largest-batch estimate
 
 
-def _median_seconds(fn, args, repeats: int) -> float:
+def median_seconds(fn, args, repeats: int) -> float:
     """Median wall time of ``fn(*args)`` after one warm-up (compile) call, s."""
     jax.block_until_ready(fn(*args))
     times = []
@@ -113,9 +113,9 @@ def bench_sim(batch_sizes=(4,), width: int = 64, height: int = 48, repeats: int 
             step, render_only = _programs(_frame_fn(path, block, sector), collide, in_axes, cam)
             try:
                 step = step.lower(model, house, pose, action).compile()
-                row["steps_per_s"] = b / _median_seconds(step, (model, house, pose, action),
+                row["steps_per_s"] = b / median_seconds(step, (model, house, pose, action),
                                                          repeats)
-                row["rays_per_s"] = b * width * height / _median_seconds(
+                row["rays_per_s"] = b * width * height / median_seconds(
                     render_only, (model, house, pose), repeats)
             except Exception as err:  # noqa: BLE001 - only device OOM is a result; rest re-raised
                 if not _is_oom(err):

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.bench_sim import _median_seconds, _start_poses
+from experiments.bench_sim import median_seconds, _start_poses
 from sims import render as R
 from sims.generator import generate_houses
 from sims.house import stack_houses
@@ -84,7 +84,7 @@ def main(argv=None) -> None:
             times = {}
             for name, fn in _stage_fns(cam, blk, sec).items():
                 f = jax.jit(jax.vmap(fn, in_axes=(in_axes, 0, 0, 0)))
-                times[name] = 1e3 * _median_seconds(f, args_, args.repeats)
+                times[name] = 1e3 * median_seconds(f, args_, args.repeats)
             print(f"{b:>6} {blk:>5} {sec:>6} " + " ".join(f"{v:>9.3f}" for v in times.values()),
                   flush=True)
 
