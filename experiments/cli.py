@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import io
 import os
 import sys
@@ -11,7 +12,7 @@ import zipfile
 
 import numpy as np
 
-from experiments import frontiernet_cli, pointnav_cli
+from experiments import configs, frontiernet_cli, methods, paper_report, pointnav_cli
 from experiments.backends import VLM_KINDS
 from sims import splits
 
@@ -87,6 +88,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="evaluate OpenFrontier on procedural houses")
+    run.set_defaults(parser=run)  # which flags were given: see given_flags
+    run.add_argument("--config", default="",
+                     help="a config file (TOML), or a name from experiments/configs: "
+                          f"{', '.join(configs.available())}; flags given beside it win")
+    run.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                     help="override any config field, after the flags: run.episodes=100, "
+                          "manager.tau_merge=2.0 (repeatable)")
     run.add_argument("--episodes", type=_episode_count, default=16,
                      help="a count, or 'benchmark': the split's validation size (hm3d-like "
                           "2,000, mp3d-like 2,195)")
@@ -102,6 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "comma-separated to run the same episodes under each side by side; "
                           "or a real one: openai (--vlm-url, --vlm-model) or hf (--vlm-model "
                           "PATH, a local transformers model)")
+    run.add_argument("--method", default="openfrontier",
+                     help="the method, or several comma-separated to run them side by side on "
+                          "the same episodes: "
+                          f"{', '.join(methods.METHODS)}")
     run.add_argument("--vlm-url", default="",
                      help="OpenAI-compatible server root, e.g. http://localhost:8000/v1 (vLLM, "
                           "SGLang, Ollama, llama.cpp); the API key comes from $OPENAI_API_KEY")
@@ -197,6 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="distinct houses; larger batches repeat them")
     pointnav_cli.add_parser(sub)
     frontiernet_cli.add_parser(sub)
+    paper_report.add_parser(sub)
     return p
 
 
@@ -211,29 +224,54 @@ def new_run_dir(root: str = "runs") -> str:
     return out
 
 
+def given_flags(parser: argparse.ArgumentParser, argv: list[str]) -> set[str]:
+    """The dests of the options ``argv`` (a subcommand's own arguments) names explicitly: a
+    flag equal to its default still overrides a config file's value."""
+    probe = copy.deepcopy(parser)
+    for action in probe._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(probe.parse_args(argv)))
+
+
+# `ofjax run` flags -> RunConfig fields, where the names differ or one flag sets several.
+def _flag_fields(args) -> dict:
+    width, height = parse_resolution(args.resolution)
+    return dict(
+        episodes=dict(episodes=args.episodes), resolution=dict(width=width, height=height),
+        no_progress=dict(progress=not args.no_progress),
+        categories=dict(categories=tuple(c for c in args.categories.split(",") if c)))
+
+
+RUN_FLAGS = ("seed", "vlm", "method", "split", "goal_context", "batch", "max_steps", "plots",
+             "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode", "prompt_set",
+             "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history", "vlm_service",
+             "controller", "weights", "frontiers", "frontier_weights")
+
+
+def run_config_kwargs(args, given: set[str]) -> dict:
+    """RunConfig keyword arguments of an `ofjax run` invocation: the config file's (if any),
+    then the flags (all of them without a config, the given ones with one), then --set."""
+    flags = {k: dict(((k, getattr(args, k)),)) for k in RUN_FLAGS} | _flag_fields(args)
+    use = flags if not args.config else {k: v for k, v in flags.items() if k in given}
+    exp = configs.load(args.config) if args.config else configs.Experiment({}, {})
+    merged = configs.Experiment(
+        {**exp.run, **{k: v for d in use.values() for k, v in d.items()}}, exp.manager)
+    merged = merged.with_overrides(dict(configs.parse_override(o) for o in args.set))
+    kwargs = dict(merged.run, manager=merged.manager)
+    split = kwargs.get("split", "hm3d-like")
+    if "episodes" in kwargs:
+        kwargs["episodes"] = episode_count(kwargs["episodes"], split)
+    return kwargs
+
+
 def _cmd_run(args):
     from experiments import runner
 
-    width, height = parse_resolution(args.resolution)
-    categories = tuple(c for c in args.categories.split(",") if c)
     if args.resume and args.out is None:
         raise UsageError("--resume needs the --out of the run to continue")
     try:
-        cfg = runner.RunConfig(episodes=episode_count(args.episodes, args.split), seed=args.seed,
-                               out=args.out or new_run_dir(),
-                               vlm=args.vlm, width=width, height=height, split=args.split,
-                               categories=categories, goal_context=args.goal_context,
-                               batch=args.batch,
-                               max_steps=args.max_steps, plots=args.plots,
-                               progress=not args.no_progress, scene=args.scene,
-                               semantics=args.semantics, episodes_file=args.episodes_file,
-                               vlm_url=args.vlm_url, vlm_model=args.vlm_model,
-                               vlm_mode=args.vlm_mode, prompt_set=args.prompt_set,
-                               vlm_concurrency=args.vlm_concurrency, vlm_cache=args.vlm_cache,
-                               vlm_timeout=args.vlm_timeout, vlm_history=args.vlm_history,
-                               vlm_service=args.vlm_service, controller=args.controller,
-                               weights=args.weights, frontiers=args.frontiers,
-                               frontier_weights=args.frontier_weights)
+        kwargs = run_config_kwargs(args, given_flags(args.parser, args.argv[1:]))
+        cfg = runner.RunConfig(**kwargs, out=args.out or new_run_dir())
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
     except ValueError as e:
@@ -291,11 +329,14 @@ def main(argv=None) -> int:
     # Leave GPU memory to other processes (a VLM server beside the run, say); JAX reads this
     # when its backend starts, which is after this point.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    args.argv = argv
     with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
         from mujoco import mjx  # noqa: F401
     handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench,
-                "pointnav": pointnav_cli.handle, "frontiernet": frontiernet_cli.handle}
+                "pointnav": pointnav_cli.handle, "frontiernet": frontiernet_cli.handle,
+                "report": paper_report.handle}
     try:
         handlers[args.command](args)
     except UsageError as e:

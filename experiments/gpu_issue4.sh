@@ -44,7 +44,7 @@ episodes=${EPISODES:-256}
     tail -3 "/tmp/run_$1.txt"
   }
   if [ -n "$PARALLEL" ]; then  # two processes sharing the GPU: the runs wait on the server
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.4
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=${XLA_PYTHON_CLIENT_MEM_FRACTION:-0.4}
     one_run a & a=$!
     one_run b & b=$!
     wait $a $b  # not a bare wait: the server is a background job too

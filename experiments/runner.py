@@ -15,12 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments import loop, plots, report, vlm_loop
+from experiments import loop, methods, plots, report, vlm_loop
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
 from ofjax import frontiernet_convert
-from ofjax.manager import default_params
+from ofjax.manager import ManagerParams, default_params
 from ofjax.prompts import available_prompt_sets, load_prompt_set
 from ofjax.serving.cache import AnswerCache
 from ofjax.serving.queue import QueueConfig, VLMQueue
@@ -38,6 +38,30 @@ MAX_BATCH = 1024
 FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.vlm_loop)
 DEFAULT_VLM_CACHE = "~/.cache/ofjax/vlm"
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """One way the episodes run, beside the others in the same compiled program: a method
+    (``experiments.methods``), the simulated VLM kind answering, and a grid point of manager
+    thresholds ((field, value) pairs), which wins over the method's own settings."""
+
+    method: str
+    vlm: str
+    point: tuple = ()
+
+    def params(self, base: ManagerParams) -> ManagerParams:
+        return methods.manager_params(self.method, base, **dict(self.point))
+
+    def tags(self) -> dict:
+        """The fields that tell this variant's results.jsonl rows apart."""
+        return dict(method=self.method, vlm=self.vlm,
+                    point={f"manager.{k}": v for k, v in self.point})
+
+    @property
+    def label(self) -> str:
+        return " ".join([self.method, f"vlm={self.vlm}"]
+                        + [f"{k}={v:g}" for k, v in self.point])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,10 +97,24 @@ class RunConfig:
     weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train)
     frontiers: str = "geometric"  # or "learned": FrontierNet in ``frontier_weights``
     frontier_weights: str = ""  # learned: a FrontierNet weights folder (ofjax frontiernet convert)
+    manager: tuple = ()  # (field, value) pairs: ManagerParams thresholds other than the paper's
+    method: tuple = ("openfrontier",)  # experiments.methods; several run side by side
+    # grid points, each (key, value) pairs with keys manager fields, "method" or "vlm": all of
+    # them run side by side (x method x vlm where a point leaves those out)
+    grid: tuple = ()
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
             object.__setattr__(self, "vlm", tuple(self.vlm.split(",")))
+        if isinstance(self.manager, dict):
+            object.__setattr__(self, "manager", tuple(sorted(self.manager.items())))
+        if isinstance(self.method, str):
+            object.__setattr__(self, "method", tuple(self.method.split(",")))
+        object.__setattr__(self, "grid", tuple(tuple(sorted(dict(p).items())) for p in self.grid))
+        if not self.method:
+            raise ValueError("--method needs at least one method")
+        for v in self.variants():  # unknown methods and fields fail here
+            v.params(self.manager_params())
         known = VLM_KINDS + EXTERNAL_VLMS
         bad = [v for v in self.vlm if v not in known] or ([] if self.vlm else [""])
         if bad:
@@ -112,6 +150,25 @@ class RunConfig:
         given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
+
+    def manager_params(self) -> ManagerParams:
+        """The paper's thresholds with ``manager`` applied (ValueError on an unknown field)."""
+        return methods.manager_params("openfrontier", default_params(), **dict(self.manager))
+
+    def variants(self) -> list[Variant]:
+        """The ways the episodes run side by side: method x VLM (a method's own, else each of
+        ``vlm``) x grid point, in that order, without repeats."""
+        out = []
+        for point in self.grid or ((),):
+            point = dict(point)
+            for m in (point.pop("method"),) if "method" in point else self.method:
+                own = methods.method(m).vlm
+                if own is not None and self.external:
+                    raise ValueError(f"method {m} brings its own simulated VLM ({own}); it "
+                                     f"cannot run with --vlm {self.vlm[0]}")
+                vlms = (own,) if own else (point.pop("vlm"),) if "vlm" in point else self.vlm
+                out += [Variant(m, v, tuple(point.items())) for v in vlms]
+        return list(dict.fromkeys(out))
 
     @property
     def external(self) -> bool:
@@ -325,12 +382,13 @@ def batch_size(cfg: RunConfig, n: int) -> int:
     return min(cfg.batch or MAX_BATCH, n)
 
 
-def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, on_batch, first: int = 0,
-                targets=None, queue=None):
+def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, progress: bool,
+                on_batch, first: int = 0, targets=None, queue=None):
     """Runs episodes ``first:`` (a multiple of the batch size) in device batches and hands each
     finished batch to ``on_batch(lo, fin, poses, manager)``: its first episode's index, final
     metrics dict of (b,) arrays, poses (b, T' + 1, 3) with T' <= T (a batch that finished early
-    stops short) and manager states (b, ...). Returns (per-batch timing rows, compile seconds,
+    stops short) and manager states (b, ...). ``manager``: each episode's thresholds (leading
+    axis n, ``with_variants``). Returns (per-batch timing rows, compile seconds,
     the compiled program's memory plan, the external VLM's stats or None).
 
     With ``queue`` (an external-VLM run) every step asks it the loop's questions
@@ -339,9 +397,8 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, on_batch, fi
     n = start.shape[0]
     bsz = batch_size(cfg, n)
     world = World.for_houses(truth.house)
-    params = loop.LoopParams(
-        default_params(), controller_weights(cfg.weights)[0] if cfg.weights else None,
-        detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
+    nets = (controller_weights(cfg.weights)[0] if cfg.weights else None,
+            detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
     timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=(n - first) * cfg.max_steps, unit="step", disable=not progress,
                desc="episodes", smoothing=0.0)
@@ -351,8 +408,9 @@ def run_batches(truth, start, keys, cfg: RunConfig, progress: bool, on_batch, fi
         tr = _slice(truth, lo, hi, bsz)
         model, axes = world.batched_model(tr.house)
         if reset_fn is None:  # every batch has the same shapes: one program for all
-            reset_fn, chunk_fn = loop.batched(axes, lcfg)
+            reset_fn, chunk_fn = loop.batched(axes, lcfg, params_axis=0)
         s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
+        params = loop.LoopParams(_slice(manager, lo, hi, bsz), *nets)
         if queue is not None:  # stepped from the host: keep everything on the device, committed
             model, tr, s, params = jax.device_put((model, tr, s, params), jax.devices()[0])
         if programs is None:
@@ -439,16 +497,26 @@ def write_plots(out_dir, truth, lo, trajs, mgrs, rows, count: int):
         cv2.imwrite(os.path.join(out_dir, "trajectories", f"episode_{i:04d}.png"), img)
 
 
-def with_backends(truth: EpisodeTruth, start, meta, vlms):
-    """The same episodes once per simulated VLM (kind-major), for a side-by-side comparison."""
+def with_variants(truth: EpisodeTruth, start, meta, variants: list[Variant],
+                  base: ManagerParams):
+    """The same episodes once per variant (variant-major), for a side-by-side comparison.
+
+    Returns (truth, start, meta with each variant's tags, manager params stacked per episode:
+    NumPy leaves with a leading (len(variants) * n) axis)."""
     n = len(meta)
-    tile = lambda v: np.concatenate([v] * len(vlms))  # noqa: E731
+    tile = lambda v: np.concatenate([v] * len(variants))  # noqa: E731
     # an external VLM's episodes carry the oracle's kind: the simulated answers go unused
-    kinds = [VLM_KINDS.index(v) if v in VLM_KINDS else 0 for v in vlms]
+    kinds = [VLM_KINDS.index(v.vlm) if v.vlm in VLM_KINDS else 0 for v in variants]
     truth = jax.tree.map(tile, truth.replace(mesh=None)).replace(
         mesh=truth.mesh, vlm_kind=np.repeat(kinds, n).astype(np.int32))
-    meta = [dict(m, vlm=v) for v in vlms for m in meta]
-    return truth, tile(start), meta
+    meta = [dict(m, **v.tags()) for v in variants for m in meta]
+    params = jax.tree.map(lambda *xs: np.repeat(np.stack(xs), n, 0),
+                          *[jax.tree.map(np.asarray, v.params(base)) for v in variants])
+    return truth, tile(start), meta, params
+
+
+def _tagged(row: dict, v: Variant) -> bool:
+    return all(row.get(k) == t for k, t in v.tags().items())
 
 
 class RunFolderError(ValueError):
@@ -555,11 +623,15 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         chunks, rows, excluded = select_episodes(cfg, ep_cfg)
         truth, start, meta = episode_inputs(chunks, rows)
     n_eps = len(meta)
-    truth, start, meta = with_backends(truth, start, meta, cfg.vlm)
+    variants = cfg.variants()
+    truth, start, meta, manager = with_variants(truth, start, meta, variants,
+                                                cfg.manager_params())
+    for m in meta:
+        m["split"] = cfg.split
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
                     manager_params={k: np.asarray(v).item() for k, v in
-                                    dataclasses.asdict(default_params()).items()})
+                                    dataclasses.asdict(cfg.manager_params()).items()})
     resolved = json.loads(json.dumps(resolved, default=str))  # as config.json stores it
     done = open_results(cfg.out, resolved, resume, batch_size(cfg, len(meta)), len(meta))
     results = os.path.join(cfg.out, "results.jsonl")
@@ -580,7 +652,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
 
     try:
         timing, compile_s, memory, asked = run_batches(
-            truth, start, keys, cfg, cfg.progress, on_batch, done,
+            truth, start, keys, manager, cfg, cfg.progress, on_batch, done,
             [m["goal_text"] for m in meta], queue)
     finally:
         queue_metrics = queue.metrics() if queue is not None else None
@@ -592,13 +664,13 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     agent_steps = sum(b["agent_steps"] for b in timing)
     env = environment()
     wall = time.perf_counter() - t_start
-    summary = report.summarize([r for r in rows_out if r["vlm"] == cfg.vlm[0]], wall,
-                               agent_steps, env["device"], excluded)
-    if len(cfg.vlm) > 1:
-        summary["per_vlm"] = {v: report.summarize([r for r in rows_out if r["vlm"] == v], wall,
-                                                  agent_steps, env["device"], excluded)
-                              for v in cfg.vlm}
-    summary["vlm"] = cfg.vlm[0]
+    parts = {v.label: report.summarize([r for r in rows_out if _tagged(r, v)], wall,
+                                       agent_steps, env["device"], excluded) for v in variants}
+    summary = dict(parts[variants[0].label])  # the first variant's, as a one-variant run's
+    if len(variants) > 1:
+        summary["per_variant"] = parts
+    summary["vlm"] = variants[0].vlm
+    summary["method"] = variants[0].method
     summary["episodes_total"] = len(rows_out)
     summary["resumed_episodes"] = done
     summary["environment"] = env
@@ -619,8 +691,8 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
                           for b in timing]
     with open(os.path.join(cfg.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
-    for v, sub in summary.get("per_vlm", {cfg.vlm[0]: summary}).items():
-        print(f"vlm: {v}")
+    for label, sub in parts.items():
+        print(label)
         print(report.table(sub))
     print(f"run folder: {cfg.out}")
     return summary

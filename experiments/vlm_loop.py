@@ -202,8 +202,9 @@ def batched_halves(model_axes, cfg: loop.LoopConfig):
 
 
 def _make_halves(model_axes, cfg: loop.LoopConfig):
+    # the manager's thresholds are per episode (a sweep's grid point or a method's)
     obs_fn = jax.jit(jax.vmap(lambda tr, s, pa: loop.observe(tr, s, pa, cfg),
-                              in_axes=(loop.TRUTH_AXES, 0, None)))
+                              in_axes=(loop.TRUTH_AXES, 0, loop.params_axes(0))))
 
     def act(model, tr, s, obs, proposals: Frontiers, probs, merge, presence, params):
         key, _, k_seg, _ = jax.random.split(s.key, 4)  # as loop.step splits it
@@ -212,7 +213,7 @@ def _make_halves(model_axes, cfg: loop.LoopConfig):
                         params, cfg)
 
     act_fn = jax.jit(jax.vmap(act, in_axes=(model_axes, loop.TRUTH_AXES, 0, 0, 0, 0, 0, 0,
-                                            None)))
+                                            loop.params_axes(0))))
     return obs_fn, act_fn
 
 

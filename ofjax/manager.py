@@ -24,6 +24,9 @@ EXPLORE, VIEWPOINT, ROTATION = 0, 1, 2  # frontier kinds
 FAIL_NONE, FAIL_NO_FRONTIERS = 0, 1  # failure codes
 FAR = 1e9  # d_prev after a (re)selection: the first step always counts as progress
 MIN_DIST = 1e-3  # utility denominator floor [m]: u = g / max(d, MIN_DIST)
+# The random score r of a frontier hashes its xy quantised to 1/8 m cells: a power of two, so the
+# quantisation x * 8 is exact in float32 and in the float64 reference alike.
+SCORE_CELLS_PER_M = 8.0
 
 
 @struct.dataclass
@@ -43,6 +46,16 @@ class ManagerParams:
     r_sep: jax.Array  # r_sep [m]: viewpoint offset before the object (public code: 0.7)
     r_obj_merge: jax.Array  # [m]: detections merge into a hypothesis this close (public code)
     yaw_tol: jax.Array  # [rad]: a rotation frontier is reached when |yaw error| < yaw_tol (ours)
+    # SelectBest's utility, generalised so that the baselines and ablations are values, not code
+    # (ours): u = p^w_prob * ĝ^w_gain / max(d, MIN_DIST)^w_dist, then
+    # u' = (1 - w_random) u + w_random r with r in [0, 1) the frontier's fixed random score.
+    # All 1, 1, 1, 0 is the paper's u = p ĝ / d; 0, 0, 1, 0 nearest frontier; w_random = 1 a
+    # random frontier. Between 0 and 1 w_random mixes scores of different units (u in m^2): only
+    # its ends are methods.
+    w_prob: jax.Array  # exponent of the VLM relevance p
+    w_gain: jax.Array  # exponent of the information gain ĝ
+    w_dist: jax.Array  # exponent of the planar distance d
+    w_random: jax.Array  # weight of the random score r, in [0, 1]
 
 
 def default_params() -> ManagerParams:
@@ -53,6 +66,7 @@ def default_params() -> ManagerParams:
         tau_merge=f(1.8), alpha=f(10.0), r_clear=f(0.5), r_near=f(0.2), r_goal=f(1.0),
         t_stall=i(15), eps_stall=f(0.1), p_presence=f(0.7), g_min=f(0.5), n_emergency=i(3),
         r_sep=f(0.7), r_obj_merge=f(0.5), yaw_tol=f(0.3),
+        w_prob=f(1.0), w_gain=f(1.0), w_dist=f(1.0), w_random=f(0.0),
     )
 
 
@@ -77,6 +91,7 @@ class ManagerState:
     heading: jax.Array  # (F,) float32 frontier yaw [rad]
     gain: jax.Array  # (F,) float32 information gain ĝ [m^3]
     prob: jax.Array  # (F,) float32 VLM relevance p in [0, 1]
+    rand: jax.Array  # (F,) float32 random score r in [0, 1) (`position_score` when created)
     kind: jax.Array  # (F,) int32 EXPLORE / VIEWPOINT / ROTATION
     obj: jax.Array  # (F,) int32 linked object slot of a viewpoint, else -1
     valid: jax.Array  # (F,) bool slot in use
@@ -120,6 +135,7 @@ def init_state(cfg: ManagerConfig) -> ManagerState:
     return ManagerState(
         pos=jnp.zeros((f, 3), jnp.float32), heading=jnp.zeros((f,), jnp.float32),
         gain=jnp.zeros((f,), jnp.float32), prob=jnp.zeros((f,), jnp.float32),
+        rand=jnp.zeros((f,), jnp.float32),
         kind=jnp.zeros((f,), jnp.int32), obj=jnp.full((f,), -1, jnp.int32),
         valid=jnp.zeros((f,), bool),
         cleared_pos=jnp.zeros((c, 3), jnp.float32), cleared_valid=jnp.zeros((c,), bool),
@@ -142,6 +158,34 @@ def _xy_dist(points: jax.Array, p: jax.Array) -> jax.Array:
     return jnp.linalg.norm(points[..., :2] - p[:2], axis=-1)
 
 
+def _fmix32(h: jax.Array) -> jax.Array:
+    """MurmurHash3's 32-bit finaliser on uint32 (wrapping products, as in the reference)."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def position_score(pos: jax.Array) -> jax.Array:
+    """Deterministic pseudo-random r in [0, 1) of a position (..., >=2) [m], float32.
+
+    A hash of the xy cell (1 / SCORE_CELLS_PER_M m) in integer arithmetic, so the NumPy
+    reference reproduces it bit for bit; no key: an episode's random frontier agent is a function
+    of what it saw, like every other method. The top 24 bits make r exact in float32.
+    """
+    q = jnp.floor(pos[..., :2] * SCORE_CELLS_PER_M).astype(jnp.int32)
+    u = jax.lax.bitcast_convert_type(q, jnp.uint32)
+    h = _fmix32(u[..., 0] ^ _fmix32(u[..., 1] + jnp.uint32(0x9E3779B9)))
+    return (h >> 8).astype(jnp.float32) * jnp.float32(2.0 ** -24)
+
+
+def _pow(x: jax.Array, w: jax.Array) -> jax.Array:
+    """x^w with x^1 = x bit for bit (the paper's utility must not depend on pow's rounding) and
+    0^0 = 1 (jnp.power's, so w = 0 removes a factor even where it is 0)."""
+    return jnp.where(w == 1.0, x, jnp.power(x, w))
+
+
 def _where_tree(cond, new, old):
     """Select between two pytrees of equal structure."""
     return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
@@ -158,12 +202,16 @@ def _put(arr: jax.Array, mask: jax.Array, value) -> jax.Array:
     return jnp.where(mask.reshape(mask.shape + (1,) * (arr.ndim - 1)), value, arr)
 
 
-def _write_slot(s: ManagerState, i, do, pos, heading, gain, prob, kind, obj) -> ManagerState:
-    """Write a frontier into slot i when `do` (and unselect it if it held the selected one)."""
+def _write_slot(s: ManagerState, i, do, pos, heading, gain, prob, kind, obj,
+                rand=None) -> ManagerState:
+    """Write a frontier into slot i when `do` (and unselect it if it held the selected one).
+    Its random score is `rand`, by default that of its position (a new frontier)."""
     m = _at(i, s.valid.shape[0], do)
+    rand = position_score(pos) if rand is None else rand
     return s.replace(
         pos=_put(s.pos, m, pos), heading=_put(s.heading, m, heading), gain=_put(s.gain, m, gain),
-        prob=_put(s.prob, m, prob), kind=_put(s.kind, m, kind), obj=_put(s.obj, m, obj),
+        prob=_put(s.prob, m, prob), rand=_put(s.rand, m, rand), kind=_put(s.kind, m, kind),
+        obj=_put(s.obj, m, obj),
         valid=s.valid | m, selected=jnp.where(do & (s.selected == i), -1, s.selected),
     )
 
@@ -183,6 +231,11 @@ def _clear_slot(s: ManagerState, i, do) -> ManagerState:
 def _slot_for(s: ManagerState, g_new) -> tuple[jax.Array, jax.Array]:
     """Slot for a new frontier of score g_new: the first free one, else the exploration frontier
     with the lowest g = p * gain if g_new beats it (viewpoints and rotations are never evicted).
+
+    Eviction keeps p * gain whatever SelectBest's weights: it is a memory policy, not a choice of
+    goal, and one policy for every method keeps the ablations about selection alone. Its weighted
+    form would break them: with w_prob = w_gain = 0 every g is 1 and a full set takes nothing new.
+    It only acts once all F slots are in use.
 
     Returns (slot () int32, ok () bool).
     """
@@ -222,9 +275,12 @@ def merge_update(s: ManagerState, prop_pos, prop_heading, prop_gain, prop_prob, 
         merge = d[near] < params.tau_merge
         slot, room = _slot_for(s, prob * gain)
         slot = jnp.where(merge, near, slot)
-        # A merge refreshes the same frontier: keep it selected, unlike an eviction.
+        # A merge refreshes the same frontier: keep it selected, unlike an eviction, and keep its
+        # random score r, or a random-frontier agent would re-draw its goal at every keyframe.
         keep_sel = merge & (s.selected == near)
-        new = _write_slot(s, slot, ok & (merge | room), pos, heading, gain, prob, EXPLORE, -1)
+        rand = jnp.where(merge, s.rand[near], position_score(pos))
+        new = _write_slot(s, slot, ok & (merge | room), pos, heading, gain, prob, EXPLORE, -1,
+                          rand)
         return new.replace(selected=jnp.where(keep_sel, s.selected, new.selected)), None
 
     props = (prop_pos.astype(jnp.float32), prop_heading.astype(jnp.float32),
@@ -276,7 +332,8 @@ def _emergency(s: ManagerState, robot_pose, params: ManagerParams, empty) -> Man
     Round k inserts three rotation frontiers (g = 1 at the robot, headings yaw + pi/2, yaw - pi/2,
     yaw + pi) into slots 0-2 (all free). Reaching an empty set again with a round already spent
     means that round's rotations are gone and nothing new came: halve g_min_scale before the next
-    round. After n_emergency rounds the episode ends with FAIL_NO_FRONTIERS.
+    round. After n_emergency rounds the episode ends with FAIL_NO_FRONTIERS; n_emergency = 0 is
+    the ablation without emergency rotation: the first empty set ends the episode.
     """
     fail = empty & (s.emergency_count >= params.n_emergency)
     rotate = empty & ~fail
@@ -296,7 +353,11 @@ def _emergency(s: ManagerState, robot_pose, params: ManagerParams, empty) -> Man
 def select_best(s: ManagerState, robot_pose, params: ManagerParams):
     """SelectBest(F, p_r): the frontier of highest u = p * gain / max(d_xy, 1e-3).
 
-    Viewpoints come first (their utility is "effectively infinite"); among them the same u decides.
+    Generalised by the weights of ManagerParams: u = p^w_prob * gain^w_gain / max(d, 1e-3)^w_dist
+    and u' = (1 - w_random) u + w_random r (r: the frontier's random score); the defaults give the
+    paper's u exactly.
+    Viewpoints come first (their utility is "effectively infinite") whatever the weights: every
+    method verifies what it detects; among them the same u' decides.
     A surviving exploration frontier ends any emergency (count and g_min_scale reset); an empty set
     starts an emergency round. A change of selection resets stall and d_prev. With a confirmed
     target or after termination nothing is selected.
@@ -310,7 +371,9 @@ def select_best(s: ManagerState, robot_pose, params: ManagerParams):
     s = _emergency(s, robot_pose, params, searching & ~jnp.any(s.valid))
     searching = searching & ~s.done
 
-    u = s.prob * s.gain / jnp.maximum(_xy_dist(s.pos, robot_pose), MIN_DIST)
+    d = jnp.maximum(_xy_dist(s.pos, robot_pose), MIN_DIST)
+    u = (_pow(s.prob, params.w_prob) * _pow(s.gain, params.w_gain)) / _pow(d, params.w_dist)
+    u = (1.0 - params.w_random) * u + params.w_random * s.rand
     vp = s.valid & (s.kind == VIEWPOINT)
     cand = jnp.where(jnp.any(vp), vp, s.valid) & searching
     best = jnp.where(jnp.any(cand), jnp.argmax(jnp.where(cand, u, -jnp.inf)), -1)

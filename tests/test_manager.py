@@ -192,6 +192,99 @@ def test_param_grid_compiles_once_and_matches_separate_runs(grid_out):
     assert not np.array_equal(valid[0], valid[2])  # the grid changes decisions
 
 
+# -- SelectBest's weights (issue 7's baselines as parameter values) ---------------------------
+_f32 = jnp.float32
+WGRID = [P.replace(w_prob=_f32(0), w_gain=_f32(0)),  # nearest frontier: u = 1 / d
+         P.replace(w_gain=_f32(0)),  # no gain: u = p / d
+         P.replace(w_random=_f32(1))]  # random frontier: u' = r
+
+
+@pytest.fixture(scope="module")
+def wgrid_out():
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *WGRID)
+    return jax.tree.map(np.asarray, run_grid(KEYS, stacked))
+
+
+def test_weighted_selection_matches_reference(wgrid_out, grid_out):
+    events = dict(drops=0, confirmed=0, rejected=0, emergencies=0, no_frontiers=0, stop=0)
+    for g, params in enumerate(WGRID):
+        for e in range(SEEDS):
+            episode = jax.tree.map(lambda a: a[g, e], wgrid_out)
+            _replay(*episode, ref_params(params), events)
+        # each setting decides differently from the paper's utility (grid row 1: defaults)
+        assert not np.array_equal(wgrid_out[1].selected[g], grid_out[1].selected[1]), g
+    assert all(v > 0 for v in events.values()), events
+
+
+def test_vmapped_weight_rows_equal_unbatched_runs(wgrid_out):
+    for g, params in enumerate(WGRID):
+        single = jax.tree.map(np.asarray, run_seeds(KEYS, params))
+        jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[g]), single, wgrid_out)
+    assert len(TRACES) == 1  # a weight grid is the tau grid's program, not a new one
+
+
+def test_position_score_matches_reference_bit_for_bit():
+    from ofjax.reference.manager import position_score
+    xy = np.random.default_rng(0).uniform(-30, 30, (500, 3)).astype(np.float32)
+    xy[:8, :2] = [[0, 0], [-0.125, 0], [0.124, -0.001], [1e-8, -1e-8], [5, 5], [-5, -5],
+                  [5, -5], [12.5, 0.375]]
+    r = np.asarray(jax.jit(M.position_score)(jnp.asarray(xy)))
+    assert r.dtype == np.float32 and r.shape == (500,)
+    assert np.array_equal(r, [position_score(v) for v in xy.tolist()])
+    assert 0.0 <= r.min() and r.max() < 1.0 and abs(r.mean() - 0.5) < 0.05
+    assert len(np.unique(r)) > 490  # distinct cells, distinct scores
+
+
+def test_random_score_fixed_while_the_frontier_exists():
+    s = merge(M.init_state(CFG), *_props([(2, 0, 0, 1, 1), (0, 4, 0, 1, 1)]), P)
+    r0 = np.asarray(s.rand[:2])
+    np.testing.assert_array_equal(r0, M.position_score(s.pos[:2]))
+    s = merge(s, *_props([(2.6, 0.3, 0, 3, 0.2)]), P)  # merges into slot 0: a newer observation
+    assert int(s.valid.sum()) == 2 and float(s.pos[0, 0]) == pytest.approx(2.6)
+    assert float(s.rand[0]) == r0[0] != float(M.position_score(s.pos[0]))
+    pr = P.replace(w_random=_f32(1))
+    picks = {int(select(s, jnp.array([x, 0.0, 0.0]), pr)[0].selected) for x in (-3.0, 0.0, 3.0)}
+    assert picks == {int(np.argmax(r0))}  # wherever the robot stands
+
+
+@pytest.mark.parametrize("w", [dict(w_prob=0.0), dict(w_gain=0.0), dict(w_dist=0.0),
+                               dict(w_prob=0.0, w_gain=0.0), dict(w_dist=2.0),
+                               dict(w_random=1.0), dict(w_random=0.25)])
+def test_select_best_weights_match_reference_on_random_sets(w):
+    """One SelectBest on random frontier sets (some p = 0: 0^0 = 1) against the reference."""
+    params = P.replace(**{k: _f32(v) for k, v in w.items()})
+    rng = np.random.default_rng(len(str(w)))
+    for trial in range(20):
+        n = rng.integers(1, CFG.max_frontiers + 1)
+        prob = rng.uniform(0, 1, n) * (rng.uniform(size=n) > 0.2)
+        rows = np.stack([rng.uniform(-6, 6, n), rng.uniform(-6, 6, n), rng.uniform(-3, 3, n),
+                         rng.uniform(0.5, 3, n), prob], axis=1)
+        s = merge(M.init_state(CFG), *_props(rows), P.replace(tau_merge=_f32(0.0)))
+        pose = jnp.asarray(rng.uniform(-6, 6, 3), jnp.float32)
+        s, ok = select(s, pose, params)
+        ref = RefManager(CFG.max_frontiers, CFG.max_cleared, CFG.max_objects)
+        ref.merge_update([(r[:2].tolist() + [0.0],) + tuple(r[2:].tolist()) + (True,)
+                          for r in np.asarray(rows, np.float32)], ref_params(P) | {"tau_merge": 0})
+        assert ref.select_best(pose.tolist(), ref_params(params)) == bool(ok)
+        assert int(s.selected) == ref.selected, (w, trial)
+
+
+def test_select_best_weights_vmap_rows_equal_unbatched():
+    rows = [dict(), dict(w_prob=0.0, w_gain=0.0), dict(w_gain=0.0), dict(w_random=1.0),
+            dict(w_dist=0.0, w_random=0.5)]
+    batch = [P.replace(**{k: _f32(v) for k, v in r.items()}) for r in rows]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *batch)
+    props = _props([(1, 0, 0, 0.6, 0.9), (-4, 1, 0, 3.0, 0.9), (0, 6, 0, 2.0, 0.1),
+                    (2, -2, 0, 1.0, 0.0)])
+    s = merge(M.init_state(CFG), *props, P)
+    pose = jnp.array([0.5, 0.5, 0.0])
+    vs, vok = jax.jit(jax.vmap(M.select_best, in_axes=(None, None, 0)))(s, pose, stacked)
+    for g, params in enumerate(batch):
+        one, ok = select(s, pose, params)
+        jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, b[g]), (one, ok), (vs, vok))
+    assert len(set(np.asarray(vs.selected).tolist())) >= 3  # the rows really decide differently
+
+
 # -- focused helper tests -------------------------------------------------------------------
 def _props(rows):
     """rows: list of (x, y, heading, gain, prob) -> merge_update arguments."""

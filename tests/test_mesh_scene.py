@@ -479,7 +479,7 @@ def test_ofjax_run_on_a_mesh_scene(scene_files, exported, tmp_path, capsys):
         assert 1 <= r["num_steps"] <= 8 and r["scene_id"] == eps.scene_id[i]
         assert r["geodesic_distance"] >= float(eps.d0[i]) - 0.15  # the scene's own grid
     assert summary["episodes"] == 2 and (out / "trajectories" / "episode_0000.png").exists()
-    assert "vlm: oracle" in capsys.readouterr().out
+    assert "vlm=oracle" in capsys.readouterr().out
 
 
 def test_scene_episodes_share_one_mesh(scene_files, exported):
@@ -492,7 +492,8 @@ def test_scene_episodes_share_one_mesh(scene_files, exported):
                            episodes_file=str(paths["episodes"]), episodes=2, vlm="oracle,constant")
     truth, start, meta, _ = runner.scene_inputs(cfg)
     assert truth.mesh.tri.ndim == 3 and truth.house.box_pos.shape[0] == len(meta) == 2
-    both, _, meta2 = runner.with_backends(truth, start, meta, cfg.vlm)
+    both, _, meta2, _ = runner.with_variants(truth, start, meta, cfg.variants(),
+                                             cfg.manager_params())
     batch = runner._slice(both, 0, 4, 5)
     assert batch.mesh is truth.mesh and batch.goal.shape == (5,) and len(meta2) == 4
 

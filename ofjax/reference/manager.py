@@ -15,6 +15,8 @@ EXPLORE, VIEWPOINT, ROTATION = 0, 1, 2
 FAIL_NONE, FAIL_NO_FRONTIERS = 0, 1
 FAR = 1e9
 MIN_DIST = 1e-3
+SCORE_CELLS_PER_M = 8.0
+_U32 = 0xFFFFFFFF
 
 
 def wrap(a: float) -> float:
@@ -30,11 +32,35 @@ def dist3(a, b) -> float:
     return math.sqrt(sum((a[k] - b[k]) ** 2 for k in range(3)))
 
 
+def _fmix32(h: int) -> int:
+    h ^= h >> 16
+    h = (h * 0x85EBCA6B) & _U32
+    h ^= h >> 13
+    h = (h * 0xC2B2AE35) & _U32
+    return h ^ (h >> 16)
+
+
+def position_score(pos) -> float:
+    """ofjax.manager.position_score: the xy cell's hash in uint32 arithmetic, r in [0, 1)."""
+    qx, qy = (math.floor(pos[k] * SCORE_CELLS_PER_M) & _U32 for k in range(2))
+    h = _fmix32(qx ^ _fmix32((qy + 0x9E3779B9) & _U32))
+    return (h >> 8) * 2.0 ** -24
+
+
+def utility(f, pose, p) -> float:
+    """SelectBest's u' = (1 - w_random) p^w_prob gain^w_gain / max(d, MIN_DIST)^w_dist
+    + w_random r (Python's 0.0 ** 0.0 is 1.0, as jnp.power's)."""
+    d = max(xy_dist(f["pos"], pose), MIN_DIST)
+    u = f["prob"] ** p["w_prob"] * f["gain"] ** p["w_gain"] / d ** p["w_dist"]
+    return (1.0 - p["w_random"]) * u + p["w_random"] * f["rand"]
+
+
 class RefManager:
     """The manager's state and its Algorithm 1 steps, mutated in place."""
 
     def __init__(self, max_frontiers=32, max_cleared=64, max_objects=8):
-        self.slots = [None] * max_frontiers  # frontier dicts: pos, heading, gain, prob, kind, obj
+        # frontier dicts: pos, heading, gain, prob, rand, kind, obj
+        self.slots = [None] * max_frontiers
         self.cleared = deque(maxlen=max_cleared)  # positions, oldest dropped first
         self.objects = [None] * max_objects  # dicts: pos, count, rejected
         self.selected = -1
@@ -56,6 +82,7 @@ class RefManager:
         return weakest if weakest is not None and g_new > g_weak else None
 
     def _write(self, i, frontier):
+        frontier.setdefault("rand", position_score(frontier["pos"]))
         if self.selected == i:
             self.selected = -1
         self.slots[i] = frontier
@@ -79,7 +106,8 @@ class RefManager:
                     near, d_near = i, d
             new = dict(pos=list(pos), heading=heading, gain=gain, prob=prob, kind=EXPLORE, obj=-1)
             if near is not None and d_near < p["tau_merge"]:
-                self.slots[near] = new  # same frontier, newer observation: stays selected
+                # same frontier, newer observation: stays selected, keeps its random score
+                self.slots[near] = dict(new, rand=self.slots[near]["rand"])
                 continue
             slot = self._slot_for(prob * gain)
             if slot is not None:
@@ -150,7 +178,7 @@ class RefManager:
         for i, f in enumerate(self.slots):
             if f is None or (vp_only and f["kind"] != VIEWPOINT):
                 continue
-            u = f["prob"] * f["gain"] / max(xy_dist(f["pos"], pose), MIN_DIST)
+            u = utility(f, pose, p)
             if u > u_best:
                 best, u_best = i, u
         if best != self.selected:

@@ -1,0 +1,92 @@
+"""The named methods of issue 7: the paper's method, its baselines and ablations, as values.
+
+Each method is overrides of traced ``ManagerParams`` fields, and for the baselines that need one
+the simulated VLM answering (``experiments.backends.VLM_KINDS``; None: the run's own VLM, which
+may be a real one), never different code: all of them, and threshold sweeps on top,
+run in one vmapped program over (method x episode) compiled once, on identical episodes.
+``manager_params`` builds one method's parameters, ``stack_params`` the leading method axis.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.backends import VLM_KINDS
+from ofjax.manager import ManagerParams, default_params
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """vlm: a simulated backend of VLM_KINDS, or None for the run's VLM; manager: ManagerParams
+    field -> value; doc."""
+
+    vlm: str | None
+    manager: dict
+    doc: str
+
+
+METHODS: dict[str, Method] = {
+    "openfrontier": Method(None, {}, "the paper's method: u = p ĝ / d"),
+    "exploration_only": Method("constant", {}, "p = 0.5 for every frontier: u = ĝ / d up to a "
+                                               "constant, pure gain-driven exploration"),
+    "nearest_frontier": Method("constant", {"w_prob": 0.0, "w_gain": 0.0},
+                               "classic frontier exploration: u = 1 / d, the nearest frontier"),
+    "random_frontier": Method("constant", {"w_random": 1.0},
+                              "a random frontier: u' = r, a fixed per-frontier hash, so the "
+                              "choice holds until the frontier is reached or dropped"),
+    "no_gain": Method(None, {"w_gain": 0.0}, "ablation, ĝ = 1: u = p / d"),
+    # VerifyAndSetTarget confirms when p > p_presence; every probability is >= 0 > -1.
+    "no_verification": Method(None, {"p_presence": -1.0},
+                              "ablation: every target hypothesis is accepted once its "
+                              "viewpoint is reached (the VLM's answer is ignored)"),
+    # _emergency fails once emergency_count >= n_emergency: with 0 the first empty frontier set
+    # ends the episode (FAIL_NO_FRONTIERS), without rotations or g_min relaxation.
+    "no_emergency": Method(None, {"n_emergency": 0},
+                           "ablation: no emergency rotation; an empty frontier set ends the "
+                           "episode"),
+    "oracle_vlm": Method("oracle", {}, "upper bound: the VLM knows the geodesic progress "
+                                       "toward the goal each frontier offers"),
+}
+
+_FIELDS = tuple(f.name for f in dataclasses.fields(ManagerParams))
+assert all(m.vlm in VLM_KINDS + (None,) and set(m.manager) <= set(_FIELDS)
+           for m in METHODS.values())
+
+
+def method(name: str) -> Method:
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; known methods: {', '.join(METHODS)}")
+    return METHODS[name]
+
+
+def manager_params(method_name: str, base: ManagerParams | None = None, **extra) -> ManagerParams:
+    """``base`` (default: ``default_params()``) with ``method_name``'s overrides, then ``extra``.
+
+    Each value takes its field's dtype and shape in ``base`` (int32 fields stay int32, so a
+    stacked grid keeps one compilation; a batched base gets the value on every row). A
+    non-integral value for an int32 field is an error rather than a silent truncation.
+    """
+    overrides = {**method(method_name).manager, **extra}
+    bad = [k for k in overrides if k not in _FIELDS]
+    if bad:
+        raise ValueError(f"unknown ManagerParams field {bad[0]!r}; known fields: "
+                         f"{', '.join(_FIELDS)}")
+    base = default_params() if base is None else base
+    new = {}
+    for k, v in overrides.items():
+        old = getattr(base, k)
+        value = np.asarray(v)
+        if jnp.issubdtype(old.dtype, jnp.integer) and not np.all(np.mod(value, 1) == 0):
+            raise ValueError(f"ManagerParams.{k} is {old.dtype}; got non-integral {v!r}")
+        new[k] = jnp.broadcast_to(jnp.asarray(value, old.dtype), old.shape)
+    return base.replace(**new)
+
+
+def stack_params(params: list[ManagerParams]) -> ManagerParams:
+    """Stack along a new leading axis (one row per entry) for ``jax.vmap(..., in_axes=0)``."""
+    if not params:
+        raise ValueError("stack_params needs at least one ManagerParams")
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *params)

@@ -1,0 +1,603 @@
+"""`ofjax report DIR... --out REPORT_DIR`: a Markdown + PNG report over finished run folders.
+
+  ofjax report runs/hm3d runs/mp3d runs/sweep-tau runs/prompts --out report/
+
+Each DIR is a run folder (config.json, results.jsonl, summary.json, trajectories/*.png) or a
+folder holding run folders at any depth. Two kinds of folder are recognised on top:
+
+* a sweep: a run folder with sweep.json {"grid": {field: [values...]}, ...}, whose rows carry
+  "point" (the overridden fields of their grid point, e.g. {"manager.tau_merge": 1.8});
+* a prompt study: a folder with prompts.json {"prompt_sets": [name or {"name"|"id": ...}],
+  optionally "paired_differences": {set: {"success"|"spl": stats.paired_difference dict}}}
+  (each set against the first), whose run folders below it are one per prompt set.
+
+REPORT_DIR/report.md then holds: (1) SR and SPL per method and split with 95% intervals and a
+detailed table with SoftSPL and DTG; (2) the failure decomposition (report.FAILURE_MODES) as a
+table and failure_modes.png; (3) SR/SPL per object category; (4) sweep charts, metric against
+each grid field; (5) prompt-study charts and paired differences against the first set; (6) a few
+copied top-down trajectory pictures per run. Intervals come from experiments/stats.py: Wilson
+for SR, a percentile bootstrap over episodes (fixed seed) for the means, so the report is the
+same every time for the same folders.
+"""
+from __future__ import annotations
+
+import collections
+import json
+import os
+import shutil
+import sys
+
+import cv2
+import numpy as np
+
+from experiments import plots, report, stats
+
+# Metrics of a results row: (row key, column name, unit). SR is a proportion (Wilson interval);
+# the rest are per-episode means (bootstrap).
+METRICS = (("success", "SR", ""), ("spl", "SPL", ""), ("soft_spl", "SoftSPL", ""),
+           ("distance_to_goal", "DTG", "m"))
+REQUIRED_FIELDS = ("episode_id", "scene_id", "object_category", "success", "spl", "soft_spl",
+                   "distance_to_goal", "failure_mode", "vlm")
+TRAJECTORIES_PER_RUN = 3
+# Segment colours of the failure chart (BGR): success green, the failures warm to grey.
+FAILURE_COLOURS = ((115, 158, 0), (0, 94, 213), (167, 121, 204), (0, 159, 230), (120, 120, 120))
+
+
+# --- command line ---------------------------------------------------------------------------
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("report", help="Markdown + PNG report over run, sweep and prompt-study "
+                                      "folders: SR/SPL with 95%% intervals, failure modes, "
+                                      "per-category results, sweep and prompt charts")
+    p.add_argument("dirs", nargs="+", metavar="DIR",
+                   help="a run folder, or a folder holding run folders (searched recursively)")
+    p.add_argument("--out", required=True, help="report folder: report.md and its PNGs")
+    p.add_argument("--trajectories", type=int, default=TRAJECTORIES_PER_RUN,
+                   help="trajectory pictures copied per run")
+
+
+def handle(args) -> None:
+    path = write_report(args.dirs, args.out, trajectories=args.trajectories)
+    print(path)
+
+
+def main(argv=None) -> int:
+    """The command on its own (`python -m experiments.paper_report DIR... --out R`)."""
+    import argparse
+
+    from experiments.cli import UsageError
+
+    parser = argparse.ArgumentParser(prog="ofjax")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["report", *(sys.argv[1:] if argv is None else argv)])
+    try:
+        handle(args)
+    except UsageError as e:
+        print(f"ofjax: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def _usage(message: str):
+    from experiments.cli import UsageError  # late: cli imports the heavy commands
+
+    return UsageError(message)
+
+
+# --- loading --------------------------------------------------------------------------------
+
+def find_run_dirs(dirs: list[str]) -> list[str]:
+    """The run folders (holding results.jsonl) in or under ``dirs``, sorted, each once.
+
+    UsageError for a DIR that does not exist or holds no results.jsonl at any depth."""
+    found = []
+    for d in dirs:
+        if not os.path.isdir(d):
+            raise _usage(f"{d}: no such folder")
+        here = sorted(os.path.normpath(root) for root, subdirs, files in os.walk(d)
+                      if "results.jsonl" in files)
+        if not here:
+            raise _usage(f"{d} holds no results.jsonl (not a run folder, nor a folder of runs)")
+        found += here
+    return sorted(set(found), key=lambda p: os.path.realpath(p))
+
+
+def _read_json(path: str, default=None):
+    if not os.path.exists(path):
+        return default
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (OSError, ValueError) as e:
+        raise _usage(f"cannot read {path}: {e}") from None
+
+
+def read_rows(path: str) -> list[dict]:
+    """results.jsonl's rows. A last line without its newline is a write torn by a kill (or one
+    still being written) and is left out; any other bad line is a UsageError."""
+    try:
+        with open(path) as f:
+            lines = f.read().split("\n")
+    except OSError as e:
+        raise _usage(f"cannot read {path}: {e}") from None
+    rows = []
+    for k, line in enumerate(lines[:-1]):  # lines[-1] follows the last newline: "" or torn
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except ValueError:
+            raise _usage(f"{path}:{k + 1}: not a JSON row") from None
+    for k, r in enumerate(rows):
+        missing = [f for f in REQUIRED_FIELDS if f not in r]
+        if missing:
+            raise _usage(f"{path}: row {k + 1} lacks {', '.join(missing)}")
+    return rows
+
+
+def method_of(row: dict) -> str:
+    """The row's method: its "method", else "openfrontier" for the semantic VLM (the paper's
+    method) and "vlm:NAME" (plus "/MODEL" where the row names one) for any other."""
+    if row.get("method"):
+        return str(row["method"])
+    if row["vlm"] == "semantic":
+        return "openfrontier"
+    return f"vlm:{row['vlm']}" + (f"/{row['vlm_model']}" if row.get("vlm_model") else "")
+
+
+def point_text(point: dict) -> str:
+    """{"manager.tau_merge": 1.8, ...} as "manager.tau_merge=1.8, ..." (fields sorted)."""
+    return ", ".join(f"{k}={point[k]}" for k in sorted(point))
+
+
+def normalize_row(row: dict, config: dict, run: str) -> dict:
+    """The row with split, method and point filled in from their fallbacks, a "variant" label
+    (method, prompt set, grid point: what tells apart rows that must not be pooled) and "run"
+    (the run folder's label)."""
+    run_cfg = config.get("run", {}) if isinstance(config, dict) else {}
+    out = dict(row)
+    out["split"] = str(row.get("split") or run_cfg.get("split") or "unknown")
+    out["method"] = method_of(row)
+    out["point"] = dict(row.get("point") or {})
+    out["variant"] = variant_label(out, out["point"])
+    out["run"] = run
+    return out
+
+
+def variant_label(row: dict, point: dict) -> str:
+    """What tells apart rows that must not be pooled: method, prompt set, grid point."""
+    label = row["method"]
+    if row.get("prompt_set"):
+        label += f" [prompts {row['prompt_set']}]"
+    return label + (f" [{point_text(point)}]" if point else "")
+
+
+def _label_varying_fields(rows: list[dict]) -> None:
+    """Relabels a sweep's rows by the point fields that vary across the run: a field held at
+    one value everywhere names no difference (a run of one point keeps its whole point)."""
+    values = collections.defaultdict(set)
+    for r in rows:
+        for k, v in r["point"].items():
+            values[k].add(json.dumps(v, sort_keys=True))
+    varying = {k for k, vs in values.items() if len(vs) > 1}
+    if varying:
+        for r in rows:
+            r["variant"] = variant_label(r, {k: v for k, v in r["point"].items()
+                                             if k in varying})
+
+
+def load_runs(dirs: list[str]) -> list[dict]:
+    """Every run folder under ``dirs`` as {"path", "label", "config", "rows", "sweep"}: rows
+    normalised (``normalize_row``), sweep the folder's sweep.json or None. ``label`` is the path
+    relative to the folders' common parent (the folder name for a single run)."""
+    paths = find_run_dirs(dirs)
+    common = os.path.commonpath([os.path.abspath(p) for p in paths])
+    if len(paths) == 1:
+        common = os.path.dirname(common)
+    runs = []
+    for p in paths:
+        label = os.path.relpath(os.path.abspath(p), common)
+        config = _read_json(os.path.join(p, "config.json"), {})
+        rows = [normalize_row(r, config, label)
+                for r in read_rows(os.path.join(p, "results.jsonl"))]
+        if not rows:
+            raise _usage(f"{p}/results.jsonl holds no rows")
+        _label_varying_fields(rows)
+        runs.append(dict(path=p, label=label, config=config, rows=rows,
+                         sweep=_read_json(os.path.join(p, "sweep.json"))))
+    return runs
+
+
+def find_prompt_studies(dirs: list[str], runs: list[dict]) -> list[dict]:
+    """Prompt-study folders (holding prompts.json) in, under or above nothing but ``dirs``:
+    [{"path", "label", "config": prompts.json, "rows": the rows of the runs below it}]."""
+    studies, seen = [], set()
+    for d in dirs:
+        for root, subdirs, files in sorted(os.walk(d)):
+            real = os.path.realpath(root)
+            if "prompts.json" not in files or real in seen:
+                continue
+            seen.add(real)
+            below = [r for r in runs
+                     if os.path.realpath(r["path"]).startswith(real + os.sep)
+                     or os.path.realpath(r["path"]) == real]
+            studies.append(dict(path=root, label=os.path.basename(os.path.abspath(root)),
+                                config=_read_json(os.path.join(root, "prompts.json")),
+                                rows=[x for r in below for x in r["rows"]]))
+    return sorted(studies, key=lambda s: os.path.realpath(s["path"]))
+
+
+# --- numbers ----------------------------------------------------------------------------------
+
+def group_rows(rows: list[dict], *keys: str) -> dict[tuple, list[dict]]:
+    """Rows by the values of ``keys``, in sorted key order."""
+    groups = collections.defaultdict(list)
+    for r in rows:
+        groups[tuple(r[k] for k in keys)].append(r)
+    return dict(sorted(groups.items(), key=lambda kv: tuple(map(str, kv[0]))))
+
+
+def metric_ci(rows: list[dict], key: str) -> tuple[float, float, float]:
+    """(value, low, high) of metric ``key`` over ``rows``: Wilson for "success", else the
+    bootstrap mean interval (seed 0: deterministic)."""
+    values = [float(r[key]) for r in rows]
+    return stats.proportion_ci(values) if key == "success" else stats.mean_ci(values)
+
+
+def format_ci(ci: tuple[float, float, float], digits: int = 3) -> str:
+    """(value, low, high) as "0.500 [0.237, 0.763]"; "-" for NaN."""
+    v, lo, hi = ci
+    if not np.isfinite(v):
+        return "-"
+    return f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def markdown_table(header: list[str], body: list[list[str]]) -> str:
+    """A GitHub Markdown table; the first column left-aligned, the others right-aligned."""
+    lines = ["| " + " | ".join(header) + " |",
+             "|" + "|".join([":---"] + ["---:"] * (len(header) - 1)) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    return "\n".join(lines)
+
+
+def paper_table(rows: list[dict]) -> str:
+    """SR and SPL (95% CI) per variant (rows) and split (columns), as in the paper's table."""
+    splits = sorted({r["split"] for r in rows})
+    cells = group_rows(rows, "variant", "split")
+    body = []
+    for variant in sorted({r["variant"] for r in rows}):
+        line = [variant]
+        for s in splits:
+            g = cells.get((variant, s), [])
+            line += [format_ci(metric_ci(g, "success")) if g else "-",
+                     format_ci(metric_ci(g, "spl")) if g else "-"]
+        body.append(line)
+    header = ["method"] + [f"{s} {m}" for s in splits for m in ("SR", "SPL")]
+    return markdown_table(header, body)
+
+
+def detailed_table(rows: list[dict]) -> str:
+    """Episodes, SR, SPL, SoftSPL and DTG (m), each with its 95% CI, per variant and split."""
+    body = []
+    for (variant, split), g in group_rows(rows, "variant", "split").items():
+        body.append([variant, split, str(len(g))] + [format_ci(metric_ci(g, k), 2 if u else 3)
+                                                     for k, _, u in METRICS])
+    header = ["method", "split", "episodes"] + [f"{n} ({u})" if u else n for _, n, u in METRICS]
+    return markdown_table(header, body)
+
+
+def failure_counts(rows: list[dict]) -> dict[tuple, dict[str, int]]:
+    """{(variant, split): {mode: episodes}} over report.FAILURE_MODES (every mode present)."""
+    return {k: {m: sum(r["failure_mode"] == m for r in g) for m in report.FAILURE_MODES}
+            for k, g in group_rows(rows, "variant", "split").items()}
+
+
+def failure_table(counts: dict[tuple, dict[str, int]]) -> str:
+    """Per variant and split: each failure mode's episodes and share ("3 (30.0%)")."""
+    body = []
+    for (variant, split), c in counts.items():
+        n = sum(c.values())
+        body.append([variant, split, str(n)] + [f"{c[m]} ({100 * c[m] / n:.1f}%)"
+                                                for m in report.FAILURE_MODES])
+    return markdown_table(["method", "split", "episodes", *report.FAILURE_MODES], body)
+
+
+def failure_chart(counts: dict[tuple, dict[str, int]]) -> np.ndarray:
+    """failure_modes.png: one stacked bar of mode shares per variant and split (BGR image)."""
+    labels = [f"{v} | {s}" for v, s in counts]
+    shares = [[c[m] / max(1, sum(c.values())) for m in report.FAILURE_MODES]
+              for c in counts.values()]
+    return plots.stacked_bar_chart(labels, list(report.FAILURE_MODES), shares,
+                                   "Episode outcomes by failure mode (shares of episodes)",
+                                   colours=list(FAILURE_COLOURS))
+
+
+def category_tables(rows: list[dict]) -> str:
+    """Per variant, a table of SR and SPL (95% CI) per split and object category."""
+    parts = []
+    for (variant,), g in group_rows(rows, "variant").items():
+        body = [[cat, split, str(len(c)), format_ci(metric_ci(c, "success")),
+                 format_ci(metric_ci(c, "spl"))]
+                for (cat, split), c in group_rows(g, "object_category", "split").items()]
+        parts.append(f"**{variant}**\n\n"
+                     + markdown_table(["category", "split", "episodes", "SR", "SPL"], body))
+    return "\n\n".join(parts)
+
+
+# --- sweeps -----------------------------------------------------------------------------------
+
+def sweep_grid(run: dict) -> dict[str, list]:
+    """The sweep's grid {field: [values...]}: sweep.json's, else gathered from the rows'
+    points (sorted values)."""
+    grid = (run.get("sweep") or {}).get("grid")
+    if grid:
+        return {k: list(v) for k, v in grid.items()}
+    values = collections.defaultdict(set)
+    for r in run["rows"]:
+        for k, v in r["point"].items():
+            values[k].add(json.dumps(v))
+    return {k: sorted((json.loads(v) for v in vs), key=_sort_key) for k, vs in values.items()}
+
+
+def _sort_key(v):
+    return (0, float(v), "") if _is_number(v) else (1, 0.0, str(v))
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def sweep_series(rows: list[dict], field: str, values: list, key: str) -> tuple[list, list]:
+    """The lines of metric ``key`` against grid ``field``: one per method, split (where
+    several) and values of the other point fields. Returns (series for plots.line_chart,
+    xticks or None): numeric values sit at their value, others at their index in ``values``."""
+    numeric = all(_is_number(v) for v in values)
+    order = sorted(values, key=_sort_key) if numeric else list(values)
+    pos = {json.dumps(v): float(v) if numeric else float(i) for i, v in enumerate(order)}
+    rows = [r for r in rows if field in r["point"] and json.dumps(r["point"][field]) in pos]
+    several_splits = len({r["split"] for r in rows}) > 1
+    lines = collections.defaultdict(list)
+    for r in rows:
+        rest = {k: v for k, v in r["point"].items() if k != field}
+        name = r["method"] + (f" | {r['split']}" if several_splits else "")
+        name += f" | {point_text(rest)}" if rest else ""
+        lines[name].append(r)
+    series = []
+    for name in sorted(lines):
+        by_x = collections.defaultdict(list)
+        for r in lines[name]:
+            by_x[pos[json.dumps(r["point"][field])]].append(r)
+        xs = sorted(by_x)
+        cis = [metric_ci(by_x[x], key) for x in xs]
+        series.append(dict(label=name, x=xs, y=[c[0] for c in cis], lo=[c[1] for c in cis],
+                           hi=[c[2] for c in cis]))
+    ticks = None if numeric else [(float(i), str(v)) for i, v in enumerate(order)]
+    return series, ticks
+
+
+def sweep_chart(rows: list[dict], field: str, values: list) -> np.ndarray:
+    """SR and SPL (95% CI whiskers) against ``field``, side by side, legend below (BGR)."""
+    panels, labels = [], []
+    for key, name, _ in METRICS[:2]:
+        series, ticks = sweep_series(rows, field, values, key)
+        panels.append(plots.line_chart(series, f"{name} vs {field}", field, f"{name} (95% CI)",
+                                       xticks=ticks, ylim=_unit_ylim(series)))
+        labels = [s["label"] for s in series]
+    chart = plots.side_by_side(panels)
+    return np.concatenate([chart, plots.legend_band(labels, chart.shape[1])], axis=0)
+
+
+def _unit_ylim(series: list[dict]) -> tuple[float, float]:
+    """A y range inside [0, 1] (SR and SPL are) holding every value and interval bound."""
+    vals = [v for s in series for k in ("y", "lo", "hi") for v in s[k] if np.isfinite(v)]
+    lo, hi = (min(vals), max(vals)) if vals else (0.0, 1.0)
+    margin = max(0.02, 0.08 * (hi - lo))
+    return max(0.0, lo - margin), min(1.0, hi + margin)
+
+
+def sweep_point_table(rows: list[dict]) -> str:
+    """Per grid point (and method, split): episodes, SR and SPL with 95% CI."""
+    groups = collections.defaultdict(list)
+    for r in rows:
+        groups[(point_text(r["point"]), r["method"], r["split"])].append(r)
+    body = [[p or "(defaults)", m, s, str(len(g)), format_ci(metric_ci(g, "success")),
+             format_ci(metric_ci(g, "spl"))] for (p, m, s), g in sorted(groups.items())]
+    return markdown_table(["point", "method", "split", "episodes", "SR", "SPL"], body)
+
+
+# --- prompt studies ---------------------------------------------------------------------------
+
+def prompt_set_names(study: dict) -> list[str]:
+    """The study's prompt-set ids in prompts.json's order (then any others its rows carry),
+    each as its rows spell it: "paper" in prompts.json is "paper@v1" in rows recorded so."""
+    listed = []
+    for s in (study["config"] or {}).get("prompt_sets", []):
+        listed.append(str(s.get("id") or s.get("name")) if isinstance(s, dict) else str(s))
+    carried = sorted({r["prompt_set"] for r in study["rows"] if r.get("prompt_set")})
+    names = []
+    for name in listed:
+        match = [c for c in carried if c == name or c.split("@")[0] == name.split("@")[0]]
+        names += [m for m in match if m not in names] or [name]
+    return names + [c for c in carried if c not in names]
+
+
+def _set_rows(rows: list[dict], name: str) -> list[dict]:
+    return [r for r in rows if r.get("prompt_set") == name]
+
+
+def _episode_key(r: dict) -> tuple:
+    return (str(r["episode_id"]), str(r["scene_id"]), r["vlm"], r["method"])
+
+
+def paired_differences(rows: list[dict], names: list[str], key: str) -> dict[str, dict]:
+    """{set: stats.paired_difference(first set, set)} of metric ``key`` for every set after the
+    first, on the episodes both ran (matched by episode_id, scene_id, vlm, method)."""
+    base = {_episode_key(r): float(r[key]) for r in _set_rows(rows, names[0])}
+    out = {}
+    for name in names[1:]:
+        other = {_episode_key(r): float(r[key]) for r in _set_rows(rows, name)}
+        shared = sorted(set(base) & set(other))
+        if shared:
+            out[name] = stats.paired_difference([base[k] for k in shared],
+                                                [other[k] for k in shared])
+    return out
+
+
+def given_differences(study: dict, names: list[str], key: str) -> dict[str, dict]:
+    """The paired differences prompts.json records for metric ``key`` ("success" also found
+    as "sr"), by set; {} where it records none."""
+    given = (study["config"] or {}).get("paired_differences") or {}
+    out = {}
+    for name in names[1:]:
+        entry = given.get(name) or given.get(name.split("@")[0]) or {}
+        d = entry.get(key) or (entry.get("sr") if key == "success" else None)
+        if d:
+            out[name] = d
+    return out
+
+
+def prompt_chart(study: dict, names: list[str]) -> np.ndarray:
+    """SR and SPL (95% CI) per prompt set, one bar per method within a set (BGR image)."""
+    methods = sorted({r["method"] for r in study["rows"]})
+    panels = []
+    for key, label, _ in METRICS[:2]:
+        series = []
+        for m in methods:
+            cis = [metric_ci([r for r in _set_rows(study["rows"], n) if r["method"] == m], key)
+                   for n in names]
+            series.append(dict(label=m, y=[c[0] for c in cis], lo=[c[1] for c in cis],
+                               hi=[c[2] for c in cis]))
+        panels.append(plots.bar_chart(names, series, f"{label} per prompt set",
+                                      f"{label} (95% CI)", xlabel="prompt set",
+                                      ylim=(0.0, 1.0)))
+    chart = plots.side_by_side(panels)
+    return np.concatenate([chart, plots.legend_band(methods, chart.shape[1])], axis=0)
+
+
+def prompt_tables(study: dict, names: list[str]) -> str:
+    """Per-set SR/SPL with CIs, then each set minus the first (paired, per episode)."""
+    body = [[n, m, str(len(g)), format_ci(metric_ci(g, "success")),
+             format_ci(metric_ci(g, "spl"))]
+            for n in names
+            for (m,), g in group_rows(_set_rows(study["rows"], n), "method").items()]
+    parts = [markdown_table(["prompt set", "method", "episodes", "SR", "SPL"], body)]
+    diff_body = []
+    for key, label, _ in METRICS[:2]:
+        given = given_differences(study, names, key)
+        diffs = given or paired_differences(study["rows"], names, key)
+        source = "prompts.json" if given else "computed"
+        for name, d in diffs.items():
+            diff_body.append([f"{name} - {names[0]}", label, str(d["n"]),
+                              format_ci((d["mean"], d["low"], d["high"]), 3),
+                              str(d["wins"]), str(d["losses"]), source])
+    if diff_body:
+        parts.append(markdown_table(["difference", "metric", "paired episodes",
+                                     "mean [95% CI]", "wins", "losses", "source"], diff_body))
+    else:
+        parts.append(f"_No episodes shared with the first set ({names[0]}): "
+                     "no paired differences._")
+    return "\n\n".join(parts)
+
+
+# --- trajectories -----------------------------------------------------------------------------
+
+def slug(text: str) -> str:
+    """``text`` as a file-name part: letters, digits, '-', '_' and '.'; others become '_'."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text).strip("_") or "run"
+
+
+def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, str]]:
+    """Copies the run's first ``count`` trajectories/*.png (by name) into ``out_dir``; returns
+    [(copied file name, caption)], the caption from the row of the same index when present
+    (episode_XXXX.png is row XXXX of results.jsonl)."""
+    src = os.path.join(run["path"], "trajectories")
+    names = sorted(f for f in os.listdir(src) if f.endswith(".png"))[:max(0, count)] \
+        if os.path.isdir(src) else []
+    out = []
+    for name in names:
+        dest = f"traj_{slug(run['label'])}_{name}"
+        shutil.copyfile(os.path.join(src, name), os.path.join(out_dir, dest))
+        caption = f"{run['label']}: {name}"
+        index = name[len("episode_"):-len(".png")]
+        if name.startswith("episode_") and index.isdigit() and int(index) < len(run["rows"]):
+            r = run["rows"][int(index)]
+            caption += (f" - {r['variant']}, goal {r.get('goal_text', r['object_category'])}, "
+                        f"success {r['success']}, SPL {float(r['spl']):.2f} "
+                        f"({r['failure_mode']})")
+        out.append((dest, caption))
+    return out
+
+
+# --- the report -------------------------------------------------------------------------------
+
+def _image(out_dir: str, name: str, img: np.ndarray, alt: str) -> str:
+    cv2.imwrite(os.path.join(out_dir, name), img)
+    return f"![{alt}]({name})"
+
+
+def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES_PER_RUN) -> str:
+    """Reads the runs under ``dirs`` and writes ``out_dir``/report.md with its PNGs beside it.
+    Returns report.md's path; UsageError for bad input."""
+    runs = load_runs(dirs)
+    studies = find_prompt_studies(dirs, runs)
+    rows = [r for run in runs for r in run["rows"]]
+    os.makedirs(out_dir, exist_ok=True)
+    md = ["# OpenFrontier evaluation report", "",
+          f"{len(rows)} episodes from {len(runs)} run folders. Intervals are 95%: Wilson's "
+          f"score interval for SR, a percentile bootstrap over episodes "
+          f"({stats.RESAMPLES:,} resamples, seed 0) for SPL, SoftSPL and DTG. A method label "
+          "carries its prompt set and sweep point where the rows have them.", "",
+          markdown_table(["run folder", "episodes", "methods", "splits"],
+                         [[run["label"], str(len(run["rows"])),
+                           ", ".join(sorted({r["method"] for r in run["rows"]})),
+                           ", ".join(sorted({r["split"] for r in run["rows"]}))]
+                          for run in runs]), "",
+          "## 1. Success rate and SPL", "", paper_table(rows), "",
+          "### Detailed", "", detailed_table(rows), ""]
+    counts = failure_counts(rows)
+    md += ["## 2. Failure modes", "",
+           "success: habitat success; max_steps: the step limit came; false_positive: STOP at "
+           "a confirmed target that is no goal view point; stuck: the step limit came after "
+           "moving < 1 m in 100 steps; no_frontiers: the manager ran out of frontiers.", "",
+           failure_table(counts), "",
+           _image(out_dir, "failure_modes.png", failure_chart(counts), "failure modes"), "",
+           "## 3. Per object category", "", category_tables(rows), ""]
+    md += ["## 4. Sweeps", ""]
+    sweeps = [run for run in runs if run["sweep"] is not None
+              or len({point_text(r["point"]) for r in run["rows"]}) > 1]
+    for run in sweeps:
+        grid = sweep_grid(run)
+        md += [f"### {run['label']}", "",
+               "Grid: " + "; ".join(f"{k} in {v}" for k, v in grid.items()), ""]
+        for field, values in grid.items():
+            if len(values) > 1:
+                name = f"sweep_{slug(run['label'])}_{slug(field)}.png"
+                md += [_image(out_dir, name, sweep_chart(run["rows"], field, values),
+                              f"{field} sweep"), ""]
+        md += [sweep_point_table(run["rows"]), ""]
+    if not sweeps:
+        md += ["_No sweep folders._", ""]
+    md += ["## 5. Prompt study", ""]
+    for study in studies:
+        names = prompt_set_names(study)
+        md += [f"### {study['label']}", ""]
+        if not names or not study["rows"]:
+            md += ["_No runs below prompts.json._", ""]
+            continue
+        md += [_image(out_dir, f"prompts_{slug(study['label'])}.png",
+                      prompt_chart(study, names), "prompt sets"), "",
+               prompt_tables(study, names), ""]
+    if not studies:
+        md += ["_No prompt-study folders._", ""]
+    md += ["## 6. Trajectories", ""]
+    for run in runs:
+        for name, caption in copy_trajectories(run, out_dir, trajectories):
+            md += [f"![{caption}]({name})", "", f"_{caption}_", ""]
+    path = os.path.join(out_dir, "report.md")
+    with open(path, "w") as f:
+        f.write("\n".join(md))
+    return path
+
+
+if __name__ == "__main__":
+    sys.exit(main())

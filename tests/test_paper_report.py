@@ -1,0 +1,242 @@
+"""`ofjax report` on hand-written run folders (no JAX, no simulation): the paper table's SR and
+its Wilson bounds against stats.proportion_ci on the rows, failure counts, sweep charts that
+cv2 reads back at their documented size, prompt-study paired differences against
+stats.paired_difference, trajectory copies, determinism, and bad DIRs as one-line errors."""
+from __future__ import annotations
+
+import json
+import os
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from experiments import paper_report, plots, report, stats
+from experiments.cli import UsageError
+
+CATEGORIES = ("chair", "bed", "plant")
+CI = r"(-?\d\.\d{3}) \[(-?\d\.\d{3}), (-?\d\.\d{3})\]"
+
+
+def make_rows(successes, vlm="semantic", modes=None, **extra) -> list[dict]:
+    """One row per 0/1 in ``successes``: SPL 0.5 on a success, failures in ``modes`` cycled."""
+    modes = modes or ("max_steps", "stuck", "false_positive", "no_frontiers")
+    rows, k = [], 0
+    for i, s in enumerate(successes):
+        mode = "success" if s else modes[k % len(modes)]
+        k += 0 if s else 1
+        rows.append(dict(episode_id=str(i), scene_id=f"house-{i % 3}",
+                         object_category=CATEGORIES[i % 3], goal_text=CATEGORIES[i % 3],
+                         relation="", geodesic_distance=4.0, success=int(s),
+                         spl=0.5 * s + 0.01 * i, soft_spl=0.3 + 0.02 * i,
+                         distance_to_goal=0.0 if s else 2.0 + 0.1 * i, path_length=6.0,
+                         num_steps=100, paper_success=int(s), collisions=0, vlm_queries=3,
+                         failure_mode=mode, vlm=vlm, **extra))
+    return rows
+
+
+def write_run(path, rows, split="hm3d-like", sweep=None, pictures=2, torn=False):
+    """A run folder as runner.run leaves it (config, results, summary, trajectory PNGs)."""
+    os.makedirs(os.path.join(path, "trajectories"), exist_ok=True)
+    with open(os.path.join(path, "config.json"), "w") as f:
+        json.dump({"run": {"split": split, "vlm": [rows[0]["vlm"]]}, "loop": {},
+                   "manager_params": {}}, f)
+    report.append_jsonl(os.path.join(path, "results.jsonl"), rows)
+    if torn:  # a write cut by a kill: no newline
+        with open(os.path.join(path, "results.jsonl"), "a") as f:
+            f.write('{"episode_id": "9')
+    with open(os.path.join(path, "summary.json"), "w") as f:
+        json.dump(report.summarize(rows, 1.0, 1, "cpu", 0), f)
+    if sweep is not None:
+        with open(os.path.join(path, "sweep.json"), "w") as f:
+            json.dump(sweep, f)
+    for i in range(pictures):
+        img = np.full((30, 40, 3), 40 * i, np.uint8)
+        cv2.imwrite(os.path.join(path, "trajectories", f"episode_{i:04d}.png"), img)
+
+
+def table_cells(md: str, first: str) -> list[str]:
+    """The cells of the first Markdown table row whose first cell is ``first``."""
+    for line in md.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if line.startswith("|") and cells[0] == first:
+            return cells
+    raise AssertionError(f"no table row {first!r}")
+
+
+def parse_ci(cell: str) -> tuple[float, float, float]:
+    m = re.fullmatch(CI, cell)
+    assert m, cell
+    return tuple(float(v) for v in m.groups())
+
+
+def rounded(ci) -> tuple[float, float, float]:
+    return tuple(round(v, 3) for v in ci)
+
+
+HM3D = [1, 0, 1, 1, 0, 0, 1, 0, 1, 1]  # 6 / 10
+MP3D = [0, 0, 1, 0, 0, 0, 1, 0]  # 2 / 8
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    # hm3d: split only in config.json (the fallback); mp3d: rows carry split and method
+    write_run(root / "hm3d", make_rows(HM3D), split="hm3d-like", torn=True)
+    write_run(root / "mp3d", make_rows(MP3D, split="mp3d-like", method="openfrontier"),
+              split="hm3d-like")
+    grid = {"manager.tau_merge": [1.2, 1.8, 2.4], "manager.k": [1, 2], "loop.fixed": [5]}
+    sweep_rows = []
+    for a, tau in enumerate(grid["manager.tau_merge"]):
+        for b, k in enumerate(grid["manager.k"]):
+            pattern = [(i + a + b) % 3 != 0 for i in range(6)]
+            sweep_rows += make_rows(pattern, point={"manager.tau_merge": tau, "manager.k": k,
+                                                    "loop.fixed": 5})
+    write_run(root / "sweep", sweep_rows, sweep={"grid": grid, "timing": {}})
+    study = root / "prompts"
+    os.makedirs(study)
+    with open(study / "prompts.json", "w") as f:
+        json.dump({"prompt_sets": ["paper", "rephrased", "no_reasons"]}, f)
+    write_run(study / "paper", make_rows([1, 1, 0, 1, 0, 1], vlm="openai",
+                                         prompt_set="paper@v1"))
+    write_run(study / "rephrased", make_rows([0, 1, 0, 0, 0, 1], vlm="openai",
+                                             prompt_set="rephrased@v1"))
+    write_run(study / "no_reasons", make_rows([1, 1, 1, 1, 0, 1, 1], vlm="openai",
+                                              prompt_set="no_reasons@v1"))
+    out = root / "report"
+    assert paper_report.main([str(root), "--out", str(out)]) == 0
+    return root, out, (out / "report.md").read_text()
+
+
+def test_paper_table_sr_and_ci_equal_stats_on_the_rows(runs):
+    _, _, md = runs
+    header = table_cells(md, "method")
+    assert header[1:5] == ["hm3d-like SR", "hm3d-like SPL", "mp3d-like SR", "mp3d-like SPL"]
+    cells = table_cells(md, "openfrontier")
+    assert parse_ci(cells[1]) == rounded(stats.proportion_ci(HM3D))
+    assert parse_ci(cells[3]) == rounded(stats.proportion_ci(MP3D))
+    spl = [r["spl"] for r in make_rows(HM3D)]
+    assert parse_ci(cells[2]) == rounded(stats.mean_ci(spl))
+    # the torn last line of hm3d/results.jsonl is left out: 10 episodes, not 11
+    assert "| hm3d | 10 |" in md
+
+
+def test_failure_counts_per_method_and_split(runs):
+    root, out, md = runs
+    rows = paper_report.load_runs([str(root / "hm3d")])[0]["rows"]
+    counts = paper_report.failure_counts(rows)
+    expect = {"success": 6, "max_steps": 1, "stuck": 1, "false_positive": 1, "no_frontiers": 1}
+    assert counts == {("openfrontier", "hm3d-like"): expect}
+    line = [ln for ln in md.splitlines() if ln.startswith("| openfrontier | hm3d-like | 10 |")]
+    assert len(line) == 2  # the detailed table and the failure table
+    assert "| 6 (60.0%) | 1 (10.0%) | 1 (10.0%) | 1 (10.0%) | 1 (10.0%) |" in line[1]
+    img = cv2.imread(str(out / "failure_modes.png"))
+    assert img is not None and img.shape[1] == 2 * plots.CHART_SIZE[0]
+
+
+def test_sweep_yields_readable_charts_of_the_documented_size(runs):
+    _, out, md = runs
+    w, h = plots.CHART_SIZE
+    for field in ("manager.tau_merge", "manager.k"):
+        name = f"sweep_sweep_{field}.png"
+        assert f"]({name})" in md
+        img = cv2.imread(str(out / name))
+        # two panels (SR, SPL) side by side, a one-line legend (2 or 3 lines) under them
+        assert img.shape == (h + plots.LEGEND_ROW + 6, 2 * w, 3)
+        assert img.min() < 50  # ink: text, frame, lines
+    assert "sweep_sweep_loop.fixed.png" not in md  # a one-value field gets no chart
+    cells = table_cells(md, "loop.fixed=5, manager.k=1, manager.tau_merge=1.2")
+    assert cells[3] == "6"
+    # in the method tables a sweep row is named by the fields that vary (loop.fixed does not)
+    pattern = [i % 3 != 0 for i in range(6)]  # tau 1.2, k 1
+    cells = table_cells(md, "openfrontier [manager.k=1, manager.tau_merge=1.2]")
+    assert parse_ci(cells[1]) == rounded(stats.proportion_ci(pattern))
+
+
+def test_sweep_series_points_equal_stats(runs):
+    root, _, _ = runs
+    run = paper_report.load_runs([str(root / "sweep")])[0]
+    series, ticks = paper_report.sweep_series(run["rows"], "manager.tau_merge",
+                                              [1.2, 1.8, 2.4], "success")
+    assert ticks is None and [s["label"] for s in series] == [
+        "openfrontier | loop.fixed=5, manager.k=1", "openfrontier | loop.fixed=5, manager.k=2"]
+    for b, s in enumerate(series):
+        assert s["x"] == [1.2, 1.8, 2.4]
+        for a in range(3):
+            pattern = [(i + a + b) % 3 != 0 for i in range(6)]
+            assert (s["y"][a], s["lo"][a], s["hi"][a]) == stats.proportion_ci(pattern)
+
+
+def test_prompt_study_paired_differences_equal_stats(runs):
+    _, out, md = runs
+    assert (out / "prompts_prompts.png").exists()
+    base = make_rows([1, 1, 0, 1, 0, 1], vlm="openai")
+    for name, pattern in (("rephrased@v1", [0, 1, 0, 0, 0, 1]),
+                          ("no_reasons@v1", [1, 1, 1, 1, 0, 1, 1])):
+        other = make_rows(pattern, vlm="openai")[:6]  # matched on the 6 shared episodes
+        for key, label in (("success", "SR"), ("spl", "SPL")):
+            d = stats.paired_difference([r[key] for r in base], [r[key] for r in other])
+            row = [ln for ln in md.splitlines()
+                   if ln.startswith(f"| {name} - paper@v1 | {label} |")]
+            cells = [c.strip() for c in row[0].strip("|").split("|")]
+            assert cells[2] == str(d["n"]) == "6"
+            assert parse_ci(cells[3]) == rounded((d["mean"], d["low"], d["high"]))
+            assert cells[4:] == [str(d["wins"]), str(d["losses"]), "computed"]
+    # prompts.json's order, not alphabetical
+    assert md.index("| paper@v1 | vlm:openai |") < md.index("| rephrased@v1 | vlm:openai |") \
+        < md.index("| no_reasons@v1 | vlm:openai |")
+
+
+def test_prompt_differences_recorded_in_prompts_json_are_used(tmp_path):
+    study = tmp_path / "study"
+    os.makedirs(study)
+    given = dict(n=6, mean=-0.25, low=-0.5, high=0.0, wins=0, losses=2)
+    with open(study / "prompts.json", "w") as f:
+        json.dump({"prompt_sets": [{"name": "paper"}, {"name": "rephrased"}],
+                   "paired_differences": {"rephrased": {"success": given}}}, f)
+    write_run(study / "a", make_rows([1, 1, 0, 1], vlm="openai", prompt_set="paper@v1"))
+    write_run(study / "b", make_rows([1, 0, 0, 1], vlm="openai", prompt_set="rephrased@v1"))
+    md = open(paper_report.write_report([str(study)], str(tmp_path / "r"))).read()
+    sr = table_cells(md, "rephrased@v1 - paper@v1")
+    assert sr[1:] == ["SR", "6", "-0.250 [-0.500, 0.000]", "0", "2", "prompts.json"]
+    assert "| SPL | 4 |" in md and md.count("computed") == 1  # SPL is not given: computed
+
+
+def test_trajectories_are_copied_and_embedded(runs):
+    _, out, md = runs
+    for name in ("traj_hm3d_episode_0000.png", "traj_prompts_paper_episode_0001.png"):
+        assert f"]({name})" in md
+        assert cv2.imread(str(out / name)).shape == (30, 40, 3)
+    assert "hm3d: episode_0001.png - openfrontier, goal bed, success 0" in md
+
+
+def test_report_is_deterministic(runs, tmp_path):
+    root, out, md = runs
+    again = paper_report.write_report([str(root)], str(tmp_path / "again"))
+    assert open(again).read() == md
+    for name in os.listdir(out):
+        assert (tmp_path / "again" / name).read_bytes() == (out / name).read_bytes(), name
+
+
+def test_bad_dirs_are_one_line_errors(tmp_path, capsys):
+    with pytest.raises(UsageError, match="no such folder"):
+        paper_report.write_report([str(tmp_path / "missing")], str(tmp_path / "r"))
+    os.makedirs(tmp_path / "empty" / "sub")
+    assert paper_report.main([str(tmp_path / "empty"), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "holds no results.jsonl" in err and "Traceback" not in err
+    bad = tmp_path / "bad"
+    os.makedirs(bad)
+    (bad / "results.jsonl").write_text('{"episode_id": "0"}\n')
+    with pytest.raises(UsageError, match="row 1 lacks"):
+        paper_report.write_report([str(bad)], str(tmp_path / "r"))
+    assert not (tmp_path / "r").exists()  # nothing written before the input is checked
+
+
+def test_parser_pattern_matches_cli():
+    import argparse
+    parser = argparse.ArgumentParser()
+    paper_report.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["report", "a", "b", "--out", "r"])
+    assert (args.dirs, args.out, args.trajectories) == (["a", "b"], "r", 3)

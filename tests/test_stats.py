@@ -1,0 +1,48 @@
+"""Confidence intervals: Wilson against its textbook values, the bootstrap against the normal
+interval it approaches, paired differences against hand-built pairs."""
+import numpy as np
+import pytest
+
+from experiments import stats
+
+
+def test_wilson_matches_published_values():
+    # Newcombe (1998), Table I: 81/263 -> 0.2553 to 0.3662; 15/148 -> 0.0624 to 0.1605
+    _, lo, hi = stats.proportion_ci([1] * 81 + [0] * 182)
+    assert (round(lo, 4), round(hi, 4)) == (0.2553, 0.3662)
+    _, lo, hi = stats.proportion_ci([1] * 15 + [0] * 133)
+    assert (round(lo, 4), round(hi, 4)) == (0.0624, 0.1605)
+
+
+def test_wilson_stays_in_unit_interval_and_handles_edges():
+    p, lo, hi = stats.proportion_ci([1] * 10)
+    assert p == 1.0 and hi == 1.0 and 0.65 < lo < 0.75  # 10/10: 0.7225
+    p, lo, hi = stats.proportion_ci([0] * 10)
+    assert p == 0.0 and lo == 0.0 and 0.25 < hi < 0.3
+    assert all(np.isnan(stats.proportion_ci([])))
+    with pytest.raises(ValueError):
+        stats.proportion_ci([1, 0], level=1.5)
+
+
+def test_bootstrap_approaches_normal_interval():
+    x = np.random.default_rng(3).gamma(2.0, 0.2, 2000)
+    m, lo, hi = stats.mean_ci(x, resamples=4000)
+    se = x.std(ddof=1) / np.sqrt(x.size)
+    assert m == pytest.approx(x.mean())
+    assert lo == pytest.approx(m - 1.96 * se, abs=0.2 * se)
+    assert hi == pytest.approx(m + 1.96 * se, abs=0.2 * se)
+    assert stats.mean_ci(x, resamples=500, seed=1) == stats.mean_ci(x, resamples=500, seed=1)
+
+
+def test_paired_difference_sees_what_unpaired_misses():
+    rng = np.random.default_rng(0)
+    a = rng.uniform(0, 1, 400)  # wide spread between episodes...
+    b = a + 0.02 + rng.normal(0, 0.01, 400)  # ...and a small, consistent gain
+    d = stats.paired_difference(a, b, resamples=2000)
+    assert d["low"] > 0.0 and d["mean"] == pytest.approx(np.mean(b - a))
+    assert d["wins"] + d["losses"] <= 400 and d["wins"] > 350
+    _, lo_a, hi_a = stats.mean_ci(a, resamples=2000)
+    _, lo_b, _ = stats.mean_ci(b, resamples=2000)
+    assert lo_b < hi_a  # the unpaired intervals overlap
+    with pytest.raises(ValueError):
+        stats.paired_difference(a, b[:10])
