@@ -244,8 +244,8 @@ def _flag_fields(args) -> dict:
 
 RUN_FLAGS = ("seed", "vlm", "method", "split", "goal_context", "batch", "max_steps", "plots",
              "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode",
-             "prompt_set", "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history", "vlm_service",
-             "controller", "weights", "frontiers", "frontier_weights")
+             "prompt_set", "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history",
+             "vlm_service", "controller", "weights", "frontiers", "frontier_weights")
 
 
 def run_config_kwargs(args, given: set[str]) -> dict:
