@@ -119,8 +119,7 @@ def _prepare(truth, s: loop.EpisodeState, params, cfg: loop.LoopConfig) -> dict:
     probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
     labels = cfg.segmenter(k_seg, truth, frame.inst)
     presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
-    keyframe = True if STATIC_KEYFRAME else ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent,
-                                                                 params)
+    keyframe = True if STATIC_KEYFRAME else ofa.wants_keyframe(s.agent, T_wc, s.t, params)
     agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, keyframe, labels,
                                 presence, s.arrived, s.unreachable, cfg.agent, params)
     ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
@@ -240,7 +239,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
     if verbose:
         print(f"episodes: {time.perf_counter() - t0:.1f} s", flush=True)
     lcfg = run_cfg.loop_config(truth_all.goal_field.shape[-2:])
-    interval = lcfg.agent.keyframe_interval
+    interval = int(default_params().keyframe_interval)
     if chunk_keyframes is not None:
         lcfg = dataclasses.replace(lcfg, chunk_steps=chunk_keyframes * interval)
     device = jax.devices()[0].device_kind

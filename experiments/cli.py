@@ -12,7 +12,8 @@ import zipfile
 
 import numpy as np
 
-from experiments import configs, frontiernet_cli, methods, paper_report, pointnav_cli
+from experiments import (configs, frontiernet_cli, methods, paper_report, pointnav_cli,
+                         prompt_study)
 from experiments.backends import VLM_KINDS
 from sims import splits
 
@@ -165,6 +166,31 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the scene's object annotation JSON (format: sims/mesh_scene.py)")
     run.add_argument("--episodes-file", default="",
                      help="habitat ObjectNav episodes (.json.gz) for --scene")
+    run.add_argument("--num-processes", type=_positive, default=None,
+                     help="one run over N processes (hosts; jax.distributed): start all N with "
+                          "the same flags and --out, each with its --process-id")
+    run.add_argument("--process-id", type=int, default=None, help="this process, 0..N-1")
+    run.add_argument("--coordinator", default="",
+                     help="HOST:PORT of process 0, where the processes meet")
+
+    sw = sub.add_parser("sweep", help="a grid of config values on the same episodes: "
+                                      "thresholds, methods and VLMs side by side in one program")
+    sw.add_argument("config", help="a config file or a name from experiments/configs: "
+                                   f"{', '.join(configs.available())}")
+    sw.add_argument("--grid", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
+                    help="a field and its values (repeatable): manager.* thresholds, "
+                         "run.method and run.vlm run side by side; other run.* fields get one "
+                         "run (and compile) per value")
+    sw.add_argument("--listed", action="store_true",
+                    help="the i-th values of all fields together, instead of every combination")
+    sw.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                    help="override a config field for the whole sweep (repeatable)")
+    sw.add_argument("--out", default=None, help="the sweep folder (default: a new "
+                                                "runs/sweep-YYYYMMDD-HHMMSS)")
+    sw.add_argument("--resume", action="store_true", help="continue the sweep in --out")
+    sw.add_argument("--no-compare", action="store_true",
+                    help="skip running each point alone to measure the side-by-side speed-up")
+    sw.add_argument("--no-progress", action="store_true")
 
     world = sub.add_parser("world", help="export or render a procedural house; split gallery "
                                          "and statistics")
@@ -210,13 +236,14 @@ def build_parser() -> argparse.ArgumentParser:
     pointnav_cli.add_parser(sub)
     frontiernet_cli.add_parser(sub)
     paper_report.add_parser(sub)
+    prompt_study.add_parser(sub)
     return p
 
 
-def new_run_dir(root: str = "runs") -> str:
+def new_run_dir(root: str = "runs", kind: str = "run") -> str:
     """A run folder that does not exist yet, named by the local time: a repeated ``ofjax run``
     never meets the previous run's folder."""
-    base = os.path.join(root, time.strftime("run-%Y%m%d-%H%M%S"))
+    base = os.path.join(root, time.strftime(f"{kind}-%Y%m%d-%H%M%S"))
     out, k = base, 1
     while os.path.exists(out):
         k += 1
@@ -265,20 +292,52 @@ def run_config_kwargs(args, given: set[str]) -> dict:
 
 
 def _cmd_run(args):
-    from experiments import runner
+    from experiments import distributed, runner
 
     if args.resume and args.out is None:
         raise UsageError("--resume needs the --out of the run to continue")
+    try:
+        distributed.check_flags(args.num_processes, args.process_id, args.coordinator,
+                                args.resume)
+        if args.num_processes and args.num_processes > 1 and args.out is None:
+            raise ValueError("--num-processes needs an --out that all processes share")
+        if args.num_processes:  # before anything uses JAX
+            distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
     try:
         kwargs = run_config_kwargs(args, given_flags(args.parser, args.argv[1:]))
         cfg = runner.RunConfig(**kwargs, out=args.out or new_run_dir())
         # a bad scene, annotation or episode file is bad input: fail before compiling
         inputs = runner.scene_inputs(cfg) if cfg.scene else None
+        if (args.num_processes or 1) > 1 and cfg.external:
+            raise ValueError(f"--num-processes runs the simulated VLMs inside the loop; not "
+                             f"--vlm {cfg.vlm[0]}{' --vlm-service' * cfg.vlm_service}")
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
         runner.run(cfg, inputs, resume=args.resume)
     except runner.RunFolderError as e:
+        raise UsageError(str(e)) from None
+
+
+def _cmd_sweep(args):
+    from experiments import sweep
+
+    if args.resume and args.out is None:
+        raise UsageError("--resume needs the --out of the sweep to continue")
+    try:
+        exp = configs.load(args.config, args.set)
+        fields = sweep.parse_grid(args.grid)
+        if "episodes" in exp.run:
+            exp = configs.Experiment(
+                dict(exp.run, episodes=episode_count(exp.run["episodes"],
+                                                     exp.run.get("split", "hm3d-like"))),
+                exp.manager)
+        sweep.sweep(exp, fields, args.out or new_run_dir(kind="sweep"), listed=args.listed,
+                    compare=not args.no_compare, progress=not args.no_progress,
+                    resume=args.resume)
+    except ValueError as e:  # RunFolderError too
         raise UsageError(str(e)) from None
 
 
@@ -334,9 +393,9 @@ def main(argv=None) -> int:
     args.argv = argv
     with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
         from mujoco import mjx  # noqa: F401
-    handlers = {"run": _cmd_run, "world": _cmd_world, "bench": _cmd_bench,
+    handlers = {"run": _cmd_run, "sweep": _cmd_sweep, "world": _cmd_world, "bench": _cmd_bench,
                 "pointnav": pointnav_cli.handle, "frontiernet": frontiernet_cli.handle,
-                "report": paper_report.handle}
+                "report": paper_report.handle, "prompts": prompt_study.handle}
     try:
         handlers[args.command](args)
     except UsageError as e:

@@ -41,7 +41,7 @@ def run_fields() -> dict:
     grid (`ofjax sweep --grid`)."""
     from experiments.runner import RunConfig
     return {f.name: f.default for f in dataclasses.fields(RunConfig)
-            if f.name not in ("out", "manager", "grid")}
+            if f.name not in ("out", "manager", "grid", "tags")}
 
 
 def manager_fields() -> dict:
@@ -106,6 +106,11 @@ def parse_override(text: str) -> tuple[str, str]:
     return key.strip(), value.strip()
 
 
+def coerce(key: str, value):
+    """``value`` for the dotted ``key``, typed by its field; ValueError on a bad key or value."""
+    return _coerce(key, _field(key)[2], value)
+
+
 @dataclasses.dataclass(frozen=True)
 class Experiment:
     """A resolved config: ``run`` RunConfig keyword arguments and ``manager`` threshold
@@ -118,8 +123,8 @@ class Experiment:
         """A copy with ``overrides`` ({dotted key: value}, values typed or strings) applied."""
         run, manager = dict(self.run), dict(self.manager)
         for key, value in overrides.items():
-            section, name, default = _field(key)
-            (run if section == "run" else manager)[name] = _coerce(key, default, value)
+            section, name, _ = _field(key)
+            (run if section == "run" else manager)[name] = coerce(key, value)
         return Experiment(run, manager)
 
 

@@ -5,9 +5,10 @@ frontier manager, the point-goal controller and habitat metrics all run inside `
 device; the host only launches chunks of steps and sees finished episodes. Written for ONE
 episode and vmapped over episodes (and, if wanted, over a grid of manager parameters).
 
-Keyframes (detection + set-of-marks query) come every `keyframe_interval` steps (the paper's 6)
-and also whenever the agent has just turned to face an emergency rotation frontier: such a
-frontier exists only to look in a new direction, which is worthless without a detection there.
+Keyframes (detection + set-of-marks query) come every `ManagerParams.keyframe_interval` steps
+(the paper's prediction interval, 6) and also whenever the agent has just turned to face an
+emergency rotation frontier: such a frontier exists only to look in a new direction, which is
+worthless without a detection there.
 Under vmap a per-episode keyframe cannot skip work (a `cond` becomes a `select`), so detection is
 computed every step and used on keyframes only. The geometric detector is a small part of a step;
 the learned one (``AgentConfig.frontiers == "learned"``) runs FrontierNet, a U-Net, on every
@@ -172,7 +173,7 @@ def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     T_wc = camera_pose(s.pose, cam)
     frame = (render(truth.house, s.pose, cam) if truth.mesh is None
              else render_mesh(truth.mesh, s.pose, cam))
-    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, cfg.agent, mp)
+    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
     fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, mp, params.frontiers)
     wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,

@@ -25,7 +25,6 @@ import collections
 import json
 import os
 import shutil
-import sys
 
 import cv2
 import numpy as np
@@ -59,23 +58,6 @@ def add_parser(sub) -> None:
 def handle(args) -> None:
     path = write_report(args.dirs, args.out, trajectories=args.trajectories)
     print(path)
-
-
-def main(argv=None) -> int:
-    """The command on its own (`python -m experiments.paper_report DIR... --out R`)."""
-    import argparse
-
-    from experiments.cli import UsageError
-
-    parser = argparse.ArgumentParser(prog="ofjax")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["report", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        handle(args)
-    except UsageError as e:
-        print(f"ofjax: error: {e}", file=sys.stderr)
-        return 2
-    return 0
 
 
 def _usage(message: str):
@@ -598,6 +580,3 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
         f.write("\n".join(md))
     return path
 
-
-if __name__ == "__main__":
-    sys.exit(main())

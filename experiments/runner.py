@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments import loop, methods, plots, report, vlm_loop
+from experiments import distributed, loop, methods, plots, report, vlm_loop
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
@@ -102,6 +102,7 @@ class RunConfig:
     # grid points, each (key, value) pairs with keys manager fields, "method" or "vlm": all of
     # them run side by side (x method x vlm where a point leaves those out)
     grid: tuple = ()
+    tags: tuple = ()  # (key, value) pairs added to every row's point: a sweep's fixed values
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
@@ -111,6 +112,7 @@ class RunConfig:
         if isinstance(self.method, str):
             object.__setattr__(self, "method", tuple(self.method.split(",")))
         object.__setattr__(self, "grid", tuple(tuple(sorted(dict(p).items())) for p in self.grid))
+        object.__setattr__(self, "tags", tuple(sorted(dict(self.tags).items())))
         if not self.method:
             raise ValueError("--method needs at least one method")
         for v in self.variants():  # unknown methods and fields fail here
@@ -350,7 +352,7 @@ def make_queue(cfg: RunConfig) -> VLMQueue:
     if cfg.vlm_service:  # simulated answers cost nothing: no cache, which would replay noise
         return VLMQueue(SimulatedBackend(cfg.vlm[0]),
                         QueueConfig(max_concurrency=cfg.vlm_concurrency, timeout=cfg.vlm_timeout),
-                        None, prompt_set=load_prompt_set(cfg.prompt_set).id)
+                        None)
     if cfg.vlm[0] == "openai":
         from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
         backend = OpenAIBackend(OpenAIConfig(cfg.vlm_url, cfg.vlm_model,
@@ -362,10 +364,10 @@ def make_queue(cfg: RunConfig) -> VLMQueue:
         concurrency = 1  # one model: batches, not parallel calls
     cache = AnswerCache(os.path.expanduser(cfg.vlm_cache)) if cfg.vlm_cache else None
     return VLMQueue(backend, QueueConfig(max_concurrency=concurrency, timeout=cfg.vlm_timeout),
-                    cache, prompt_set=load_prompt_set(cfg.prompt_set).id)
+                    cache)
 
 
-def _sim_batch(programs, model, tr, s, params, lcfg, on_chunk):
+def sim_batch(programs, model, tr, s, params, lcfg, on_chunk):
     """Runs one batch in compiled chunks of steps; returns (state, poses (B, T + 1, 3))."""
     poses = [np.asarray(s.pose)[:, None]]
     for _ in range(lcfg.num_chunks):
@@ -382,8 +384,53 @@ def batch_size(cfg: RunConfig, n: int) -> int:
     return min(cfg.batch or MAX_BATCH, n)
 
 
+def episode_devices(external: bool = False) -> list:
+    """The local devices a run's episodes are sharded over: all of them, except for an
+    external-VLM run (stepped from the host on one device)."""
+    return jax.local_devices()[:1] if external else jax.local_devices()
+
+
+def _sharder(devices):
+    """put(tree, axes): ``tree`` on a 1-D mesh of ``devices`` ("episodes"), each leaf (or
+    subtree) whose vmap in_axes (``axes``, a prefix tree of 0 / None) is 0 split along its
+    leading episode axis, the others (None) replicated."""
+    mesh = jax.sharding.Mesh(np.array(devices), ("episodes",))
+    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
+    whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    def put(tree, axes):
+        return jax.tree.map(lambda ax, v: jax.device_put(v, split if ax == 0 else whole),
+                            axes, tree, is_leaf=lambda x: x is None)
+    return put
+
+
+def _sharded_chunk(model_axes, lcfg, devices):
+    """jit(shard_map(vmap(run_chunk))) over a 1-D mesh of ``devices``: each device runs the
+    vmapped chunk on its own episodes (the loop's batched while loops too, with their own trip
+    counts), so that the program holds no collective; outputs are split like the state."""
+    mesh = jax.sharding.Mesh(np.array(devices), ("episodes",))
+    split, whole = jax.sharding.PartitionSpec("episodes"), jax.sharding.PartitionSpec()
+
+    def specs(axes):
+        return jax.tree.map(lambda ax: split if ax == 0 else whole, axes,
+                            is_leaf=lambda x: x is None)
+    params_axes = loop.params_axes(0)
+    one = jax.vmap(lambda m, tr, s, pa: loop.run_chunk(m, tr, s, pa, lcfg),
+                   in_axes=(model_axes, loop.TRUTH_AXES, 0, params_axes))
+    return jax.jit(jax.shard_map(one, mesh=mesh, out_specs=split, check_vma=False, in_specs=(
+        specs(model_axes), specs(loop.TRUTH_AXES), split, specs(params_axes))))
+
+
+def _resharding(compiled, put):
+    """``compiled`` (a chunk program) that first puts its state argument on the episode
+    sharding it was compiled for: a call's output state may come back laid out otherwise."""
+    def call(model, tr, s, params):
+        return compiled(model, tr, put(s, 0), params)
+    return call
+
+
 def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, progress: bool,
-                on_batch, first: int = 0, targets=None, queue=None):
+                on_batch, first: int = 0, targets=None, queue=None, starts=None):
     """Runs episodes ``first:`` (a multiple of the batch size) in device batches and hands each
     finished batch to ``on_batch(lo, fin, poses, manager)``: its first episode's index, final
     metrics dict of (b,) arrays, poses (b, T' + 1, 3) with T' <= T (a batch that finished early
@@ -392,32 +439,54 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
     the compiled program's memory plan, the external VLM's stats or None).
 
     With ``queue`` (an external-VLM run) every step asks it the loop's questions
-    (``experiments.vlm_loop``) about ``targets`` (goal text per episode)."""
+    (``experiments.vlm_loop``) about ``targets`` (goal text per episode). ``starts``: the first
+    episodes of the batches to run (default: every batch from ``first``; a process of a
+    multi-process run gets its share, ``experiments.distributed``).
+
+    With several local devices each batch is sharded over them (``episode_devices``): padded
+    to a multiple of the device count, every per-episode input split along its episode axis
+    and the shared ones (model constants, network weights, a mesh scene) replicated, and the
+    chunk program is a shard_map of the vmapped chunk (``_sharded_chunk``): no collectives,
+    not even for the batched while loops' trip counts. Rows equal the one-device run's."""
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     n = start.shape[0]
     bsz = batch_size(cfg, n)
+    devices = episode_devices(queue is not None)
+    slots = -(-bsz // len(devices)) * len(devices)  # == bsz on one device
+    put = _sharder(devices) if len(devices) > 1 else None
+    starts = list(range(first, n, bsz) if starts is None else starts)
     world = World.for_houses(truth.house)
     nets = (controller_weights(cfg.weights)[0] if cfg.weights else None,
             detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
     timing, compile_s, stats = [], 0.0, []
-    bar = tqdm(total=(n - first) * cfg.max_steps, unit="step", disable=not progress,
-               desc="episodes", smoothing=0.0)
+    bar = tqdm(total=sum(min(lo + bsz, n) - lo for lo in starts) * cfg.max_steps, unit="step",
+               disable=not progress, desc="episodes", smoothing=0.0)
     programs = reset_fn = memory = sim_fn = None
-    for lo in range(first, n, bsz):
+    for lo in starts:
         hi = min(lo + bsz, n)
-        tr = _slice(truth, lo, hi, bsz)
+        tr = _slice(truth, lo, hi, slots)
         model, axes = world.batched_model(tr.house)
         if reset_fn is None:  # every batch has the same shapes: one program for all
             reset_fn, chunk_fn = loop.batched(axes, lcfg, params_axis=0)
-        s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
-        params = loop.LoopParams(_slice(manager, lo, hi, bsz), *nets)
+            if put is not None:
+                chunk_fn = _sharded_chunk(axes, lcfg, devices)
+        params = loop.LoopParams(_slice(manager, lo, hi, slots), *nets)
+        if put is None:
+            s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
+        else:  # sharded before the first compile: shardings are part of the programs' keys
+            model, tr = put(model, axes), put(tr, loop.TRUTH_AXES)
+            params = put(params, loop.params_axes(0))
+            s = put(reset_fn(tr, put(_slice(start, lo, hi, slots), 0),
+                             put(_slice(keys, lo, hi, slots), 0)), 0)
         if queue is not None:  # stepped from the host: keep everything on the device, committed
             model, tr, s, params = jax.device_put((model, tr, s, params), jax.devices()[0])
         if programs is None:
             t0 = time.perf_counter()
             if queue is None:
                 programs = chunk_fn.lower(model, tr, s, params).compile()
-                memory = program_memory(programs, bsz)
+                memory = program_memory(programs, slots // len(devices))  # per device
+                if put is not None:
+                    programs = _resharding(programs, put)
             else:
                 programs = vlm_loop.batched_halves(axes, lcfg)
                 vlm_loop.compile_halves(programs, model, tr, s, params)
@@ -431,9 +500,9 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
 
         t0 = time.perf_counter()
         if queue is None:
-            s, path = _sim_batch(programs, model, tr, s, params, lcfg, on_step)
+            s, path = sim_batch(programs, model, tr, s, params, lcfg, on_step)
         else:
-            names = list(targets[lo:hi]) + [targets[hi - 1]] * (bsz - (hi - lo))
+            names = list(targets[lo:hi]) + [targets[hi - 1]] * (slots - (hi - lo))
             simulated = queue.backend if isinstance(queue.backend, SimulatedBackend) else None
             service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
                                            cfg.vlm_mode, cfg.vlm_history, simulated)
@@ -447,7 +516,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
         bar.update((hi - lo) * cfg.max_steps - done_steps[0])
         fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
         fin = jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin)
-        timing.append(dict(episodes=hi - lo, slots=bsz, loop_seconds=loop_s,
+        timing.append(dict(episodes=hi - lo, slots=slots, loop_seconds=loop_s,
                            agent_steps=int(fin["num_steps"].sum())))
         on_batch(lo, fin, path[: hi - lo],
                  jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
@@ -581,9 +650,12 @@ def open_results(out: str, resolved: dict, resume: bool, bsz: int, total: int) -
     return done
 
 
-def environment() -> dict:
+def environment(external: bool = False) -> dict:
     """What produced a run: the device, package versions, and the git commit of the code
-    (None outside a checkout; ``git_dirty``: uncommitted changes to tracked files)."""
+    (None outside a checkout; ``git_dirty``: uncommitted changes to tracked files).
+    ``processes``: the processes of the run (``experiments.distributed``); ``devices_used``:
+    the devices its episodes ran on, ``episode_devices`` per process (``external``: an
+    external-VLM run, on one device)."""
     versions = {}
     for name in ("jax", "jaxlib", "mujoco", "flax", "numpy", "ofjax"):
         try:
@@ -601,21 +673,33 @@ def environment() -> dict:
 
     commit = git("rev-parse", "HEAD")
     dirty = git("status", "--porcelain", "--untracked-files=no") if commit else None
-    dev = jax.devices()[0]
+    dev = jax.local_devices()[0]
+    used = len(episode_devices(external)) * jax.process_count()
     return dict(platform=dev.platform, device=dev.device_kind, device_count=jax.device_count(),
-                versions=versions, git_commit=commit,
-                git_dirty=None if dirty is None else bool(dirty))
+                processes=jax.process_count(), devices_used=used, versions=versions,
+                git_commit=commit, git_dirty=None if dirty is None else bool(dirty))
 
 
-def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
-    """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
-    folder: each device batch's trajectory pictures and then its results.jsonl rows as it
-    finishes, summary.json from the whole results.jsonl at the end. ``resume``: continue the
-    run in ``cfg.out`` (RunFolderError where there is none or its config differs); without it
-    a folder holding a run is refused. ``inputs``: ``scene_inputs(cfg)`` when already loaded.
-    Returns the summary."""
-    t_start = time.perf_counter()
-    check_out(cfg.out, resume)
+@dataclasses.dataclass(frozen=True)
+class RunInputs:
+    """A run's episodes once per variant (variant-major, n = variants x episodes).
+
+    Attributes: truth (EpisodeTruth, leading n), start (n, 3) poses, keys (n, 2) PRNG keys
+    (episode i draws the same backend noise under every variant), manager (ManagerParams,
+    leading n), meta (n row dicts), variants, excluded (infeasible episodes left out)."""
+
+    truth: EpisodeTruth
+    start: np.ndarray
+    keys: np.ndarray
+    manager: ManagerParams
+    meta: list
+    variants: list
+    excluded: int
+
+
+def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
+    """The episodes of ``cfg`` under each of its variants. ``inputs``: ``scene_inputs(cfg)``
+    when already loaded."""
     if cfg.scene:
         truth, start, meta, excluded = scene_inputs(cfg) if inputs is None else inputs
     else:
@@ -627,18 +711,49 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     truth, start, meta, manager = with_variants(truth, start, meta, variants,
                                                 cfg.manager_params())
     for m in meta:
-        m["split"] = cfg.split
+        m.update(split=cfg.split, point={**dict(cfg.tags), **m["point"]})
+    keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
+        jnp.arange(len(meta)) % n_eps))
+    return RunInputs(truth, start, keys, manager, meta, variants, excluded)
+
+
+def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
+    """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
+    folder: each device batch's trajectory pictures and then its results.jsonl rows as it
+    finishes, summary.json from the whole results.jsonl at the end. ``resume``: continue the
+    run in ``cfg.out`` (RunFolderError where there is none or its config differs); without it
+    a folder holding a run is refused. ``inputs``: ``scene_inputs(cfg)`` when already loaded.
+    Returns the summary.
+
+    In a multi-process run (``experiments.distributed``) each process runs its share of the
+    batches into its own part file; process 0 writes config.json, merges the parts into
+    results.jsonl and writes summary.json, whose dict it returns (the others return None)."""
+    t_start = time.perf_counter()
+    me, nproc = distributed.process()
+    if nproc > 1 and resume:
+        raise RunFolderError("--resume continues single-process runs only")
+    if nproc > 1 and cfg.external:
+        raise ValueError("a multi-process run asks the simulated VLMs inside the loop only")
+    check_out(cfg.out, resume)
+    inp = prepare(cfg, inputs)
+    truth, start, keys, manager, meta = inp.truth, inp.start, inp.keys, inp.manager, inp.meta
+    variants, excluded = inp.variants, inp.excluded
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
                     manager_params={k: np.asarray(v).item() for k, v in
                                     dataclasses.asdict(cfg.manager_params()).items()})
     resolved = json.loads(json.dumps(resolved, default=str))  # as config.json stores it
-    done = open_results(cfg.out, resolved, resume, batch_size(cfg, len(meta)), len(meta))
+    bsz = batch_size(cfg, len(meta))
+    distributed.barrier("ofjax-run-checked")  # all have checked --out before config.json is
+    done = open_results(cfg.out, resolved, resume, bsz, len(meta)) if me == 0 else 0
     results = os.path.join(cfg.out, "results.jsonl")
+    starts = None
+    if nproc > 1:  # batch b is process b % nproc's; its rows go to this process's part file
+        os.makedirs(cfg.out, exist_ok=True)
+        starts = distributed.owned(range(0, len(meta), bsz), me, nproc)
+        results = distributed.part_path(cfg.out, me)
+        open(results, "w").close()
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
-    # Episode i draws the same backend noise under every VLM kind.
-    keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
-        jnp.arange(len(meta)) % n_eps))
     queue = make_queue(cfg) if cfg.external else None
     prompt_set = load_prompt_set(cfg.prompt_set).id
 
@@ -653,16 +768,24 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     try:
         timing, compile_s, memory, asked = run_batches(
             truth, start, keys, manager, cfg, cfg.progress, on_batch, done,
-            [m["goal_text"] for m in meta], queue)
+            [m["goal_text"] for m in meta], queue, starts)
     finally:
         queue_metrics = queue.metrics() if queue is not None else None
         if queue is not None:
             queue.close()
+    if nproc > 1:
+        distributed.write_timing(cfg.out, me, timing, compile_s, memory)
+        distributed.barrier("ofjax-run-done")
+        if me != 0:
+            print(f"process {me}: {len(starts)} batches into {cfg.out}")
+            return None
+        timing, compile_s, memory = distributed.merge(cfg.out, len(meta), bsz, nproc)
+        results = os.path.join(cfg.out, "results.jsonl")
     rows_out = report.read_jsonl(results)
     loop_s = sum(b["loop_seconds"] for b in timing)
     # wall time, steps and rates are this invocation's; resumed_episodes says what it took over
     agent_steps = sum(b["agent_steps"] for b in timing)
-    env = environment()
+    env = environment(queue is not None)
     wall = time.perf_counter() - t_start
     parts = {v.label: report.summarize([r for r in rows_out if _tagged(r, v)], wall,
                                        agent_steps, env["device"], excluded) for v in variants}

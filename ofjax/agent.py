@@ -44,7 +44,6 @@ class AgentConfig:
         encoder, decoding.
       learned: the learned detector's post-processing (K = 11 slots).
       manager: frontier / cleared / object slot capacities.
-      keyframe_interval: steps between detections and VLM reasoning (paper: 6).
       max_masks: M, target masks per frame from the segmenter.
       min_mask_pixels: smaller masks are ignored (too few depth points for a centroid).
     """
@@ -54,7 +53,6 @@ class AgentConfig:
     frontiernet: FrontierNetConfig = FrontierNetConfig()
     learned: learned_frontiers.LearnedFrontierConfig = learned_frontiers.LearnedFrontierConfig()
     manager: mgr.ManagerConfig = mgr.ManagerConfig()
-    keyframe_interval: int = 6
     max_masks: int = 4
     min_mask_pixels: int = 4
 
@@ -138,10 +136,11 @@ def goal(state: AgentState, T_wc):
     return mgr.goal(state.manager, robot_pose(T_wc))
 
 
-def wants_keyframe(state: AgentState, T_wc, t, cfg: AgentConfig, params: mgr.ManagerParams):
-    """() bool: detect and ask the VLM now: every ``keyframe_interval`` steps (step t), and when
-    the robot has turned to face an emergency rotation frontier."""
-    return ((t % cfg.keyframe_interval) == 0) | mgr.facing_rotation(state.manager,
+def wants_keyframe(state: AgentState, T_wc, t, params: mgr.ManagerParams):
+    """() bool: detect and ask the VLM now: every ``params.keyframe_interval`` steps (step t,
+    the paper's prediction interval), and when the robot has turned to face an emergency
+    rotation frontier."""
+    return ((t % params.keyframe_interval) == 0) | mgr.facing_rotation(state.manager,
                                                                      robot_pose(T_wc), params)
 
 

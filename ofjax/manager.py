@@ -56,6 +56,10 @@ class ManagerParams:
     w_gain: jax.Array  # exponent of the information gain ĝ
     w_dist: jax.Array  # exponent of the planar distance d
     w_random: jax.Array  # weight of the random score r, in [0, 1]
+    # The paper's "prediction interval" [steps] (int32): detection + set-of-marks query every
+    # this many steps. Read by the agent (``ofjax.agent.wants_keyframe``), kept here so that it
+    # sweeps with the thresholds in one program.
+    keyframe_interval: jax.Array
 
 
 def default_params() -> ManagerParams:
@@ -66,7 +70,7 @@ def default_params() -> ManagerParams:
         tau_merge=f(1.8), alpha=f(10.0), r_clear=f(0.5), r_near=f(0.2), r_goal=f(1.0),
         t_stall=i(15), eps_stall=f(0.1), p_presence=f(0.7), g_min=f(0.5), n_emergency=i(3),
         r_sep=f(0.7), r_obj_merge=f(0.5), yaw_tol=f(0.3),
-        w_prob=f(1.0), w_gain=f(1.0), w_dist=f(1.0), w_random=f(0.0),
+        w_prob=f(1.0), w_gain=f(1.0), w_dist=f(1.0), w_random=f(0.0), keyframe_interval=i(6),
     )
 
 

@@ -119,7 +119,7 @@ class RobotState:
 
 def _observe(state: RobotState, rgb, depth, T_wc, K, params, cfg: NavigatorConfig):
     """(keyframe () bool, frontiers, presence wanted () bool) of one frame."""
-    keyframe = ofa.wants_keyframe(state.agent, T_wc, state.t, cfg.agent, params)
+    keyframe = ofa.wants_keyframe(state.agent, T_wc, state.t, params)
     fr = ofa.perceive(rgb, depth, T_wc, K, state.agent, cfg.agent, params)
     wanted = ofa.wants_presence(state.agent, T_wc, state.arrived, state.unreachable, params)
     return keyframe, fr, wanted

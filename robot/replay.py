@@ -17,7 +17,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ofjax.prompts import DEFAULT_PROMPTS
 from ofjax.serving.cache import AnswerCache
 from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
 from ofjax.serving.queue import VLMQueue
@@ -78,7 +77,7 @@ def main(argv=None) -> int:
     backend = OpenAIBackend(OpenAIConfig(base_url=args.vlm_url, model=args.vlm_model))
     cache = AnswerCache(args.vlm_cache) if args.vlm_cache else None
     cfg = NavigatorConfig(wait_for_answers=not args.no_wait)
-    with VLMQueue(backend, cache=cache, prompt_set=DEFAULT_PROMPTS.id) as queue:
+    with VLMQueue(backend, cache=cache) as queue:
         decisions = replay(Navigator(queue, cfg), rec)
     write_decisions(decisions, args.out)
     stops = sum(d.action == 0 for d in decisions)

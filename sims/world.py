@@ -61,7 +61,8 @@ class World:
         assert np.all(m.geom_quat[:-1] == (1, 0, 0, 0)) and np.all(m.geom_pos[-1, :2] == 0)
         _, x, y, _ = m.geom_quat[-1]  # the capsule's axis (its rotated z) must be +-z
         assert np.isclose(abs(1 - 2 * (x * x + y * y)), 1.0)
-        self.model = mjx.put_model(m)
+        # this process's device: in a multi-process group jax.devices()[0] is process 0's
+        self.model = mjx.put_model(m, device=jax.local_devices()[0])
 
     @classmethod
     def for_houses(cls, houses: House) -> World:

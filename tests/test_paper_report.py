@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments import paper_report, plots, report, stats
+from experiments import cli, paper_report, plots, report, stats
 from experiments.cli import UsageError
 
 CATEGORIES = ("chair", "bed", "plant")
@@ -105,7 +105,7 @@ def runs(tmp_path_factory):
     write_run(study / "no_reasons", make_rows([1, 1, 1, 1, 0, 1, 1], vlm="openai",
                                               prompt_set="no_reasons@v1"))
     out = root / "report"
-    assert paper_report.main([str(root), "--out", str(out)]) == 0
+    assert cli.main(["report", str(root), "--out", str(out)]) == 0
     return root, out, (out / "report.md").read_text()
 
 
@@ -223,7 +223,7 @@ def test_bad_dirs_are_one_line_errors(tmp_path, capsys):
     with pytest.raises(UsageError, match="no such folder"):
         paper_report.write_report([str(tmp_path / "missing")], str(tmp_path / "r"))
     os.makedirs(tmp_path / "empty" / "sub")
-    assert paper_report.main([str(tmp_path / "empty"), "--out", str(tmp_path / "r")]) == 2
+    assert cli.main(["report", str(tmp_path / "empty"), "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "holds no results.jsonl" in err and "Traceback" not in err
     bad = tmp_path / "bad"

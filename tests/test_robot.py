@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 
 from experiments.chat_server import ChatServer
-from ofjax.prompts import DEFAULT_PROMPTS
 from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
 from ofjax.serving.queue import VLMQueue
 from robot import replay as rp
@@ -46,7 +45,7 @@ def server():
 
 def _queue(server):
     backend = OpenAIBackend(OpenAIConfig(base_url=server.url, model="sim-vlm"))
-    return VLMQueue(backend, prompt_set=DEFAULT_PROMPTS.id)
+    return VLMQueue(backend)
 
 
 def test_replay_compiles_once_and_repeats(recording, server):

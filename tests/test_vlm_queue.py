@@ -38,8 +38,7 @@ def _probs(text):
 
 def _queue(server, cache=None, timeout=2.0, **cfg):
     backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm", timeout=timeout))
-    return VLMQueue(backend, QueueConfig(**{**FAST, "timeout": timeout, **cfg}), cache,
-                    prompt_set="paper@v1")
+    return VLMQueue(backend, QueueConfig(**{**FAST, "timeout": timeout, **cfg}), cache)
 
 
 def test_answers_are_the_servers_and_the_key_is_sent_not_kept(monkeypatch):
@@ -159,16 +158,17 @@ def test_cache_replays_a_run_without_calling_the_server(tmp_path):
     assert [r.text for r in again] == first and all(r.cached and r.attempts == 0 for r in again)
 
 
-def test_cache_key_covers_backend_model_params_prompt_set_and_image():
+def test_cache_key_covers_backend_model_params_and_the_request():
     query = _frontier_queries(1)[0]
     other = Query(query.prompt, _images(1, seed=9), query.schema)
 
-    def key(q=query, prompt_set="paper@v1", url="http://x/v1", **cfg):
+    def key(q=query, url="http://x/v1", **cfg):
         b = OpenAIBackend(OpenAIConfig(url, **{"model": "m", **cfg}))
-        return cache_key(b.name, b.model, b.params(), prompt_set, q)
+        return cache_key(b.name, b.model, b.params(), q)
 
-    keys = {key(), key(prompt_set="paper@v2"), key(model="m2"), key(temperature=0.7),
-            key(q=other), key(q=Query(query.prompt, query.images, None))}
+    keys = {key(), key(model="m2"), key(temperature=0.7), key(q=other),
+            key(q=Query(query.prompt, query.images, None)),
+            key(q=Query(query.prompt + " ", query.images, query.schema))}
     assert len(keys) == 6
     assert key(url="http://y/v1") == key()  # the same model elsewhere answers the same
 

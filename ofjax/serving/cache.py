@@ -23,13 +23,17 @@ from pathlib import Path
 
 from ofjax.serving.query import Query
 
-FORMAT = "ofjax-vlm-cache-1"
+# 2: the key no longer holds the prompt-set id; an identical request under two prompt sets (a
+# prompt study) is asked once
+FORMAT = "ofjax-vlm-cache-2"
 
 
-def cache_key(backend: str, model: str, params: dict, prompt_set: str, query: Query) -> str:
-    """sha256 hex over the backend kind, model, params, prompt-set id and ``query.digest()``."""
-    head = json.dumps({"format": FORMAT, "backend": backend, "model": model, "params": params,
-                       "prompt_set": prompt_set}, sort_keys=True)
+def cache_key(backend: str, model: str, params: dict, query: Query) -> str:
+    """sha256 hex over the backend kind, model, params and ``query.digest()``: the whole
+    request (prompt, schema, images), whichever prompt set it came from. The cache holds the
+    raw answer text, which each set's parser reads for itself."""
+    head = json.dumps({"format": FORMAT, "backend": backend, "model": model, "params": params},
+                      sort_keys=True)
     return hashlib.sha256(head.encode() + b"\0" + query.digest().encode()).hexdigest()
 
 

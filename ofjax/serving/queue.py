@@ -94,12 +94,11 @@ class VLMQueue:
       backend: the ``ofjax.serving.query.Backend`` to call.
       cfg: concurrency, rate limit, retries and timeout.
       cache: an ``AnswerCache`` or None.
-      prompt_set: id of the prompt set the queries come from (part of the cache key).
     """
 
     def __init__(self, backend: Backend, cfg: QueueConfig = QueueConfig(),
-                 cache: AnswerCache | None = None, prompt_set: str = ""):
-        self.backend, self.cfg, self.cache, self.prompt_set = backend, cfg, cache, prompt_set
+                 cache: AnswerCache | None = None):
+        self.backend, self.cfg, self.cache = backend, cfg, cache
         self._params = dict(backend.params())
         self._rng = random.Random(cfg.seed)
         self._lock = threading.Lock()
@@ -127,8 +126,7 @@ class VLMQueue:
     # -- submitting ---------------------------------------------------------------------------
 
     def key(self, query: Query) -> str:
-        return cache_key(self.backend.name, self.backend.model, self._params, self.prompt_set,
-                         query)
+        return cache_key(self.backend.name, self.backend.model, self._params, query)
 
     def submit(self, query: Query) -> concurrent.futures.Future:
         """Queues one query; returns a Future of its ``Result`` (never raises for the query's

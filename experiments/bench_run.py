@@ -1,0 +1,147 @@
+"""`python -m experiments.bench_run`: end-to-end throughput of the whole method.
+
+Agent-steps/s of complete episodes (render, detect, simulated VLM and segmenter, frontier
+manager, controller, physics, metrics: ``experiments.loop`` as ``ofjax run`` compiles it) over
+batch sizes, for two setups:
+
+  geometric+map       the geometric frontier detector and the map-based controller
+  learned+pointnav    FrontierNet and the PointNav policy network (weights from
+                      --frontier-weights / --weights, else random ones of the default
+                      architectures: the arithmetic does not depend on the values), at
+                      --learned-resolution: the policy reads 224 x 224 depth, more than
+                      160 x 120 has
+
+Each batch is B episodes of the split under the simulated semantic VLM, run from reset until
+every episode is done or ``--max-steps``, as ``ofjax run``'s batch loop runs them (chunks of
+steps, poses back to the host after each). The program is compiled once per (setup, B), run
+once to warm up, then timed ``--repeats`` times (``jax.block_until_ready``); the figure is the
+median. agent-steps counts the steps episodes actually took (a finished episode stops counting).
+
+Usage: ``python -m experiments.bench_run --batch-sizes 256,1024,4096 --setups all``.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+from experiments import loop, runner
+from ofjax import frontiernet as fnet
+from ofjax import frontiernet_convert
+from policies import pointnav, pointnav_convert
+from sims.world import World
+
+SETUPS = {
+    "geometric+map": dict(),
+    "learned+pointnav": dict(frontiers="learned", controller="pointnav"),
+}
+
+
+def random_weights(root: str) -> tuple[str, str]:
+    """(pointnav folder, FrontierNet folder) of randomly initialised default networks."""
+    pn, fr = os.path.join(root, "pointnav"), os.path.join(root, "frontiernet")
+    pcfg = pointnav.PointNavConfig()
+    pointnav_convert.save_params(pointnav.init_params(jax.random.key(0), pcfg), pcfg, pn)
+    fcfg = fnet.FrontierNetConfig()
+    frontiernet_convert.save_params(fnet.init_variables(jax.random.key(0), fcfg), fcfg, fr)
+    return pn, fr
+
+
+def bench_batch(cfg: runner.RunConfig, repeats: int) -> dict:
+    """Times full batches of ``cfg.episodes`` episodes; returns one table row."""
+    inp = runner.prepare(cfg)
+    lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
+    model, axes = World.for_houses(inp.truth.house).batched_model(inp.truth.house)
+    reset_fn, chunk_fn = loop.batched(axes, lcfg, params_axis=0)
+    params = loop.LoopParams(
+        inp.manager, runner.controller_weights(cfg.weights)[0] if cfg.weights else None,
+        runner.detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
+    s0 = reset_fn(inp.truth, inp.start, inp.keys)
+    dev = jax.devices()[0]
+    model, tr, s0, params = jax.device_put((model, inp.truth, s0, params), dev)
+    t0 = time.perf_counter()
+    program = chunk_fn.lower(model, tr, s0, params).compile()
+    compile_s = time.perf_counter() - t0
+
+    def episodes():
+        s, _ = runner.sim_batch(program, model, tr, s0, params, lcfg, lambda s: None)
+        return jax.block_until_ready(s)
+
+    s = episodes()  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        s = episodes()
+        times.append(time.perf_counter() - t0)
+    steps = int(np.minimum(np.asarray(s.t), cfg.max_steps).sum())
+    sec = statistics.median(times)
+    return dict(episodes=cfg.episodes, agent_steps=steps, seconds=sec,
+                agent_steps_per_s=steps / sec, compile_s=compile_s,
+                steps_per_episode=steps / cfg.episodes)
+
+
+def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
+          weights: str = "", frontier_weights: str = "", split: str = "hm3d-like") -> list[dict]:
+    """One row per (setup, batch); ``resolutions``: setup -> (width, height)."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        if "learned+pointnav" in setups and not (weights and frontier_weights):
+            pn, fr = random_weights(tmp)
+            weights, frontier_weights = weights or pn, frontier_weights or fr
+        for name in setups:
+            nets = (dict(weights=weights, frontier_weights=frontier_weights)
+                    if name == "learned+pointnav" else {})
+            width, height = resolutions[name]
+            for b in batch_sizes:
+                cfg = runner.RunConfig(episodes=b, batch=b, vlm="semantic", width=width,
+                                       height=height, split=split, max_steps=max_steps,
+                                       progress=False, plots=0, **SETUPS[name], **nets)
+                row = dict(setup=name, batch=b, resolution=f"{width}x{height}",
+                           **bench_batch(cfg, repeats))
+                rows.append(row)
+                print(format_row(row), flush=True)
+    return rows
+
+
+HEADER = (f"{'setup':18s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/batch':>8s} "
+          f"{'steps/ep':>8s} {'compile s':>9s}")
+
+
+def format_row(r: dict) -> str:
+    return (f"{r['setup']:18s} {r['resolution']:>7s} {r['batch']:6d} "
+            f"{r['agent_steps_per_s']:14,.0f} "
+            f"{r['seconds']:8.2f} {r['steps_per_episode']:8.1f} {r['compile_s']:9.1f}")
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--batch-sizes", default="4,16")
+    p.add_argument("--setups", default="all", help=f"all, or some of {', '.join(SETUPS)}")
+    p.add_argument("--resolution", default="160x120", help="geometric+map's WxH")
+    p.add_argument("--learned-resolution", default="320x240", help="learned+pointnav's WxH")
+    p.add_argument("--max-steps", type=int, default=500)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--split", default="hm3d-like")
+    p.add_argument("--weights", default="", help="PointNav weights (default: random)")
+    p.add_argument("--frontier-weights", default="", help="FrontierNet weights (default: random)")
+    a = p.parse_args(argv)
+    setups = list(SETUPS) if a.setups == "all" else a.setups.split(",")
+    unknown = set(setups) - set(SETUPS)
+    if unknown:
+        p.error(f"unknown setup {sorted(unknown)[0]!r}; choose from {', '.join(SETUPS)}")
+    res = {s: tuple(int(v) for v in r.split("x")) for s, r in
+           zip(SETUPS, (a.resolution, a.learned_resolution))}
+    print(f"{jax.devices()[0].device_kind}, {a.split}, max {a.max_steps} steps, median of "
+          f"{a.repeats}")
+    print(HEADER)
+    return bench([int(b) for b in a.batch_sizes.split(",")], setups, res, a.max_steps,
+                 a.repeats, a.weights, a.frontier_weights, a.split)
+
+
+if __name__ == "__main__":
+    main()

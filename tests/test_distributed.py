@@ -1,0 +1,159 @@
+"""`ofjax run` over several devices and several processes gives the one-device run's rows.
+
+Every run is a fresh `python -m experiments.cli run` process on CPU (JAX reads the device count
+and the process group when it starts). One single-process, one-device run is the reference:
+
+* (a) with two forced host devices the episodes of each batch are sharded over both (a batch of
+  3 is padded to 4 slots); results.jsonl equals the reference's byte for byte and the summary
+  says 2 devices;
+* (b) two processes of one device each, started at once and meeting at a coordinator on a free
+  port, form one run (batch 0 on process 0, batch 1 on process 1); process 0's merged
+  results.jsonl equals the reference's byte for byte, no part file is left, and summary.json
+  equals the reference's but for timings and the environment;
+* (c) bad combinations of --num-processes / --process-id / --coordinator exit 2 with one
+  `ofjax: error:` line, before any JAX work.
+
+The reference and (a) run side by side, then the two processes of (b).
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FLAGS = ["run", "--episodes", "5", "--batch", "3", "--max-steps", "24", "--resolution",
+         "64x48", "--plots", "0", "--seed", "0", "--no-progress"]
+TIMEOUT_S = 900
+ERROR_LINE = re.compile(r"^ofjax: error: \S")
+# fields of summary.json that are timings (or the machine), free to differ between the runs
+TIMING = {"wall_seconds", "agent_steps_per_second", "loop_seconds", "compile_seconds",
+          "batches", "environment", "program_memory"}
+
+
+def _env(devices: int = 1, **extra) -> dict:
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", JAX_PLATFORMS="cpu", **extra)
+    flags = [f for f in env.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    if devices > 1:
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
+    return env
+
+
+class Job:
+    """One `python -m experiments.cli ...` in the background, its output in files."""
+
+    def __init__(self, args: list[str], log_dir: Path, name: str, env: dict):
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.args, self.err_path = args, log_dir / f"{name}.stderr"
+        with open(log_dir / f"{name}.stdout", "w") as out, open(self.err_path, "w") as err:
+            self.proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", *args],
+                                         stdout=out, stderr=err, stdin=subprocess.DEVNULL,
+                                         env=env, cwd=ROOT)
+
+    def wait(self) -> tuple[int, str]:
+        try:
+            self.proc.wait(timeout=TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+            pytest.fail(f"`{' '.join(self.args)}` ran over {TIMEOUT_S} s")
+        return self.proc.returncode, self.err_path.read_text()
+
+
+def _ok(res: tuple[int, str], what: str) -> None:
+    code, err = res
+    assert code == 0, f"{what} exited {code}:\n{err[-4000:]}"
+    assert "Traceback" not in err, err[-4000:]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("distributed")
+    cache = dict(JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"))  # process 0 reuses ref's
+    first = dict(ref=Job(FLAGS + ["--out", str(base / "ref")], base, "ref", _env(1, **cache)),
+                 two_devices=Job(FLAGS + ["--out", str(base / "two_devices")], base,
+                                 "two_devices", _env(2)))
+    res = {k: job.wait() for k, job in first.items()}
+    group = ["--num-processes", "2", "--coordinator", f"127.0.0.1:{_free_port()}",
+             "--out", str(base / "two_processes")]
+    procs = [Job(FLAGS + group + ["--process-id", str(i)], base, f"process{i}", _env(1, **cache))
+             for i in range(2)]
+    res.update({f"process{i}": job.wait() for i, job in enumerate(procs)})
+    return base, res
+
+
+def _summary(path: Path) -> dict:
+    return json.loads((path / "summary.json").read_text())
+
+
+def test_episodes_sharded_over_two_devices_give_the_same_rows(runs):
+    base, res = runs
+    _ok(res["ref"], "the one-device run")
+    _ok(res["two_devices"], "the two-device run")
+    ref = (base / "ref" / "results.jsonl").read_bytes()
+    assert ref.count(b"\n") == 5
+    assert (base / "two_devices" / "results.jsonl").read_bytes() == ref
+    one, two = _summary(base / "ref"), _summary(base / "two_devices")
+    assert one["environment"]["devices_used"] == 1
+    assert two["environment"]["devices_used"] == 2 and two["environment"]["processes"] == 1
+    assert [b["slots"] for b in two["batches"]] == [4, 4]  # 3 and 2 episodes, padded
+    assert {k: v for k, v in two.items() if k not in TIMING} == {
+        k: v for k, v in one.items() if k not in TIMING}
+
+
+def test_two_processes_form_one_run_with_the_same_rows(runs):
+    base, res = runs
+    _ok(res["ref"], "the one-device run")
+    _ok(res["process0"], "process 0")
+    _ok(res["process1"], "process 1")
+    out = base / "two_processes"
+    assert (out / "results.jsonl").read_bytes() == (base / "ref" / "results.jsonl").read_bytes()
+    assert sorted(p.name for p in out.iterdir()) == [
+        "config.json", "results.jsonl", "summary.json", "trajectories"]  # no part files left
+    assert (out / "config.json").read_text() == (base / "ref" / "config.json").read_text(
+        ).replace(str(base / "ref"), str(out))
+    one, two = _summary(base / "ref"), _summary(out)
+    assert two["environment"]["processes"] == 2 and two["environment"]["devices_used"] == 2
+    assert [b["episodes"] for b in two["batches"]] == [3, 2]
+    assert {k: v for k, v in two.items() if k not in TIMING} == {
+        k: v for k, v in one.items() if k not in TIMING}
+
+
+BAD = {
+    "alone": (["--num-processes", "2"], "go together"),
+    "no_count": (["--process-id", "0", "--coordinator", "127.0.0.1:1"], "go together"),
+    "id_out_of_range": (["--num-processes", "2", "--process-id", "2", "--coordinator",
+                         "127.0.0.1:1"], "--process-id"),
+    "bad_coordinator": (["--num-processes", "2", "--process-id", "0", "--coordinator",
+                         "localhost"], "--coordinator"),
+    "resume": (["--num-processes", "2", "--process-id", "0", "--coordinator", "127.0.0.1:1",
+                "--resume"], "--resume"),
+}
+
+
+def test_bad_process_flags_are_one_error_line(tmp_path):
+    jobs = {name: Job(FLAGS + flags + ["--out", str(tmp_path / name)], tmp_path, name, _env())
+            for name, (flags, _) in BAD.items()}
+    jobs["no_out"] = Job(FLAGS + ["--num-processes", "2", "--process-id", "0",
+                                  "--coordinator", "127.0.0.1:1"], tmp_path, "no_out", _env())
+    for name, job in jobs.items():
+        code, err = job.wait()
+        lines = [line for line in err.splitlines() if line.startswith("ofjax")]
+        assert code == 2, f"{name}: exit {code}\n{err[-2000:]}"
+        assert "Traceback" not in err and len(lines) == 1 and ERROR_LINE.match(lines[0]), err
+        assert BAD[name][1] in lines[0] if name in BAD else "--out" in lines[0], lines[0]
+        assert not (tmp_path / name).exists()

@@ -1,0 +1,111 @@
+"""`ofjax sweep`: grids parse and expand, traced points run side by side in one program whose
+rows equal the points run one by one, structural values get their own run folders."""
+import json
+
+import pytest
+
+from experiments import cli, sweep
+
+TINY = ["--set", "run.episodes=2", "--set", "run.max_steps=24", "--set", "run.width=64",
+        "--set", "run.height=48", "--set", "run.plots=0", "--no-progress"]
+
+
+def test_grid_parses_typed_values_and_expands():
+    fields = sweep.parse_grid(["manager.tau_merge=1,2.5", "manager.t_stall=10,20",
+                               "run.method=openfrontier,no_gain"])
+    assert fields[0] == ("manager.tau_merge", (1.0, 2.5))
+    assert fields[1] == ("manager.t_stall", (10, 20))
+    assert fields[2] == ("run.method", ("openfrontier", "no_gain"))
+    points = sweep.grid_points(fields)
+    assert len(points) == 8 and points[0] == {"manager.tau_merge": 1.0, "manager.t_stall": 10,
+                                             "run.method": "openfrontier"}
+    listed = sweep.grid_points(fields[:2], listed=True)
+    assert listed == [{"manager.tau_merge": 1.0, "manager.t_stall": 10},
+                      {"manager.tau_merge": 2.5, "manager.t_stall": 20}]
+    assert sweep.traced("manager.g_min") and sweep.traced("run.vlm")
+    assert not sweep.traced("run.max_steps")
+
+
+@pytest.mark.parametrize("grid, message", [
+    ([], "at least one --grid"), (["manager.tau_merge="], "no values"),
+    (["manager.t_stall=1.5"], "not an integer"), (["manager.nope=1"], "unknown field"),
+    (["manager.g_min=1", "manager.g_min=2"], "given twice")])
+def test_bad_grids_are_one_clear_error(grid, message):
+    with pytest.raises(ValueError, match=message):
+        sweep.parse_grid(grid)
+
+
+def test_listed_grids_need_equal_lengths():
+    with pytest.raises(ValueError, match="as many values"):
+        sweep.grid_points(sweep.parse_grid(["manager.g_min=1,2", "manager.r_near=1"]), True)
+
+
+def test_cli_refuses_bad_sweeps(capsys):
+    assert cli.main(["sweep", "hm3d-like", "--grid", "manager.nope=1,2"]) == 2
+    assert "manager.nope" in capsys.readouterr().err
+    assert cli.main(["sweep", "no-such-config", "--grid", "manager.g_min=1"]) == 2
+    assert "no-such-config" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def traced_sweep(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "s"
+    argv = ["sweep", "hm3d-like", "--grid", "manager.tau_merge=1.0,2.5",
+            "--grid", "run.method=openfrontier,nearest_frontier", "--out", str(out)] + TINY
+    assert cli.main(argv) == 0
+    return out
+
+
+def test_traced_points_share_one_program_and_match_one_by_one(traced_sweep):
+    index = json.loads((traced_sweep / "sweep.json").read_text())
+    assert index["points"] == 4 and [r["folder"] for r in index["runs"]] == ["all"]
+    run = index["runs"][0]
+    assert run["variants"] == 4 and run["episodes"] == 8
+    # one compile for the grid, one per point one after another
+    assert run["identical_results"] and run["differing_rows"] == 0
+    assert run["speedup"] > 0 and run["one_by_one"]["compile_seconds"] > 0
+    text = (traced_sweep / "all" / "results.jsonl").read_text()
+    rows = [json.loads(x) for x in text.splitlines()]
+    points = {(r["method"], r["point"]["manager.tau_merge"]) for r in rows}
+    assert points == {(m, t) for m in ("openfrontier", "nearest_frontier") for t in (1.0, 2.5)}
+    assert {r["vlm"] for r in rows if r["method"] == "nearest_frontier"} == {"constant"}
+    # the same two episodes under every point
+    assert len({(r["episode_id"], r["scene_id"]) for r in rows}) == 2
+    summary = json.loads((traced_sweep / "all" / "summary.json").read_text())
+    assert len(summary["per_variant"]) == 4
+
+
+def test_a_finished_sweep_is_not_overwritten(traced_sweep, capsys):
+    assert cli.main(["sweep", "hm3d-like", "--grid", "manager.g_min=1",
+                     "--out", str(traced_sweep)] + TINY) == 2
+    assert "already holds a sweep" in capsys.readouterr().err
+
+
+def test_structural_values_get_their_own_runs(tmp_path):
+    out = tmp_path / "s"
+    assert cli.main(["sweep", "hm3d-like", "--grid", "run.max_steps=12,24", "--grid",
+                     "manager.r_near=0.2,0.5", "--out", str(out), "--no-compare"] + TINY) == 0
+    index = json.loads((out / "sweep.json").read_text())
+    assert [r["folder"] for r in index["runs"]] == ["max_steps=12", "max_steps=24"]
+    for steps in (12, 24):
+        rows = [json.loads(x) for x in
+                (out / f"max_steps={steps}" / "results.jsonl").read_text().splitlines()]
+        assert len(rows) == 4 and all(r["num_steps"] <= steps for r in rows)
+        assert {r["point"]["run.max_steps"] for r in rows} == {steps}
+        assert {r["point"]["manager.r_near"] for r in rows} == {0.2, 0.5}
+
+
+def test_the_prediction_interval_is_a_traced_threshold():
+    import jax
+    import jax.numpy as jnp
+
+    from experiments import methods
+    from ofjax import agent as ofa
+
+    state = ofa.init(ofa.AgentConfig())
+    rows = methods.stack_params([methods.manager_params("openfrontier", keyframe_interval=3),
+                                 methods.manager_params("openfrontier")])
+    keyframe = jax.jit(jax.vmap(lambda p, t: ofa.wants_keyframe(state, jnp.eye(4), t, p),
+                                in_axes=(0, None)))
+    assert keyframe(rows, 3).tolist() == [True, False]
+    assert keyframe(rows, 6).tolist() == [True, True]
