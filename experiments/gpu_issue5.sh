@@ -39,8 +39,10 @@ if [ -n "$COMPARE" ]; then
   for c in map pointnav; do
     echo "== ObjectNav, $COMPARE episodes, controller $c"
     w=; [ $c = pointnav ] && w="--weights $run/weights"
+    # the policy reads 224 x 224 depth: both controllers see the same 320 x 240 camera
     timeout "${TC:-200}" $ofjax run --episodes "$COMPARE" --batch "$COMPARE" --controller $c $w \
-      --out "/tmp/objnav_$c" --no-progress --plots 0 2>&1 | quiet | tail -4
+      --resolution 320x240 --vlm semantic --out "/tmp/objnav_$c" --no-progress --plots 0 2>&1 \
+      | quiet | tail -4
     cp "/tmp/objnav_$c/summary.json" "$out/objnav_$c.json"
   done
 fi
