@@ -53,10 +53,28 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, help="report folder: report.md and its PNGs")
     p.add_argument("--trajectories", type=int, default=TRAJECTORIES_PER_RUN,
                    help="trajectory pictures copied per run")
+    p.add_argument("--videos", metavar="ROWS",
+                   help="episode videos (view with set-of-marks beside the top-down map) of "
+                        "these results.jsonl rows of every run, e.g. 0,3: re-simulated, so "
+                        "slow (experiments/episode_video.py)")
 
 
 def handle(args) -> None:
+    rows = None
+    if args.videos is not None:
+        from experiments import episode_video  # late: loads JAX and the simulator
+        try:
+            rows = episode_video.parse_rows(args.videos)
+        except ValueError as e:
+            raise _usage(str(e)) from None
     path = write_report(args.dirs, args.out, trajectories=args.trajectories)
+    if rows is not None:
+        try:
+            md = episode_video.report_videos(load_runs(args.dirs), args.out, rows)
+        except ValueError as e:
+            raise _usage(str(e)) from None
+        with open(path, "a") as f:
+            f.write("\n" + "\n".join(md))
     print(path)
 
 

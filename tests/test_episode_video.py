@@ -1,0 +1,110 @@
+"""Episode videos (experiments/episode_video.py) of a tiny run folder: the MP4 reads back with
+its frame count and size, the replay reproduces the results.jsonl row, the camera moves, and
+``ofjax report --videos`` writes and links the video; a bad row is a one-line error."""
+from __future__ import annotations
+
+import json
+import os
+
+import cv2
+import numpy as np
+import pytest
+
+from experiments import cli, episode_video
+from experiments.runner import RunConfig, run
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("ev") / "run")
+    run(RunConfig(episodes=2, max_steps=16, width=64, height=48, plots=0, progress=False,
+                  out=out))
+    return out
+
+
+@pytest.fixture(scope="module")
+def video(run_dir, tmp_path_factory):
+    path = str(tmp_path_factory.mktemp("vid") / "episode_0001.mp4")
+    return episode_video.episode_video(run_dir, 1, path)
+
+
+def read_frames(path: str) -> list[np.ndarray]:
+    cap = cv2.VideoCapture(path)
+    frames = []
+    while True:
+        ok, f = cap.read()
+        if not ok:
+            break
+        frames.append(f)
+    cap.release()
+    return frames
+
+
+def test_video_reads_back(video, run_dir):
+    assert video["format"] == "mp4", video["note"]
+    assert os.path.isfile(video["path"])
+    with open(os.path.join(run_dir, "results.jsonl")) as f:
+        row = [json.loads(line) for line in f][1]
+    assert video["steps"] == row["num_steps"]
+    assert video["frames"] == row["num_steps"] + 1  # a frame per step, then the final view
+    frames = read_frames(video["path"])
+    assert len(frames) == video["frames"]
+    w, h = video["size"]
+    assert all(f.shape == (h, w, 3) for f in frames)
+
+
+def test_replay_matches_results(video):
+    assert video["matches_results"] is True
+    assert video["replay"] == "single"  # one episode reproduces its batch's row on CPU
+
+
+def test_frames_change(video):
+    frames = read_frames(video["path"])
+    view_w = frames[0].shape[1] // 3  # inside the RGB panel on the left
+    diffs = [np.abs(a[:300, :view_w].astype(int) - b[:300, :view_w].astype(int)).mean()
+             for a, b in zip(frames, frames[1:])]
+    assert sum(d > 1.0 for d in diffs) >= len(diffs) // 2  # the camera moves most steps
+
+
+def test_report_videos(run_dir, tmp_path):
+    out = str(tmp_path / "report")
+    assert cli.main(["report", run_dir, "--out", out, "--videos", "1"]) == 0
+    name = "video_run_episode_0001.mp4"
+    assert len(read_frames(os.path.join(out, name))) > 1
+    with open(os.path.join(out, "report.md")) as f:
+        md = f.read()
+    assert "## 7. Episode videos" in md and f"]({name})" in md
+    assert "matches results.jsonl" in md and "DOES NOT" not in md
+
+
+@pytest.mark.parametrize("videos, message", [("5", "no row 5"), ("x", "bad --videos")])
+def test_report_bad_rows(run_dir, tmp_path, capsys, videos, message):
+    out = str(tmp_path / "report")
+    assert cli.main(["report", run_dir, "--out", out, "--videos", videos]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and err.startswith("ofjax: error:")
+    made = os.listdir(out) if os.path.isdir(out) else []
+    assert not [f for f in made if f.startswith("video_")]
+
+
+def test_bad_folders(tmp_path, run_dir):
+    with pytest.raises(ValueError, match="no config.json"):
+        episode_video.episode_video(str(tmp_path), 0, str(tmp_path / "v.mp4"))
+    with pytest.raises(ValueError, match="no row 2"):
+        episode_video.episode_video(run_dir, 2, str(tmp_path / "v.mp4"))
+    ext = tmp_path / "ext"
+    ext.mkdir()
+    with open(os.path.join(run_dir, "config.json")) as f:
+        config = json.load(f)
+    config["run"].update(vlm=["openai"], vlm_url="http://localhost:8000/v1", vlm_model="m")
+    (ext / "config.json").write_text(json.dumps(config))
+    (ext / "results.jsonl").write_text(open(os.path.join(run_dir, "results.jsonl")).read())
+    with pytest.raises(ValueError, match="external-VLM run"):
+        episode_video.episode_video(str(ext), 0, str(tmp_path / "v.mp4"))
+
+
+def test_run_config_round_trip():
+    cfg = RunConfig(episodes=2, vlm=("oracle", "semantic"), manager=(("tau_merge", 1.5),),
+                    grid=({"tau_merge": 1.2}, {"tau_merge": 1.8}), categories=("plant",))
+    stored = json.loads(json.dumps({"run": cfg.__dict__}, default=str))
+    assert episode_video.run_config(stored) == cfg
