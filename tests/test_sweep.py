@@ -50,7 +50,9 @@ def test_cli_refuses_bad_sweeps(capsys):
 @pytest.fixture(scope="module")
 def traced_sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "s"
-    argv = ["sweep", "hm3d-like", "--grid", "manager.tau_merge=1.0,2.5",
+    # two points (each run alone costs a compile): a threshold and a method that brings its
+    # own simulated VLM, so both kinds of traced input differ between them
+    argv = ["sweep", "hm3d-like", "--listed", "--grid", "manager.tau_merge=1.0,2.5",
             "--grid", "run.method=openfrontier,nearest_frontier", "--out", str(out)] + TINY
     assert cli.main(argv) == 0
     return out
@@ -58,21 +60,21 @@ def traced_sweep(tmp_path_factory):
 
 def test_traced_points_share_one_program_and_match_one_by_one(traced_sweep):
     index = json.loads((traced_sweep / "sweep.json").read_text())
-    assert index["points"] == 4 and [r["folder"] for r in index["runs"]] == ["all"]
+    assert index["points"] == 2 and [r["folder"] for r in index["runs"]] == ["all"]
     run = index["runs"][0]
-    assert run["variants"] == 4 and run["episodes"] == 8
+    assert run["variants"] == 2 and run["episodes"] == 4
     # one compile for the grid, one per point one after another
     assert run["identical_results"] and run["differing_rows"] == 0
     assert run["speedup"] > 0 and run["one_by_one"]["compile_seconds"] > 0
     text = (traced_sweep / "all" / "results.jsonl").read_text()
     rows = [json.loads(x) for x in text.splitlines()]
     points = {(r["method"], r["point"]["manager.tau_merge"]) for r in rows}
-    assert points == {(m, t) for m in ("openfrontier", "nearest_frontier") for t in (1.0, 2.5)}
+    assert points == {("openfrontier", 1.0), ("nearest_frontier", 2.5)}
     assert {r["vlm"] for r in rows if r["method"] == "nearest_frontier"} == {"constant"}
     # the same two episodes under every point
     assert len({(r["episode_id"], r["scene_id"]) for r in rows}) == 2
     summary = json.loads((traced_sweep / "all" / "summary.json").read_text())
-    assert len(summary["per_variant"]) == 4
+    assert len(summary["per_variant"]) == 2
 
 
 def test_a_finished_sweep_is_not_overwritten(traced_sweep, capsys):
