@@ -12,10 +12,11 @@ batch sizes, for two setups:
                       160 x 120 has
 
 Each batch is B episodes of the split under the simulated semantic VLM, run from reset until
-every episode is done or ``--max-steps``, as ``ofjax run``'s batch loop runs them (chunks of
-steps, poses back to the host after each). The program is compiled once per (setup, B), run
-once to warm up, then timed ``--repeats`` times (``jax.block_until_ready``); the figure is the
-median. agent-steps counts the steps episodes actually took (a finished episode stops counting).
+every episode is done or ``--max-steps``, as ``ofjax run``'s batch loop runs them
+(``experiments.batches``: chunks of steps, poses back to the host after each, sharded over the
+local devices). The program is compiled once per (setup, B), run once to warm up, then timed
+``--repeats`` times (``jax.block_until_ready``); the figure is the median. agent-steps counts
+the steps episodes actually took (a finished episode stops counting).
 
 Usage: ``python -m experiments.bench_run --batch-sizes 256,1024,4096 --setups all``.
 """
@@ -30,11 +31,11 @@ import time
 import jax
 import numpy as np
 
-from experiments import loop, runner
+from experiments import runner
+from experiments.batches import Batches, sim_batch
 from ofjax import frontiernet as fnet
 from ofjax import frontiernet_convert
 from policies import pointnav, pointnav_convert
-from sims.world import World
 
 SETUPS = {
     "geometric+map": dict(),
@@ -56,20 +57,15 @@ def bench_batch(cfg: runner.RunConfig, repeats: int) -> dict:
     """Times full batches of ``cfg.episodes`` episodes; returns one table row."""
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
-    model, axes = World.for_houses(inp.truth.house).batched_model(inp.truth.house)
-    reset_fn, chunk_fn = loop.batched(axes, lcfg, params_axis=0)
-    params = loop.LoopParams(
-        inp.manager, runner.controller_weights(cfg.weights)[0] if cfg.weights else None,
-        runner.detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
-    s0 = reset_fn(inp.truth, inp.start, inp.keys)
-    dev = jax.devices()[0]
-    model, tr, s0, params = jax.device_put((model, inp.truth, s0, params), dev)
+    batches = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.episodes,
+                      runner.network_weights(cfg))
+    _, model, tr, s0, params = batches.inputs(0)
     t0 = time.perf_counter()
-    program = chunk_fn.lower(model, tr, s0, params).compile()
+    program, _ = batches.compile(model, tr, s0, params)
     compile_s = time.perf_counter() - t0
 
     def episodes():
-        s, _ = runner.sim_batch(program, model, tr, s0, params, lcfg, lambda s: None)
+        s, _ = sim_batch(program, model, tr, s0, params, lcfg, lambda s: None)
         return jax.block_until_ready(s)
 
     s = episodes()  # warm-up

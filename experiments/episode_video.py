@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import loop, plots, runner
+from experiments.batches import Batches
 from experiments.paper_report import slug
 from ofjax import som
 from sims import navgrid
@@ -131,9 +132,7 @@ def _action(before: loop.EpisodeState, after: loop.EpisodeState) -> str:
 def _inputs(cfg: runner.RunConfig, row: int):
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
-    nets = (runner.controller_weights(cfg.weights)[0] if cfg.weights else None,
-            runner.detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
-    return inp, lcfg, nets
+    return inp, lcfg, runner.network_weights(cfg)
 
 
 @functools.lru_cache(maxsize=4)
@@ -177,15 +176,10 @@ def replay_batch(cfg: runner.RunConfig, row: int, steps: int):
     n = inp.start.shape[0]
     bsz = runner.batch_size(cfg, n)
     lo = row // bsz * bsz
-    hi = min(lo + bsz, n)
     j = row - lo
-    tr = runner._slice(inp.truth, lo, hi, bsz)
-    model, axes = World.for_houses(tr.house).batched_model(tr.house)
-    params = loop.LoopParams(runner._slice(inp.manager, lo, hi, bsz), *nets)
-    reset_fn = jax.jit(jax.vmap(lambda t, p, k: loop.reset(t, p, k, lcfg),
-                                in_axes=(loop.TRUTH_AXES, 0, 0)))
-    s = reset_fn(tr, jnp.asarray(runner._slice(inp.start, lo, hi, bsz)),
-                 runner._slice(inp.keys, lo, hi, bsz))
+    batches = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, bsz, nets)
+    _, model, tr, s, params = batches.inputs(lo)
+    axes = batches.axes
     step_fn = jax.jit(jax.vmap(lambda m, t, st, pa: loop.step(m, t, st, pa, lcfg),
                                in_axes=(axes, loop.TRUTH_AXES, 0, loop.params_axes(0))))
     obs_fn = jax.jit(jax.vmap(lambda t, st, pa: loop.observe(t, st, pa, lcfg),

@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments import distributed, loop, methods, plots, report, vlm_loop
+from experiments.batches import Batches, episode_devices, sim_batch
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
@@ -32,7 +33,6 @@ from sims import habitat_episodes, mesh_scene, navgrid
 from sims.house import CATEGORIES
 from sims.splits import load_split
 from sims.render import Camera
-from sims.world import World
 
 MAX_BATCH = 1024
 FAILURE_CODE_NO_FRONTIERS = 1
@@ -323,30 +323,6 @@ def scene_inputs(cfg: RunConfig):
     return truth, eps.start_pose[rows], meta, int((~reachable).sum())
 
 
-def _slice(tree, lo, hi, pad_to):
-    """Rows lo:hi of every leaf, padded with copies of the last row up to ``pad_to`` rows (so
-    the last batch reuses the compiled program). An EpisodeTruth's shared mesh is kept whole."""
-    def one(v):
-        part = v[lo:hi]
-        pad = pad_to - part.shape[0]
-        return np.concatenate([part, np.repeat(part[-1:], pad, 0)]) if pad else part
-    if isinstance(tree, EpisodeTruth):
-        return jax.tree.map(one, tree.replace(mesh=None)).replace(mesh=tree.mesh)
-    return jax.tree.map(one, tree)
-
-
-def program_memory(compiled, slots: int) -> dict | None:
-    """XLA's memory plan of a compiled chunk program on its device: argument, output and
-    temporary bytes, and their sum per episode slot. None where the backend gives no plan."""
-    m = compiled.memory_analysis()
-    if m is None:
-        return None
-    plan = dict(argument_bytes=int(m.argument_size_in_bytes),
-                output_bytes=int(m.output_size_in_bytes), temp_bytes=int(m.temp_size_in_bytes))
-    plan["per_episode_bytes"] = sum(plan.values()) / slots
-    return plan
-
-
 def make_queue(cfg: RunConfig) -> VLMQueue:
     """The VLM queue of an external-VLM run: its backend, cache and concurrency."""
     if cfg.vlm_service:  # simulated answers cost nothing: no cache, which would replay noise
@@ -367,128 +343,49 @@ def make_queue(cfg: RunConfig) -> VLMQueue:
                     cache)
 
 
-def sim_batch(programs, model, tr, s, params, lcfg, on_chunk):
-    """Runs one batch in compiled chunks of steps; returns (state, poses (B, T + 1, 3))."""
-    poses = [np.asarray(s.pose)[:, None]]
-    for _ in range(lcfg.num_chunks):
-        s, p = programs(model, tr, s, params)
-        poses.append(np.asarray(p))
-        on_chunk(s)
-        if bool(np.asarray(s.done).all()):
-            break
-    return s, np.concatenate(poses, 1)
-
-
 def batch_size(cfg: RunConfig, n: int) -> int:
     """Episodes per device batch of a run of ``n`` episodes (all VLM kinds together)."""
     return min(cfg.batch or MAX_BATCH, n)
 
 
-def episode_devices(external: bool = False) -> list:
-    """The local devices a run's episodes are sharded over: all of them, except for an
-    external-VLM run (stepped from the host on one device)."""
-    return jax.local_devices()[:1] if external else jax.local_devices()
-
-
-def _sharder(devices):
-    """put(tree, axes): ``tree`` on a 1-D mesh of ``devices`` ("episodes"), each leaf (or
-    subtree) whose vmap in_axes (``axes``, a prefix tree of 0 / None) is 0 split along its
-    leading episode axis, the others (None) replicated."""
-    mesh = jax.sharding.Mesh(np.array(devices), ("episodes",))
-    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("episodes"))
-    whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-
-    def put(tree, axes):
-        return jax.tree.map(lambda ax, v: jax.device_put(v, split if ax == 0 else whole),
-                            axes, tree, is_leaf=lambda x: x is None)
-    return put
-
-
-def _sharded_chunk(model_axes, lcfg, devices):
-    """jit(shard_map(vmap(run_chunk))) over a 1-D mesh of ``devices``: each device runs the
-    vmapped chunk on its own episodes (the loop's batched while loops too, with their own trip
-    counts), so that the program holds no collective; outputs are split like the state."""
-    mesh = jax.sharding.Mesh(np.array(devices), ("episodes",))
-    split, whole = jax.sharding.PartitionSpec("episodes"), jax.sharding.PartitionSpec()
-
-    def specs(axes):
-        return jax.tree.map(lambda ax: split if ax == 0 else whole, axes,
-                            is_leaf=lambda x: x is None)
-    params_axes = loop.params_axes(0)
-    one = jax.vmap(lambda m, tr, s, pa: loop.run_chunk(m, tr, s, pa, lcfg),
-                   in_axes=(model_axes, loop.TRUTH_AXES, 0, params_axes))
-    return jax.jit(jax.shard_map(one, mesh=mesh, out_specs=split, check_vma=False, in_specs=(
-        specs(model_axes), specs(loop.TRUTH_AXES), split, specs(params_axes))))
-
-
-def _resharding(compiled, put):
-    """``compiled`` (a chunk program) that first puts its state argument on the episode
-    sharding it was compiled for: a call's output state may come back laid out otherwise."""
-    def call(model, tr, s, params):
-        return compiled(model, tr, put(s, 0), params)
-    return call
+def network_weights(cfg: RunConfig) -> tuple:
+    """LoopParams' (PointNav params, FrontierNet variables) from ``cfg``'s weight folders, None
+    for a network the run does not use."""
+    return (controller_weights(cfg.weights)[0] if cfg.weights else None,
+            detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
 
 
 def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, progress: bool,
                 on_batch, first: int = 0, targets=None, queue=None, starts=None):
-    """Runs episodes ``first:`` (a multiple of the batch size) in device batches and hands each
-    finished batch to ``on_batch(lo, fin, poses, manager)``: its first episode's index, final
-    metrics dict of (b,) arrays, poses (b, T' + 1, 3) with T' <= T (a batch that finished early
-    stops short) and manager states (b, ...). ``manager``: each episode's thresholds (leading
-    axis n, ``with_variants``). Returns (per-batch timing rows, compile seconds,
-    the compiled program's memory plan, the external VLM's stats or None).
+    """Runs episodes ``first:`` (a multiple of the batch size) in device batches
+    (``experiments.batches``: sharded over the local devices, one program for all) and hands
+    each finished batch to ``on_batch(lo, fin, poses, manager)``: its first episode's index,
+    final metrics dict of (b,) arrays, poses (b, T' + 1, 3) with T' <= T (a batch that finished
+    early stops short) and manager states (b, ...). ``manager``: each episode's thresholds
+    (leading axis n, ``with_variants``). Returns (per-batch timing rows, compile seconds, the
+    compiled program's memory plan per device, the external VLM's stats or None).
 
     With ``queue`` (an external-VLM run) every step asks it the loop's questions
     (``experiments.vlm_loop``) about ``targets`` (goal text per episode). ``starts``: the first
     episodes of the batches to run (default: every batch from ``first``; a process of a
-    multi-process run gets its share, ``experiments.distributed``).
-
-    With several local devices each batch is sharded over them (``episode_devices``): padded
-    to a multiple of the device count, every per-episode input split along its episode axis
-    and the shared ones (model constants, network weights, a mesh scene) replicated, and the
-    chunk program is a shard_map of the vmapped chunk (``_sharded_chunk``): no collectives,
-    not even for the batched while loops' trip counts. Rows equal the one-device run's."""
+    multi-process run gets its share, ``experiments.distributed``)."""
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
-    n = start.shape[0]
-    bsz = batch_size(cfg, n)
-    devices = episode_devices(queue is not None)
-    slots = -(-bsz // len(devices)) * len(devices)  # == bsz on one device
-    put = _sharder(devices) if len(devices) > 1 else None
+    batches = Batches(truth, start, keys, manager, lcfg, batch_size(cfg, start.shape[0]),
+                      network_weights(cfg), external=queue is not None)
+    n, bsz = batches.n, batches.size
     starts = list(range(first, n, bsz) if starts is None else starts)
-    world = World.for_houses(truth.house)
-    nets = (controller_weights(cfg.weights)[0] if cfg.weights else None,
-            detector_weights(cfg.frontier_weights)[0] if cfg.frontier_weights else None)
     timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=sum(min(lo + bsz, n) - lo for lo in starts) * cfg.max_steps, unit="step",
                disable=not progress, desc="episodes", smoothing=0.0)
-    programs = reset_fn = memory = sim_fn = None
+    programs = memory = sim_fn = None
     for lo in starts:
-        hi = min(lo + bsz, n)
-        tr = _slice(truth, lo, hi, slots)
-        model, axes = world.batched_model(tr.house)
-        if reset_fn is None:  # every batch has the same shapes: one program for all
-            reset_fn, chunk_fn = loop.batched(axes, lcfg, params_axis=0)
-            if put is not None:
-                chunk_fn = _sharded_chunk(axes, lcfg, devices)
-        params = loop.LoopParams(_slice(manager, lo, hi, slots), *nets)
-        if put is None:
-            s = reset_fn(tr, jnp.asarray(_slice(start, lo, hi, bsz)), _slice(keys, lo, hi, bsz))
-        else:  # sharded before the first compile: shardings are part of the programs' keys
-            model, tr = put(model, axes), put(tr, loop.TRUTH_AXES)
-            params = put(params, loop.params_axes(0))
-            s = put(reset_fn(tr, put(_slice(start, lo, hi, slots), 0),
-                             put(_slice(keys, lo, hi, slots), 0)), 0)
-        if queue is not None:  # stepped from the host: keep everything on the device, committed
-            model, tr, s, params = jax.device_put((model, tr, s, params), jax.devices()[0])
+        hi, model, tr, s, params = batches.inputs(lo)
         if programs is None:
             t0 = time.perf_counter()
             if queue is None:
-                programs = chunk_fn.lower(model, tr, s, params).compile()
-                memory = program_memory(programs, slots // len(devices))  # per device
-                if put is not None:
-                    programs = _resharding(programs, put)
+                programs, memory = batches.compile(model, tr, s, params)
             else:
-                programs = vlm_loop.batched_halves(axes, lcfg)
+                programs = vlm_loop.batched_halves(batches.axes, lcfg)
                 vlm_loop.compile_halves(programs, model, tr, s, params)
             compile_s = time.perf_counter() - t0
         done_steps = [0]
@@ -502,7 +399,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
         if queue is None:
             s, path = sim_batch(programs, model, tr, s, params, lcfg, on_step)
         else:
-            names = list(targets[lo:hi]) + [targets[hi - 1]] * (slots - (hi - lo))
+            names = list(targets[lo:hi]) + [targets[hi - 1]] * (batches.slots - (hi - lo))
             simulated = queue.backend if isinstance(queue.backend, SimulatedBackend) else None
             service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
                                            cfg.vlm_mode, cfg.vlm_history, simulated)
@@ -516,7 +413,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
         bar.update((hi - lo) * cfg.max_steps - done_steps[0])
         fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
         fin = jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin)
-        timing.append(dict(episodes=hi - lo, slots=slots, loop_seconds=loop_s,
+        timing.append(dict(episodes=hi - lo, slots=batches.slots, loop_seconds=loop_s,
                            agent_steps=int(fin["num_steps"].sum())))
         on_batch(lo, fin, path[: hi - lo],
                  jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))

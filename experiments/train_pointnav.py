@@ -157,13 +157,19 @@ def evaluate(params, env: Env, cfg: Programs) -> dict:
 
     Returns {"success": (B, E), "spl": (B, E)} NumPy arrays.
     """
-    e = env.pool.start_pose.shape[1]
-    out = [_eval_episode(env, params, jnp.int32(ep), cfg) for ep in range(e)]
-    return {"success": np.stack([np.asarray(o[0]) for o in out], 1),
-            "spl": np.stack([np.asarray(o[1]) for o in out], 1)}
+    succ, spl = _evaluate(env, params, cfg)
+    return {"success": np.asarray(succ), "spl": np.asarray(spl)}
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
+def _evaluate(env: Env, params, cfg: Programs):
+    """(success (B, E), spl (B, E)): the pool episodes one after another in one program
+    (lax.map: a batch of B at a time keeps training's memory footprint)."""
+    e = env.pool.start_pose.shape[1]
+    succ, spl = jax.lax.map(lambda ep: _eval_episode(env, params, ep, cfg), jnp.arange(e))
+    return succ.T, spl.T
+
+
 def _eval_episode(env: Env, params, ep, cfg: Programs):
     """(success (B,), spl (B,)) of pool episode ``ep`` of every house, run to its end."""
     apply = _apply(cfg.policy)

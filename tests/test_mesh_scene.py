@@ -484,7 +484,7 @@ def test_ofjax_run_on_a_mesh_scene(scene_files, exported, tmp_path, capsys):
 
 def test_scene_episodes_share_one_mesh(scene_files, exported):
     """The mesh rides once for all episodes (unmapped under the loop's vmap), not once each."""
-    from experiments import runner
+    from experiments import batches, runner
 
     paths, _ = exported
     files = scene_files["glb"]
@@ -494,7 +494,7 @@ def test_scene_episodes_share_one_mesh(scene_files, exported):
     assert truth.mesh.tri.ndim == 3 and truth.house.box_pos.shape[0] == len(meta) == 2
     both, _, meta2, _ = runner.with_variants(truth, start, meta, cfg.variants(),
                                              cfg.manager_params())
-    batch = runner._slice(both, 0, 4, 5)
+    batch = batches.take_rows(both, 0, 4, 5)
     assert batch.mesh is truth.mesh and batch.goal.shape == (5,) and len(meta2) == 4
 
 
