@@ -22,6 +22,11 @@ class UsageError(Exception):
     """Bad user input: reported as one line and exit status 2, never as a traceback."""
 
 
+class CommandFailed(Exception):
+    """A command that could not finish its work (a training run that diverged, say): reported
+    as one line and exit status 1."""
+
+
 def read_npz(path: str) -> dict[str, np.ndarray]:
     """Every array of an .npz file; ValueError (one line) when it cannot be read as one."""
     try:
@@ -401,6 +406,9 @@ def main(argv=None) -> int:
     except UsageError as e:
         print(f"ofjax: error: {e}", file=sys.stderr)
         return 2
+    except CommandFailed as e:
+        print(f"ofjax: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("ofjax: interrupted", file=sys.stderr)
         return 130

@@ -31,6 +31,10 @@ from sims.world import World
 EVAL_HOUSE_OFFSET = 100_000  # held-out houses: k >= this is never a training house
 
 
+class TrainingDiverged(RuntimeError):
+    """An update produced a non-finite gradient norm: the params it wrote are unusable."""
+
+
 @functools.lru_cache(maxsize=4)
 def world(max_boxes: int) -> World:
     """The MJX template of houses with this many box slots. Build it outside any trace first
@@ -73,6 +77,9 @@ def run(out: str, state: dict, step: Callable[[dict, int], tuple[dict, dict]], *
       count: (name, per iteration, rate name) of the log's running total and its rate per
         second, e.g. ("env_steps", N T, "steps_per_s").
       postfix: stats -> the progress bar's postfix.
+
+    Raises TrainingDiverged at the first iteration whose "grad_norm" is not finite, after its
+    log line and before any checkpoint of its state: the run folder keeps the last good one.
     """
     mgr = ocp.CheckpointManager(os.path.abspath(os.path.join(out, "checkpoints")),
                                 options=ocp.CheckpointManagerOptions(max_to_keep=2))
@@ -100,6 +107,14 @@ def run(out: str, state: dict, step: Callable[[dict, int], tuple[dict, dict]], *
         row = {"iteration": it, name: it * per_it, "seconds": dt, rate: per_it / dt, **stats}
         with open(log_path, "a") as f:
             f.write(json.dumps(row) + "\n")
+        if not np.isfinite(stats.get("grad_norm", 0.0)):
+            bar.close()
+            mgr.wait_until_finished()
+            last = mgr.latest_step()
+            raise TrainingDiverged(
+                f"iteration {it}: the gradient norm is {stats['grad_norm']} (log.jsonl has the "
+                f"iteration's statistics); training stopped, the last checkpoint "
+                f"({'none' if last is None else f'iteration {last}'}) is kept")
         bar.update(1)
         bar.set_postfix(postfix(stats))
         out_of_time = time.perf_counter() - t_start + 2 * max(times or [dt]) > budget
@@ -144,21 +159,27 @@ def main(module, argv=None) -> None:
     p = argparse.ArgumentParser(description=module.__doc__.splitlines()[0])
     module.add_arguments(p)
     args = p.parse_args(argv)
-    from experiments.cli import UsageError
+    from experiments.cli import CommandFailed, UsageError
 
     try:
         train_command(module, args)
     except UsageError as e:
         p.error(str(e))
+    except CommandFailed as e:
+        p.exit(1, f"{p.prog}: error: {e}\n")
 
 
 def train_command(module, args) -> None:
     """`ofjax ... train`: ``module``'s config_from_args (its ValueError is a usage error), then
     its train; prints the summary."""
-    from experiments.cli import UsageError
+    from experiments.cli import CommandFailed, UsageError
 
     try:
         cfg = module.config_from_args(args)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    print(json.dumps(module.train(cfg, args.out, progress=not args.no_progress), indent=1))
+    try:
+        summary = module.train(cfg, args.out, progress=not args.no_progress)
+    except TrainingDiverged as e:
+        raise CommandFailed(str(e)) from None
+    print(json.dumps(summary, indent=1))

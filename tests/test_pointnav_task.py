@@ -90,3 +90,18 @@ def test_a_house_without_room_for_episodes_is_an_error():
     cfg = dataclasses.replace(CFG, min_distance=500.0, max_distance=600.0, max_tries=3)
     with pytest.raises(ValueError, match="min_distance=500"):
         pt.make_pointnav_episodes("hm3d-like", 0, range(1), cfg)
+
+
+def test_reward_stays_finite_off_the_grid(eps):
+    """A pose whose DistanceToGoal is inf (off the grid, which the physics allows) before and
+    after a step gives the slack reward, not nan (one nan reward poisons a whole PPO update);
+    stepping there from a finite distance costs the clipped -1."""
+    pool, model = _one_house(eps, 0)
+    s = pt.reset(pool, jax.random.PRNGKey(0), eps.res)
+    off = pool.replace(field=jnp.full_like(pool.field, jnp.inf))
+    step = jax.jit(lambda p, s, a: pt.step(model, p, s, a, CFG, eps.res))
+    s2, reward, _, _ = step(off, s, jnp.int32(TURN_LEFT))
+    assert np.isclose(float(reward), CFG.slack_reward - 1.0)
+    assert np.isinf(float(s2.metrics.dtg))
+    _, reward, _, _ = step(off, s2, jnp.int32(TURN_LEFT))
+    assert np.isclose(float(reward), CFG.slack_reward)
