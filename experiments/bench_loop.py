@@ -49,7 +49,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import loop
-from experiments.runner import RunConfig, _slice, episode_inputs, select_episodes
+from experiments.batches import take_rows
+from experiments.runner import RunConfig, episode_inputs, select_episodes
 from ofjax import agent as ofa
 from ofjax.manager import default_params
 from policies import mapping_planner as planner
@@ -247,7 +248,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
     world = World.for_houses(truth_all.house)
     rows = []
     for b in batch_sizes:
-        truth = _slice(truth_all, 0, b, b)
+        truth = take_rows(truth_all, 0, b, b)
         t0 = time.perf_counter()
         model, axes = world.batched_model(truth.house)
         reset_fn, chunk_fn = loop.batched(axes, lcfg)

@@ -326,15 +326,20 @@ def parse_rows(text: str) -> list[int]:
     return list(dict.fromkeys(rows))
 
 
-def report_videos(runs: list[dict], out_dir: str, rows: list[int]) -> list[str]:
-    """Writes ``out_dir``/video_<run>_episode_XXXX.mp4 for rows ``rows`` of every run
-    (``paper_report.load_runs``' dicts); returns report.md's lines linking them. ValueError
-    (one line) as ``episode_video``."""
-    for run in runs:  # every row is checked before the first (slow) replay
+def check_rows(runs: list[dict], rows: list[int]) -> None:
+    """ValueError (one line) unless every run holds every row of ``rows``."""
+    for run in runs:
         bad = [r for r in rows if r >= len(run["rows"])]
         if bad:
             raise ValueError(f"{run['path']}: no row {bad[0]}; results.jsonl holds rows "
                              f"0..{len(run['rows']) - 1}")
+
+
+def report_videos(runs: list[dict], out_dir: str, rows: list[int]) -> list[str]:
+    """Writes ``out_dir``/video_<run>_episode_XXXX.mp4 for rows ``rows`` of every run
+    (``paper_report.load_runs``' dicts); returns report.md's lines linking them. ValueError
+    (one line) as ``episode_video``."""
+    check_rows(runs, rows)  # every row before the first (slow) replay
     md = ["## 7. Episode videos", "",
           "Re-simulated from each run's config.json: the agent's view with the set-of-marks "
           "letters of keyframes (left) beside the top-down map so far (right).", ""]

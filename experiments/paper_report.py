@@ -65,6 +65,7 @@ def handle(args) -> None:
         from experiments import episode_video  # late: loads JAX and the simulator
         try:
             rows = episode_video.parse_rows(args.videos)
+            episode_video.check_rows(load_runs(args.dirs), rows)  # before report.md is written
         except ValueError as e:
             raise _usage(str(e)) from None
     path = write_report(args.dirs, args.out, trajectories=args.trajectories)

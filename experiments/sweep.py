@@ -20,7 +20,7 @@ import json
 import os
 import time
 
-from experiments import configs, runner
+from experiments import configs, report, runner
 
 TRACED_RUN = ("run.method", "run.vlm")  # run fields that are per-episode inputs of the loop
 # row fields compared between the one-by-one and the side-by-side runs
@@ -142,7 +142,7 @@ def sweep(exp: configs.Experiment, fields: list[tuple[str, tuple]], out: str,
                                        compile_seconds=summary["compile_seconds"]))
         if compare and summary["resumed_episodes"] == 0:  # a resumed run's time is partial
             seq = one_by_one(cfg)
-            ours = runner.report.read_jsonl(os.path.join(cfg.out, "results.jsonl"))
+            ours = report.read_jsonl(os.path.join(cfg.out, "results.jsonl"))
             mine = sorted(map(_key, ours))
             theirs = sorted(map(_key, seq.pop("rows")))
             entry["one_by_one"] = seq

@@ -37,8 +37,8 @@ TIMING = {"wall_seconds", "agent_steps_per_second", "loop_seconds", "compile_sec
           "batches", "environment", "program_memory"}
 
 
-def _env(devices: int = 1, **extra) -> dict:
-    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", JAX_PLATFORMS="cpu", **extra)
+def _env(devices: int = 1) -> dict:
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false", JAX_PLATFORMS="cpu")
     flags = [f for f in env.get("XLA_FLAGS", "").split()
              if not f.startswith("--xla_force_host_platform_device_count")]
     if devices > 1:
@@ -83,14 +83,14 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("distributed")
-    cache = dict(JAX_COMPILATION_CACHE_DIR=str(base / "jax_cache"))  # process 0 reuses ref's
-    first = dict(ref=Job(FLAGS + ["--out", str(base / "ref")], base, "ref", _env(1, **cache)),
+    # the session's compilation cache (conftest): the processes reuse ref's program
+    first = dict(ref=Job(FLAGS + ["--out", str(base / "ref")], base, "ref", _env(1)),
                  two_devices=Job(FLAGS + ["--out", str(base / "two_devices")], base,
                                  "two_devices", _env(2)))
     res = {k: job.wait() for k, job in first.items()}
     group = ["--num-processes", "2", "--coordinator", f"127.0.0.1:{_free_port()}",
              "--out", str(base / "two_processes")]
-    procs = [Job(FLAGS + group + ["--process-id", str(i)], base, f"process{i}", _env(1, **cache))
+    procs = [Job(FLAGS + group + ["--process-id", str(i)], base, f"process{i}", _env(1))
              for i in range(2)]
     res.update({f"process{i}": job.wait() for i, job in enumerate(procs)})
     return base, res

@@ -83,8 +83,7 @@ def test_report_bad_rows(run_dir, tmp_path, capsys, videos, message):
     assert cli.main(["report", run_dir, "--out", out, "--videos", videos]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and err.startswith("ofjax: error:")
-    made = os.listdir(out) if os.path.isdir(out) else []
-    assert not [f for f in made if f.startswith("video_")]
+    assert not os.path.exists(out)  # checked before anything is written
 
 
 def test_bad_folders(tmp_path, run_dir):

@@ -16,7 +16,7 @@ import json
 import time
 
 import pytest
-from test_cli import ENV, ERROR_LINE, RUN_TIMEOUT_S, Job, _check_ok
+from test_cli import ERROR_LINE, RUN_TIMEOUT_S, Job, _check_ok
 
 FLAGS = ["run", "--episodes", "6", "--batch", "2", "--max-steps", "24", "--resolution",
          "48x36", "--plots", "1", "--seed", "0", "--no-progress"]
@@ -31,8 +31,7 @@ def _rows_on_disk(path) -> int:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("resume")
-    # one compilation cache for all: the resumes reuse what `ref` compiled
-    ENV["JAX_COMPILATION_CACHE_DIR"] = str(base / "jax_cache")
+    # the session's compilation cache (conftest): the resumes reuse what `ref` compiled
     ref, killed = base / "ref", base / "killed"
     jobs = dict(ref=Job(FLAGS + ["--out", str(ref)], base, "ref"),
                 killed=Job(FLAGS + ["--out", str(killed)], base, "killed"))
@@ -57,7 +56,6 @@ def runs(tmp_path_factory):
             overwrite=Job(FLAGS + ["--out", str(ref)], base, "overwrite"))
         res.update({k: job.wait(RUN_TIMEOUT_S) for k, job in errors.items()})
     finally:
-        del ENV["JAX_COMPILATION_CACHE_DIR"]
         for job in jobs.values():
             job.kill()
     return dict(ref=ref, killed=killed, rows_at_kill=rows_at_kill, res=res)
