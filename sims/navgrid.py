@@ -218,20 +218,29 @@ def distance_at(field, xy, origin, res):
     The position's own cell and its 8 neighbours each offer ``field[cell] + |xy - centre|``;
     the minimum is returned. At a cell centre this is the field value itself, and a position whose
     own cell is not navigable (the agent's centre may sit up to half a cell closer to a wall than
-    any navigable centre) still gets a finite distance through a navigable neighbour.
+    any navigable centre) still gets a finite distance through a navigable neighbour. Where all 9
+    are inf (the physics lets the agent stand where the grid has no free cell within one cell:
+    outside the room rectangles, say), the 5x5 block is asked the same way, as habitat snaps an
+    off-mesh position to the navmesh.
 
     Args:
       field: (Hg, Wg) float32 distance field, m.  xy: (2,) world position, m.
       origin: (2,) grid corner, m.  res: cell side, m.
     Returns:
-      () float32 distance, m; inf when no cell of the 3x3 block has a finite value.
+      () float32 distance, m; inf when no cell of the 5x5 block has a finite value.
     """
     ij = world_to_cell(xy, origin, res)
-    block = jax.lax.dynamic_slice(jnp.pad(field, 1, constant_values=jnp.inf), (ij[0], ij[1]),
-                                  (3, 3))
+    padded = jnp.pad(field, 2, constant_values=jnp.inf)
+
+    def block(r):  # min over the (2r + 1)^2 cells around ij
+        cells = jax.lax.dynamic_slice(padded, (ij[0] + 2 - r, ij[1] + 2 - r), (2 * r + 1,) * 2)
+        offs = jnp.arange(-r, r + 1)
+        c = _centers(origin, ij[0] + offs, ij[1] + offs, res)
+        return jnp.min(cells + jnp.linalg.norm(c - xy, axis=-1))
+
+    d = block(1)
+    d = jnp.where(jnp.isfinite(d), d, block(2))
     ok = (ij[0] >= 0) & (ij[0] < field.shape[0]) & (ij[1] >= 0) & (ij[1] < field.shape[1])
-    c = _centers(origin, ij[0] + jnp.arange(-1, 2), ij[1] + jnp.arange(-1, 2), res)
-    d = jnp.min(block + jnp.linalg.norm(c - xy, axis=-1))
     return jnp.where(ok, d, jnp.inf)
 
 

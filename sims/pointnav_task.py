@@ -230,9 +230,10 @@ def step(model, pool: HousePool, s: TaskState, action, cfg: PointNavTaskConfig, 
     metrics = nav_metrics.update(s.metrics, pose[:2], dtg(pool, s.episode, pose[:2], res), stop)
     scored = nav_metrics.finalize(metrics, cfg.success_distance)
     success = stop & (scored["success"] > 0)
-    # The physics lets the agent reach poses whose 3x3 block of grid cells is all off the grid
-    # (which also asks for centres inside a room), where DistanceToGoal is inf: moving there or
-    # back is clipped to -1 / +1, and a step from inf to inf (nan) makes no progress.
+    # The physics may let the agent reach a pose with no free grid cell near enough for
+    # ``navgrid.distance_at`` (the grid also asks for centres inside a room), where
+    # DistanceToGoal is inf: moving there or back is clipped to -1 / +1, and a step from inf
+    # to inf (nan) makes no progress.
     diff = d_prev - metrics.dtg
     progress = jnp.clip(jnp.where(jnp.isnan(diff), 0.0, diff), -1.0, 1.0)
     reward = cfg.slack_reward + progress + cfg.success_reward * success

@@ -146,6 +146,14 @@ def test_distance_at():
     got = float(navgrid.distance_at(jnp.asarray(field), jnp.asarray(xy), origin, 0.1))
     assert got == pytest.approx(want, rel=1e-5) and np.isfinite(want)
     assert np.isinf(float(navgrid.distance_at(field, jnp.array([-0.5, 0.1]), origin, 0.1)))
+    # no finite cell in the 3x3 block: the 5x5 block's cheapest; none there either: inf
+    far = np.full((7, 7), np.inf, np.float32)
+    far[0, 5] = 1.0
+    c7 = np.asarray(navgrid.cell_centers(origin, (7, 7), 0.1))
+    got = float(navgrid.distance_at(jnp.asarray(far), jnp.asarray(c7[2, 3]), origin, 0.1))
+    assert got == pytest.approx(1.0 + np.linalg.norm(c7[0, 5] - c7[2, 3]), rel=1e-5)
+    assert np.isinf(float(navgrid.distance_at(jnp.asarray(far), jnp.asarray(c7[3, 3]), origin,
+                                              0.1)))
 
 
 def brute_view_points(house, nav, cfg):
