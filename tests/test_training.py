@@ -46,3 +46,14 @@ def test_a_non_finite_gradient_norm_stops_the_run_and_keeps_the_last_good_checkp
     assert len(rows) == 3 and not np.isfinite(rows[-1]["grad_norm"])
     resumed = _run(tmp_path, lambda s, it: ({**s, "w": s["w"] + 1.0}, {"grad_norm": 1.0}))
     assert resumed.start_iteration == 2 and float(resumed.state["w"][0]) == 6.0
+
+
+def test_a_diverged_run_is_one_error_line_and_exit_status_1(tmp_path, monkeypatch, capsys):
+    from experiments import cli, train_pointnav
+
+    def diverge(cfg, out, progress=True):
+        raise training.TrainingDiverged("iteration 3: the gradient norm is nan")
+    monkeypatch.setattr(train_pointnav, "train", diverge)
+    assert cli.main(["pointnav", "train", "--out", str(tmp_path), "--no-progress"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == "ofjax: error: iteration 3: the gradient norm is nan"
