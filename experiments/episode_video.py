@@ -221,12 +221,6 @@ def view_panel(rgb, pix, valid, keyframe: bool, height: int = VIEW_HEIGHT) -> np
     return cv2.cvtColor(big, cv2.COLOR_RGB2BGR)
 
 
-def _pad(img: np.ndarray, h: int, w: int) -> np.ndarray:
-    out = np.full((h, w, 3), 255, np.uint8)
-    out[: img.shape[0], : img.shape[1]] = img[:h, :w]
-    return out
-
-
 def compose_frame(view: np.ndarray, top: np.ndarray, caption: str) -> np.ndarray:
     """The view (BGR) left, the top-down map (BGR) right, on white, the caption under both.
     Width and height are made even (what most MP4 decoders want). Returns (h, w, 3) uint8."""
