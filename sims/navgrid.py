@@ -220,8 +220,8 @@ def distance_at(field, xy, origin, res):
     own cell is not navigable (the agent's centre may sit up to half a cell closer to a wall than
     any navigable centre) still gets a finite distance through a navigable neighbour. Where all 9
     are inf (the physics lets the agent stand where the grid has no free cell within one cell:
-    outside the room rectangles, say), the 5x5 block is asked the same way, as habitat snaps an
-    off-mesh position to the navmesh.
+    in a shelf's bottom compartment, say), the 5x5 block is asked the same way, as habitat
+    snaps an off-mesh position to the navmesh.
 
     Args:
       field: (Hg, Wg) float32 distance field, m.  xy: (2,) world position, m.
