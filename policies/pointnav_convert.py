@@ -175,10 +175,10 @@ def load_checkpoint(path: str) -> dict[str, np.ndarray]:
     return weightio.tensors_to_numpy(ckpt["state_dict"], path)
 
 
-def save_params(params, cfg: PointNavConfig, out_dir: str) -> None:
+def save_params(params, cfg: PointNavConfig, out_dir: str, dtype=None) -> None:
     """Writes ``out_dir``/params (orbax) and ``out_dir``/config.json; out_dir/params must not
-    exist yet."""
-    weightio.save_params(params, cfg, out_dir)
+    exist yet. ``dtype=np.float16`` halves the files (``weightio.save_params``)."""
+    weightio.save_params(params, cfg, out_dir, dtype)
 
 
 def load_params(out_dir: str) -> tuple[dict, PointNavConfig]:

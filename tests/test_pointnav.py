@@ -248,6 +248,22 @@ def test_save_load_round_trip(tmp_path, r18):
     assert_round_trip(pc, params, cfg, str(tmp_path / "w"))
 
 
+def test_half_precision_weights(tmp_path, r18):
+    """float16 storage: about half the bytes on disk, float32 back, fp16 rounding only."""
+    _, params, _, _ = r18
+    cfg = pn.PointNavConfig()
+    pc.save_params(params, cfg, str(tmp_path / "w32"))
+    pc.save_params(params, cfg, str(tmp_path / "w16"), dtype=np.float16)
+    size = {k: sum(f.stat().st_size for f in (tmp_path / k).rglob("*") if f.is_file())
+            for k in ("w32", "w16")}
+    assert size["w16"] < 0.6 * size["w32"]
+    loaded, _ = pc.load_params(str(tmp_path / "w16"))
+    for a, b in zip(jax.tree.leaves(loaded), jax.tree.leaves(params)):
+        assert a.dtype == np.float32
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+        assert np.array_equal(a, np.asarray(b).astype(np.float16).astype(np.float32))
+
+
 # --- CLI -------------------------------------------------------------------------------------
 
 

@@ -102,9 +102,13 @@ def check_state_dict(state_dict: dict, expected: dict[str, tuple[int, ...]], wha
         raise ValueError(f"state dict does not fit {what}: " + "; ".join(problems))
 
 
-def save_params(tree, cfg, out_dir: str) -> None:
+def save_params(tree, cfg, out_dir: str, dtype=None) -> None:
     """Writes ``out_dir``/params (orbax) and ``out_dir``/config.json (the dataclass ``cfg``);
-    out_dir/params must not exist yet."""
+    out_dir/params must not exist yet.
+
+    ``dtype`` (e.g. np.float16) stores the floating leaves in that type: half the bytes for
+    weights shipped in the repository; ``load_params`` casts them back to the network's dtype.
+    """
     out_dir = os.path.abspath(out_dir)
     target = os.path.join(out_dir, "params")
     if os.path.exists(target):
@@ -113,7 +117,11 @@ def save_params(tree, cfg, out_dir: str) -> None:
     with open(os.path.join(out_dir, "config.json"), "w") as f:
         json.dump(dataclasses.asdict(cfg), f, indent=1)
     ckptr = ocp.StandardCheckpointer()
-    ckptr.save(target, jax.tree.map(np.asarray, tree))
+    def stored(x):
+        x = np.asarray(x)
+        return x.astype(dtype) if dtype is not None and np.issubdtype(x.dtype, np.floating) else x
+
+    ckptr.save(target, jax.tree.map(stored, tree))
     ckptr.wait_until_finished()
 
 
