@@ -23,15 +23,17 @@ Usage: ``python -m experiments.bench_run --batch-sizes 256,1024,4096 --setups al
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import statistics
+import sys
 import tempfile
 import time
 
 import jax
 import numpy as np
 
-from experiments import runner
+from experiments import loop, runner
 from experiments.batches import Batches, sim_batch
 from ofjax import frontiernet as fnet
 from ofjax import frontiernet_convert
@@ -53,10 +55,20 @@ def random_weights(root: str) -> tuple[str, str]:
     return pn, fr
 
 
-def bench_batch(cfg: runner.RunConfig, repeats: int) -> dict:
-    """Times full batches of ``cfg.episodes`` episodes; returns one table row."""
+def dense(lcfg: loop.LoopConfig) -> loop.LoopConfig:
+    """The loop without its sparse steps (every episode computes every step): the reference."""
+    never = sys.maxsize
+    return dataclasses.replace(lcfg, sparse_min_batch=never, planner=dataclasses.replace(
+        lcfg.planner, sparse_min_batch=never))
+
+
+def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) -> dict:
+    """Times full batches of ``cfg.episodes`` episodes; returns one table row. ``reference``:
+    the dense loop (``dense``)."""
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
+    if reference:
+        lcfg = dense(lcfg)
     batches = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.episodes,
                       runner.network_weights(cfg))
     _, model, tr, s0, params = batches.inputs(0)
@@ -82,8 +94,11 @@ def bench_batch(cfg: runner.RunConfig, repeats: int) -> dict:
 
 
 def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
-          weights: str = "", frontier_weights: str = "", split: str = "hm3d-like") -> list[dict]:
-    """One row per (setup, batch); ``resolutions``: setup -> (width, height)."""
+          weights: str = "", frontier_weights: str = "", split: str = "hm3d-like",
+          reference: bool = False) -> list[dict]:
+    """One row per (setup, batch); ``resolutions``: setup -> (width, height). ``reference``:
+    also the dense loop, right after each sparse row (its row's setup ends in "/dense", and
+    the sparse row gets ``speedup`` = the ratio of the two agent-steps/s)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         if "learned+pointnav" in setups and not (weights and frontier_weights):
@@ -100,18 +115,26 @@ def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
                 row = dict(setup=name, batch=b, resolution=f"{width}x{height}",
                            **bench_batch(cfg, repeats))
                 rows.append(row)
-                print(format_row(row), flush=True)
+                if reference:
+                    ref = dict(row, setup=name + "/dense", **bench_batch(cfg, repeats, True))
+                    row["speedup"] = row["agent_steps_per_s"] / ref["agent_steps_per_s"]
+                    rows.append(ref)
+                    print(format_row(row), flush=True)
+                    print(format_row(ref), flush=True)
+                else:
+                    print(format_row(row), flush=True)
     return rows
 
 
-HEADER = (f"{'setup':18s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/batch':>8s} "
+HEADER = (f"{'setup':24s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/batch':>8s} "
           f"{'steps/ep':>8s} {'compile s':>9s}")
 
 
 def format_row(r: dict) -> str:
-    return (f"{r['setup']:18s} {r['resolution']:>7s} {r['batch']:6d} "
+    speedup = f"  {r['speedup']:.2f}x vs dense" if "speedup" in r else ""
+    return (f"{r['setup']:24s} {r['resolution']:>7s} {r['batch']:6d} "
             f"{r['agent_steps_per_s']:14,.0f} "
-            f"{r['seconds']:8.2f} {r['steps_per_episode']:8.1f} {r['compile_s']:9.1f}")
+            f"{r['seconds']:8.2f} {r['steps_per_episode']:8.1f} {r['compile_s']:9.1f}{speedup}")
 
 
 def main(argv=None) -> list[dict]:
@@ -125,6 +148,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--split", default="hm3d-like")
     p.add_argument("--weights", default="", help="PointNav weights (default: random)")
     p.add_argument("--frontier-weights", default="", help="FrontierNet weights (default: random)")
+    p.add_argument("--reference", action="store_true",
+                   help="also time the dense loop (no sparse steps) after each row: the ratio")
     a = p.parse_args(argv)
     setups = list(SETUPS) if a.setups == "all" else a.setups.split(",")
     unknown = set(setups) - set(SETUPS)
@@ -136,7 +161,7 @@ def main(argv=None) -> list[dict]:
           f"{a.repeats}")
     print(HEADER)
     return bench([int(b) for b in a.batch_sizes.split(",")], setups, res, a.max_steps,
-                 a.repeats, a.weights, a.frontier_weights, a.split)
+                 a.repeats, a.weights, a.frontier_weights, a.split, a.reference)
 
 
 if __name__ == "__main__":

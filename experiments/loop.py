@@ -9,19 +9,22 @@ Keyframes (detection + set-of-marks query) come every `ManagerParams.keyframe_in
 (the paper's prediction interval, 6) and also whenever the agent has just turned to face an
 emergency rotation frontier: such a frontier exists only to look in a new direction, which is
 worthless without a detection there.
-Under vmap a per-episode keyframe cannot skip work (a `cond` becomes a `select`), so detection is
-computed every step and used on keyframes only. The geometric detector is a small part of a step;
-the learned one (``AgentConfig.frontiers == "learned"``) runs FrontierNet, a U-Net, on every
-step's batch of frames, which costs far more.
+Under vmap a plain per-episode `cond` becomes a `select` that computes both branches for every
+episode. The loop's sparse steps use ``sparse_batch.cond`` instead, whose batching rule runs the
+branch on the episodes that take it only: detection on this step's keyframe episodes (FrontierNet
+is the costliest part of a learned-detector step), and everything on the unfinished episodes (a
+batch runs until its longest episode ends, most of its episodes finished long before).
 """
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
+import sparse_batch
 from experiments.backends import EpisodeTruth, SimSegmenter, SimVLM
 from ofjax import agent as ofa
 from ofjax.frontiers import Frontiers
@@ -71,6 +74,10 @@ class LoopConfig:
       success_distance: habitat ObjectNav success distance (0.1 m).
       grid_res: m per cell of the DistanceToGoal field.
       chunk_steps: steps per compiled chunk (the host's progress granularity).
+      sparse_min_batch: under vmap over at least this many episodes, detect on the keyframe
+        episodes only and skip finished episodes (``sparse_batch.cond``); smaller batches
+        compute every step of every episode and keep what is needed (the same results from a
+        smaller program; beyond any batch: the benchmarks' reference path).
     """
 
     camera: Camera = Camera()
@@ -84,6 +91,7 @@ class LoopConfig:
     success_distance: float = 0.1
     grid_res: float = 0.1
     chunk_steps: int = 50
+    sparse_min_batch: int = 32
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -166,7 +174,14 @@ class Observation:
 
 def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
             cfg: LoopConfig) -> Observation:
-    """Render, detect, and decide which questions this step asks."""
+    """Render, detect on keyframes, and decide which questions this step asks. A finished
+    episode observes nothing (all zeros: no keyframe, no question)."""
+    return sparse_batch.cond(~s.done, functools.partial(_observe, cfg=cfg), truth, s, params,
+                             min_batch=cfg.sparse_min_batch)
+
+
+def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
+             cfg: LoopConfig) -> Observation:
     mp = params.manager
     cam = cfg.camera
     K = jnp.asarray(intrinsics(cam))
@@ -174,7 +189,11 @@ def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     frame = (render(truth.house, s.pose, cam) if truth.mesh is None
              else render_mesh(truth.mesh, s.pose, cam))
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
-    fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, mp, params.frontiers)
+
+    def detect(rgb, depth, T_wc, K, agent, mp, net):
+        return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
+    fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
+                           params.frontiers, min_batch=cfg.sparse_min_batch)
     wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
@@ -192,6 +211,16 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
       labels: (H, W) int32 target masks.  presence: () VLM presence probability.
       key: the episode's PRNG key after this step.
     """
+    # Under vmap the finished episodes of a batch (most of them, late in a batch) do no work.
+    new = sparse_batch.cond(~s.done, functools.partial(_act, cfg=cfg), model, truth, s, obs,
+                            proposals, probs, merge, labels, presence, key, params,
+                            min_batch=cfg.sparse_min_batch)
+    return _where(s.done, s, new)
+
+
+def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
+         probs, merge, labels, presence, key, params: LoopParams,
+         cfg: LoopConfig) -> EpisodeState:
     K = jnp.asarray(intrinsics(cfg.camera))
     frame, T_wc = obs.frame, obs.T_wc
     agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge, labels,
@@ -220,7 +249,7 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
         arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
         paper_success=jnp.asarray(paper, bool),
         collisions=s.collisions + blocked.astype(jnp.int32), key=key)
-    return _where(s.done, s, new)
+    return new
 
 
 def step(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,

@@ -28,6 +28,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+import sparse_batch
+
 MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 1, 2, 3
 IDLE_ACTION = TURN_LEFT
 NO_ACTION = -1  # ``last_action`` before the first step
@@ -47,7 +49,11 @@ class PlannerConfig:
     inflation_radius: float = 0.25  # m: agent radius 0.18 + margin for cell quantisation
     depth_max: float = 5.0  # m: points beyond are ignored (0 means no return)
     pixel_stride: int = 4  # project every n-th pixel in both image axes
-    max_iters: int = 48  # relaxation sweeps per ``act`` at most (vmap pays the batch maximum)
+    max_iters: int = 48  # relaxation sweeps per ``act`` at most
+    # Under vmap over at least this many episodes, sweep only the episodes still relaxing
+    # (sparse_batch.while_loop); smaller batches sweep every episode until the slowest is done
+    # (a smaller program; beyond any batch: the benchmarks' reference path).
+    sparse_min_batch: int = 32
     turn_tolerance: float = math.radians(15.0)  # half of the 30 deg turn
     stop_radius: float = 0.25  # m: arrived within this of the goal
     lookahead: float = 0.4  # m: waypoint distance along the path
@@ -263,21 +269,27 @@ def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: 
     Returns:
       (state with the new cache, sweeps used () int32, converged () bool).
     """
-    free = ~blocked
-    diag = diagonal_ok(free)
     dist, exact = warm_start(state, blocked, goal_ij, cfg)
 
-    def cond(c):
+    def cond(consts, c):
+        _, agent_ij, active = consts
         d, e, it, changed = c
         return active & changed & (d[agent_ij[0], agent_ij[1]] > e) & (it < cfg.max_iters)
 
-    def body(c):
+    def body(consts, c):
+        free = consts[0]
         d, e, it, _ = c
-        new = relax(d, free, diag, cfg)
+        # diagonal_ok per sweep rather than as a constant: under vmap the loop gathers its
+        # constants for the episodes still relaxing at every sweep, and one bool map is less
+        # to gather than five.
+        new = relax(d, free, diagonal_ok(free), cfg)
         return new, e + cfg.resolution, it + 1, jnp.any(new < d)
 
-    dist, exact, iters, changed = jax.lax.while_loop(
-        cond, body, (dist, exact, jnp.int32(0), jnp.bool_(True)))
+    # Under vmap only the episodes still relaxing are swept (sparse_batch): the batch no longer
+    # pays its slowest episode's sweeps (a new goal: up to max_iters) in every episode.
+    dist, exact, iters, changed = sparse_batch.while_loop(
+        cond, body, (dist, exact, jnp.int32(0), jnp.bool_(True)), (~blocked, agent_ij, active),
+        min_batch=cfg.sparse_min_batch)
     converged = ~changed
     state = state.replace(dist=dist, dist_blocked=blocked, dist_goal=goal_ij,
                           dist_exact=jnp.where(converged, jnp.inf, exact))

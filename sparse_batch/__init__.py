@@ -1,0 +1,169 @@
+"""Per-example control flow whose vmap does the work only for the examples that need it.
+
+Under ``jax.vmap`` a ``lax.cond`` becomes a select (every example pays for the branch) and a
+``lax.while_loop`` runs every example until the last one stops. The episode loop is written for
+one episode and vmapped over thousands, and two of its steps are sparse across the batch: frontier
+detection runs on keyframes only, and the planner's distance field needs many relaxation sweeps
+only in the few episodes that just got a new goal. ``cond`` and ``while_loop`` here mean exactly
+``lax.cond`` / ``lax.while_loop`` for one example; their batching rules gather the examples that
+still need work into a smaller block (the smallest of ``tiers(n)`` rows that holds them all, or
+the whole batch in place), run the per-example function vmapped over that block, and scatter the
+results back. Every example is computed by the per-example function on its own operands, so
+results do not depend on what else is in the batch.
+
+Operands must be passed explicitly (the functions may close over constants, not over traced
+values): the batching rule needs to know which inputs are per example.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def tiers(n: int, levels: int = 3) -> tuple[int, ...]:
+    """Block sizes for a batch of ``n``: the whole batch, then 1/8, 1/64, ... of it (``levels``
+    sizes at most, distinct, at least one row), largest first. Each is one more copy of the
+    per-example function in the compiled program."""
+    return tuple(sorted({-(-n // 8 ** k) for k in range(levels)}, reverse=True))
+
+
+def _tier_index(count, sizes):
+    """Index into ``sizes`` (descending) of the smallest block holding ``count`` rows."""
+    return jnp.sum(jnp.asarray(sizes[1:]) >= count).astype(jnp.int32)
+
+
+def _gather(tree, batched, rows):
+    return jax.tree.map(lambda x, b: x[rows] if b else x, tree, batched)
+
+
+def _scatter(tree, idx, new):
+    return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, new)
+
+
+def _block_rows(todo, size):
+    """(idx (size,), rows (size,)): the first ``size`` rows with ``todo`` set (idx = n past
+    them, so a scatter drops them) and the same indices clipped into range for gathering."""
+    n = todo.shape[0]
+    idx = jnp.nonzero(todo, size=size, fill_value=n)[0]
+    return idx, jnp.minimum(idx, n - 1)
+
+
+def _broadcast(tree, batched, n):
+    return jax.tree.map(lambda x, b: x if b else jnp.broadcast_to(x, (n,) + jnp.shape(x)),
+                        tree, batched)
+
+
+def cond(pred, fn: Callable, *operands, min_batch: int = 1, levels: int = 2):
+    """``fn(*operands)`` where ``pred``, else zeros of its output's shapes and dtypes.
+
+    For one example this is ``lax.cond(pred, fn, zeros, *operands)``. Under vmap, ``fn`` runs
+    on the examples whose ``pred`` is set only (none: it does not run at all), in the smallest
+    block of ``tiers(n, levels)`` rows that holds them. A batch of fewer than ``min_batch``
+    is the plain ``lax.cond`` under vmap (``fn`` on every example): a smaller program to compile
+    where little is saved, and the reference path of benchmarks (``min_batch`` beyond any
+    batch).
+    """
+    def dense(pred, *ops):
+        return jax.lax.cond(pred, fn, functools.partial(_zeros_of, fn), *ops)
+
+    f = jax.custom_batching.custom_vmap(dense)
+
+    @f.def_vmap
+    def rule(n, in_batched, pred, *ops):
+        batched = tuple(in_batched[1:])
+        axes = jax.tree.map(lambda b: 0 if b else None, batched)
+        if n < min_batch:
+            out = jax.vmap(dense, in_axes=(0 if in_batched[0] else None, *axes),
+                           axis_size=n)(pred, *ops)
+            return out, jax.tree.map(lambda _: True, out)
+        pred = pred if in_batched[0] else jnp.broadcast_to(pred, (n,))
+        shapes = jax.eval_shape(jax.vmap(fn, in_axes=tuple(axes), axis_size=n), *ops)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        sizes = tiers(n, levels)
+
+        def block(size):
+            if size == n:
+                def whole(_):
+                    out = jax.vmap(fn, in_axes=tuple(axes), axis_size=n)(*ops)
+                    return jax.tree.map(lambda o, z: jnp.where(
+                        pred.reshape((n,) + (1,) * (o.ndim - 1)), o, z), out, zeros)
+                return whole
+
+            def part(_):
+                idx, rows = _block_rows(pred, size)
+                sub = _gather(ops, batched, rows)
+                out = jax.vmap(fn, in_axes=tuple(axes), axis_size=size)(*sub)
+                return _scatter(zeros, idx, out)
+            return part
+
+        count = pred.sum()
+        branches = [lambda _: zeros] + [block(s) for s in sizes]
+        index = jnp.where(count == 0, 0, 1 + _tier_index(count, sizes))
+        out = jax.lax.switch(index, branches, None)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f(pred, *operands)
+
+
+def _zeros_of(fn, *ops):
+    return jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(fn, *ops))
+
+
+def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
+               min_batch: int = 1, levels: int = 3):
+    """``lax.while_loop(lambda v: cond_fun(consts, v), lambda v: body_fun(consts, v), init_val)``.
+
+    ``consts``: per-example (or shared) inputs the loop reads but does not change. Under vmap
+    each iteration steps only the examples still running, gathered into the smallest block of
+    ``tiers(n, levels)`` that holds them; the loop ends when the last example stops. A batch
+    of fewer than ``min_batch`` runs the plain ``lax.while_loop`` under vmap (every example
+    until the last stops), as in ``cond``.
+    """
+    def dense(consts, val):
+        return jax.lax.while_loop(lambda v: cond_fun(consts, v),
+                                  lambda v: body_fun(consts, v), val)
+
+    f = jax.custom_batching.custom_vmap(dense)
+
+    @f.def_vmap
+    def rule(n, in_batched, consts, val):
+        c_batched, v_batched = in_batched
+        val = _broadcast(val, v_batched, n)
+        c_axes = jax.tree.map(lambda b: 0 if b else None, c_batched)
+        if n < min_batch:
+            out = jax.vmap(dense, in_axes=(c_axes, 0), axis_size=n)(consts, val)
+            return out, jax.tree.map(lambda _: True, out)
+        vcond = jax.vmap(cond_fun, in_axes=(c_axes, 0))
+        vbody = jax.vmap(body_fun, in_axes=(c_axes, 0))
+        sizes = tiers(n, levels)
+
+        def block(size):
+            if size == n:
+                def whole(carry):
+                    v, active = carry
+                    new = vbody(consts, v)
+                    new = jax.tree.map(lambda a, b: jnp.where(
+                        active.reshape((n,) + (1,) * (a.ndim - 1)), a, b), new, v)
+                    return new, active & vcond(consts, new)
+                return whole
+
+            def part(carry):
+                v, active = carry
+                idx, rows = _block_rows(active, size)
+                c = _gather(consts, c_batched, rows)
+                new = vbody(c, jax.tree.map(lambda x: x[rows], v))
+                return _scatter(v, idx, new), active.at[idx].set(vcond(c, new), mode="drop")
+            return part
+
+        branches = [block(s) for s in sizes]
+
+        def step(carry):
+            return jax.lax.switch(_tier_index(carry[1].sum(), sizes), branches, carry)
+
+        out, _ = jax.lax.while_loop(lambda c: c[1].any(), step, (val, vcond(consts, val)))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return f(consts, init_val)
