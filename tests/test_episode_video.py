@@ -17,7 +17,9 @@ from experiments.runner import RunConfig, run
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("ev") / "run")
-    run(RunConfig(episodes=2, max_steps=16, width=64, height=48, plots=0, progress=False,
+    # test_sweep's tiny runs (TINY there): one compiled program for both (the session's
+    # compilation cache, conftest)
+    run(RunConfig(episodes=2, max_steps=24, width=64, height=48, plots=0, progress=False,
                   out=out))
     return out
 
