@@ -45,8 +45,9 @@ def runs(tmp_path_factory):
         rows_at_kill = _rows_on_disk(killed / "results.jsonl")
         with open(killed / "results.jsonl", "ab") as f:
             f.write(b'{"episode_id": "torn')
-        resumed = Job(FLAGS + ["--out", str(killed), "--resume"], base, "resumed")
-        res = dict(ref=jobs["ref"].wait(RUN_TIMEOUT_S), resumed=resumed.wait(RUN_TIMEOUT_S))
+        jobs["resumed"] = Job(FLAGS + ["--out", str(killed), "--resume"], base, "resumed")
+        res = dict(ref=jobs["ref"].wait(RUN_TIMEOUT_S))
+        # the refusals run beside the resume: they touch neither its folder nor its files
         empty = base / "empty"
         empty.mkdir()
         errors = dict(
@@ -54,7 +55,9 @@ def runs(tmp_path_factory):
                                       "--resume"], base, "other_config"),  # the last flag wins
             empty=Job(FLAGS + ["--out", str(empty), "--resume"], base, "empty"),
             overwrite=Job(FLAGS + ["--out", str(ref)], base, "overwrite"))
+        jobs.update(errors)
         res.update({k: job.wait(RUN_TIMEOUT_S) for k, job in errors.items()})
+        res["resumed"] = jobs["resumed"].wait(RUN_TIMEOUT_S)
     finally:
         for job in jobs.values():
             job.kill()
