@@ -9,18 +9,18 @@ computed once, and then every component of ``loop.step`` is timed in isolation a
 
   render            sims.render.render                                   every step
   perceive          ofjax.agent.perceive (frontier detection)            keyframes only
-  vlm_probs         SimVLM.frontier_probs                                keyframes only
+  vlm_probs         SimVLM.frontier_probs                                every step
   presence_seg      SimVLM.presence + SimSegmenter                       every step
-  update_key        ofjax.agent.update, keyframe (centroids + manager)   keyframes only
-  update            ofjax.agent.update, other steps                      the other steps
+  update            ofjax.agent.update (centroids + manager)             every step
   update_map        policies.mapping_planner.update_map                  every step
   act               policies.mapping_planner.act (warm cache)            every step
   step_pose         sims.world.step_pose (closed-form collisions)        every step
-  step_key, step    experiments.loop.step, keyframe / other step         1 / interval-1 of each
-                    (a loop that decides keyframes inside the trace has one ``step`` program,
-                    and perceive / vlm_probs / update then run on every step: see
-                    STATIC_KEYFRAME)
+  step              experiments.loop.step (keyframes decided in the trace)
   chunk             experiments.loop.run_chunk                           -> agent-steps/s
+
+Detection runs on keyframes only because the loop's ``sparse_batch.cond`` skips it on the other
+episodes (a batch of at least ``LoopConfig.sparse_min_batch``); here it is timed on every
+episode of the batch, and weighted by 1/K.
 
 and two diagnostics that are not part of the step budget: ``act_cold`` (act with its cache
 invalidated, i.e. a new goal: the worst case) and ``relax_sweep`` (one Jacobi sweep of the
@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import inspect
 import json
 import time
 
@@ -63,36 +62,19 @@ from sims.world import World
 COMPONENTS = {
     "render": ("sims.render.render", True, True),
     "perceive": ("ofjax.agent.perceive (frontiers)", True, False),
-    "vlm_probs": ("SimVLM.frontier_probs", True, False),
+    "vlm_probs": ("SimVLM.frontier_probs", True, True),
     "presence_seg": ("SimVLM.presence + SimSegmenter", True, True),
-    "update_key": ("ofjax.agent.update (keyframe)", True, False),
-    "update": ("ofjax.agent.update (other step)", False, True),
+    "update": ("ofjax.agent.update (traced keyframe)", True, True),
     "update_map": ("mapping_planner.update_map", True, True),
     "act": ("mapping_planner.act (warm cache)", True, True),
     "step_pose": ("sims.world.step_pose", True, True),
     "act_cold": ("  diag: act, cache invalidated", False, False),
     "relax_sweep": ("  diag: one planner relax sweep", False, False),
-    "step_key": ("loop.step, keyframe", True, False),
-    "step": ("loop.step, other step", False, True),
+    "step": ("loop.step (traced keyframe)", True, True),
     "chunk": ("loop.run_chunk (per step)", False, False),
 }
-# Older loops trace the keyframe step separately (``loop.step(..., keyframe, cfg)``); newer ones
-# decide keyframes inside the trace (``ofjax.agent.wants_keyframe``), so detection and the
-# frontier query are computed on every step and there is one step program.
-STATIC_KEYFRAME = "keyframe" in inspect.signature(loop.step).parameters
-# Newer loops take LoopParams (manager thresholds + controller weights); the components below
-# take the manager's params alone.
-_loop_params = getattr(loop, "LoopParams", lambda manager: manager)
-if not STATIC_KEYFRAME:
-    COMPONENTS.update({
-        "perceive": ("ofjax.agent.perceive (frontiers)", True, True),
-        "vlm_probs": ("SimVLM.frontier_probs", True, True),
-        "update": ("ofjax.agent.update (traced keyframe)", True, True),
-        "step": ("loop.step (traced keyframe)", True, True),
-    })
-    del COMPONENTS["update_key"], COMPONENTS["step_key"]
-STEP_PARTS = tuple(n for n in ("render", "perceive", "vlm_probs", "presence_seg", "update_key",
-                               "update", "update_map", "act", "step_pose") if n in COMPONENTS)
+STEP_PARTS = ("render", "perceive", "vlm_probs", "presence_seg", "update", "update_map", "act",
+              "step_pose")
 
 
 def _time(fn, args, repeats: int) -> tuple[float, float, object]:
@@ -120,7 +102,7 @@ def _prepare(truth, s: loop.EpisodeState, params, cfg: loop.LoopConfig) -> dict:
     probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
     labels = cfg.segmenter(k_seg, truth, frame.inst)
     presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
-    keyframe = True if STATIC_KEYFRAME else ofa.wants_keyframe(s.agent, T_wc, s.t, params)
+    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, params)
     agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, fr, probs, keyframe, labels,
                                 presence, s.arrived, s.unreachable, cfg.agent, params)
     ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
@@ -148,19 +130,10 @@ def _programs(cfg: loop.LoopConfig, model_axes):
         inst, depth = p["frame"].inst, p["frame"].depth
         return (cfg.segmenter(p["k_seg"], tr, inst), cfg.vlm.presence(p["k_pres"], tr, inst, depth))
 
-    def update(keyframe):
-        def fn(m, tr, s, pa, p):
-            fr, probs = p["fr"], p["probs"]
-            if not STATIC_KEYFRAME:  # the loop decides keyframes inside the trace
-                keyframe_ = p["keyframe"]
-            elif keyframe:
-                keyframe_ = True
-            else:
-                fr = ofa.no_frontiers(acfg)
-                probs, keyframe_ = jnp.full(fr.gain.shape, 0.5), False
-            return ofa.update(s.agent, p["T_wc"], K, p["frame"].depth, fr, probs, keyframe_,
-                              p["labels"], p["presence"], s.arrived, s.unreachable, acfg, pa)
-        return fn
+    def update(m, tr, s, pa, p):
+        return ofa.update(s.agent, p["T_wc"], K, p["frame"].depth, p["fr"], p["probs"],
+                          p["keyframe"], p["labels"], p["presence"], s.arrived, s.unreachable,
+                          acfg, pa)
 
     def update_map(m, tr, s, pa, p):
         return planner.update_map(s.ctrl, p["frame"].depth, p["T_wc"], K, s.pose, pcfg)
@@ -181,19 +154,15 @@ def _programs(cfg: loop.LoopConfig, model_axes):
         free = ~blocked
         return planner.relax(ctrl.dist, free, planner.diagonal_ok(free), pcfg)
 
-    def step(keyframe):
-        if not STATIC_KEYFRAME:
-            return lambda m, tr, s, pa, p: loop.step(m, tr, s, _loop_params(pa), cfg)
-        return lambda m, tr, s, pa, p: loop.step(m, tr, s, _loop_params(pa), keyframe, cfg)
 
     fns = {
         "render": lambda m, tr, s, pa, p: render(tr.house, s.pose, cfg.camera),
         "perceive": perceive, "vlm_probs": vlm_probs, "presence_seg": presence_seg,
-        "update_key": update(True), "update": update(False), "update_map": update_map,
+        "update": update, "update_map": update_map,
         "act": act(False), "act_cold": act(True), "relax_sweep": relax_sweep,
         "step_pose": lambda m, tr, s, pa, p: sim_world.step_pose(m, s.pose, p["action"]),
-        "step_key": step(True), "step": step(False),
-        "chunk": lambda m, tr, s, pa, p: loop.run_chunk(m, tr, s, _loop_params(pa), cfg),
+        "step": lambda m, tr, s, pa, p: loop.step(m, tr, s, loop.LoopParams(pa), cfg),
+        "chunk": lambda m, tr, s, pa, p: loop.run_chunk(m, tr, s, loop.LoopParams(pa), cfg),
     }
     axes = (model_axes, 0, 0, None, 0)
     return {k: jax.jit(jax.vmap(f, in_axes=axes)) for k, f in fns.items() if k in COMPONENTS}
@@ -254,7 +223,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
         reset_fn, chunk_fn = loop.batched(axes, lcfg)
         s = reset_fn(truth, jnp.asarray(start_all[:b]), jnp.asarray(keys_all[:b]))
         for _ in range(warm_chunks):
-            s, _ = chunk_fn(model, truth, s, _loop_params(params))
+            s, _ = chunk_fn(model, truth, s, loop.LoopParams(params))
         s = jax.block_until_ready(s)
         if verbose:
             print(f"B={b}: reset + {warm_chunks} warm chunks (incl. compile): "
@@ -289,8 +258,8 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
             batch_rows.append(row)
         by = {r["component"]: r for r in batch_rows}
         ref = by["chunk"]["ms"] if "chunk" in by else None
-        if ref is None and "step" in by and ("step_key" in by or not STATIC_KEYFRAME):
-            ref = sum(by[n]["amort_ms"] for n in ("step_key", "step") if n in by)
+        if ref is None and "step" in by:
+            ref = by["step"]["amort_ms"]
         for r in batch_rows:
             if ref and r["weight"] > 0:
                 r["pct"] = 100.0 * r["amort_ms"] / ref
