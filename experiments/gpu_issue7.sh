@@ -2,7 +2,8 @@
 # The device-machine runs behind BENCHMARKS.md's issue-7 (experiments at scale) figures, in one
 # call of at most 10 minutes (repo root, mujoco wheels in .whl/; results in $OUT).
 # 1. End-to-end agent-steps/s (experiments.bench_run) over batch sizes, geometric detector +
-#    map controller (SIZES1) and FrontierNet + PointNav network, random weights (SIZES2).
+#    map controller (SIZES1; REF_SIZES: sparse vs dense loop side by side) and FrontierNet +
+#    PointNav network, random weights (SIZES2).
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
 #    compilation, in one batch.
 # 3. A threshold x method sweep: side by side in one program vs one point after another.
@@ -19,7 +20,10 @@ parts=${PARTS:-e2e,eval,sweep,profile}
 {
   date -u; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   if [[ $parts == *e2e* ]]; then
-    echo "== end to end: geometric + map"
+    echo "== end to end: geometric + map (REF_SIZES: also the dense loop, side by side)"
+    [ -n "$REF_SIZES" ] && timeout "${T0:-240}" python3 -m experiments.bench_run \
+      --setups geometric+map --batch-sizes "$REF_SIZES" --repeats "${REPEATS:-3}" \
+      --max-steps "${MAX_STEPS:-500}" --reference
     timeout "${T1:-150}" python3 -m experiments.bench_run --setups geometric+map \
       --batch-sizes "${SIZES1-256,1024,4096}" --repeats "${REPEATS:-3}" \
       --max-steps "${MAX_STEPS:-500}"
