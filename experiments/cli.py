@@ -389,10 +389,25 @@ def _cmd_bench(args):
     print(bench_sim.format_table(rows))
 
 
+def compile_cache_dir() -> str:
+    """Where ``ofjax`` keeps compiled programs between runs: $JAX_COMPILATION_CACHE_DIR if set,
+    else $XDG_CACHE_HOME/ofjax/xla (~/.cache/ofjax/xla). A second run, a sweep's later points
+    and a resumed run then skip compiling the episode loop (a minute or more at scale); results
+    do not depend on it (the cache is keyed by the program, its options and the versions)."""
+    explicit = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if explicit:
+        return explicit
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "ofjax", "xla")
+
+
 def main(argv=None) -> int:
     # Leave GPU memory to other processes (a VLM server beside the run, say); JAX reads this
     # when its backend starts, which is after this point.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    import jax
+    jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
+    jax.config.update("jax_compilation_cache_max_size", 4 * 2 ** 30)  # bytes; oldest go first
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.argv = argv

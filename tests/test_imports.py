@@ -2,10 +2,10 @@
 
 ofjax (the method) never imports sims, policies or experiments; sims and policies never import
 ofjax or experiments; policies never imports sims; weightio (shared by ofjax and policies)
-imports none of the four, sparse_batch (vmap-aware control flow) none of the project; robot (the method on a real robot) imports ofjax and policies but
-never sims or experiments. Imports anywhere in a file count (inside
-functions, under ``if TYPE_CHECKING``), and so do ``importlib.import_module("...")`` and
-``__import__("...")`` with a literal name.
+imports none of the four, sparse_batch (vmap-aware control flow) none of the project; robot
+(the method on a real robot) imports ofjax and policies but never sims or experiments. Imports
+anywhere in a file count (inside functions, under ``if TYPE_CHECKING``), and so do
+``importlib.import_module("...")`` and ``__import__("...")`` with a literal name.
 """
 import ast
 import json
