@@ -5,6 +5,10 @@ process and in the ``ofjax`` subprocesses some tests start). A persistent XLA co
 in a directory of its own for this session lets every compile after the first of a program be
 a cache read. Results do not depend on it: the cache is keyed by the program, the compile
 options and the jax / XLA versions, and the directory is new for every session.
+
+Under pytest-xdist (pyproject's addopts) the controller makes the directory before it starts
+the workers, which inherit it through ``OFJAX_TEST_XLA_CACHE``: a program one worker compiled
+is a cache read for the other. Only the process that made the directory removes it.
 """
 import atexit
 import os
@@ -13,7 +17,24 @@ import tempfile
 
 import jax
 
-_CACHE = tempfile.mkdtemp(prefix="ofjax-tests-xla-cache-")
+_OWNER = "OFJAX_TEST_XLA_CACHE" not in os.environ
+if _OWNER:
+    os.environ["OFJAX_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="ofjax-tests-xla-cache-")
+    atexit.register(shutil.rmtree, os.environ["OFJAX_TEST_XLA_CACHE"], ignore_errors=True)
+_CACHE = os.environ["OFJAX_TEST_XLA_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses inherit it
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+# A size bound turns on JAX's file lock around cache reads and writes, which several processes
+# sharing the directory need (the ofjax CLI sets the same bound).
+jax.config.update("jax_compilation_cache_max_size", 4 * 2 ** 30)
+
+# Files that each take a minute or more on the 2-core CI machine. They are scheduled first, so
+# that neither xdist worker is left running one of them alone at the end.
+_SLOW_FIRST = ("test_resume.py", "test_distributed.py", "test_train_pointnav.py",
+               "test_train_frontiernet.py", "test_sweep.py", "test_episode_video.py",
+               "test_cli.py", "test_sparse_loop.py", "test_vlm_loop.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within
