@@ -5,7 +5,8 @@
 # Stages, each optional:
 #   T > 0 (default 540 s): train (resume) for MINUTES with ENVS environments (INIT: a weights
 #     folder to start from when RUN holds no checkpoint).
-#   EVAL=1: score the current weights on the held-out houses (EVAL_HOUSES) without training.
+#   EVAL=1: score the current weights on the held-out houses (EVAL_HOUSES) without training
+#     (T=0 with INIT and no run folder yet: INIT's weights).
 #   COMPARE=N: ofjax run on the same N ObjectNav episodes with the map-based controller and
 #     with the trained policy; both summaries land in $OUT.
 # LOCAL=1 skips installing the wheels (already in /tmp/site).
@@ -29,10 +30,14 @@ if [ "${T:-540}" -gt 0 ]; then
   [ -n "$WEIGHTS" ] && tar czf - -C "$run" weights train_config.json | split -b 15m - "$out/weights.tgz."
 fi
 if [ -n "$EVAL" ]; then
-  # --iterations = the iterations done: no training, straight to the held-out evaluation
-  done_its=$(tail -1 "$run/log.jsonl" | python3 -c "import json,sys; print(json.load(sys.stdin)['iteration'])")
+  # --iterations = the iterations done: no training, straight to the held-out evaluation (with
+  # T=0 on a fresh machine: INIT's weights, iteration 0)
+  done_its=0
+  [ -e "$run/log.jsonl" ] && done_its=$(tail -1 "$run/log.jsonl" |
+    python3 -c "import json,sys; print(json.load(sys.stdin)['iteration'])")
   timeout "${TE:-240}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
-    --iterations "$done_its" --eval-houses "${EVAL_HOUSES:-64}" 2>&1 | quiet | tail -14
+    --iterations "$done_its" --eval-houses "${EVAL_HOUSES:-64}" ${INIT:+--init "$INIT"} 2>&1 |
+    quiet | tail -14
 fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
 if [ -n "$COMPARE" ]; then

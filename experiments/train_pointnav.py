@@ -245,7 +245,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
     p.add_argument("--envs", type=int, default=d.envs, help="environments = training houses")
     p.add_argument("--iterations", type=int, default=d.iterations,
-                   help="collect + update rounds in total, across resumed runs")
+                   help="collect + update rounds in total, across resumed runs (0: no "
+                   "training, e.g. to score --init's weights on the held-out houses)")
     p.add_argument("--minutes", type=float, default=d.minutes, help="this run's time budget")
     p.add_argument("--eval-houses", type=int, default=d.eval_houses,
                    help="held-out houses scored when training is complete")
@@ -268,8 +269,11 @@ def config_from_args(args) -> TrainConfig:
     if min(width, height) < args.input_size:
         raise ValueError(f"--input-size {args.input_size} exceeds the sensor's "
                          f"{width}x{height}")
-    if args.envs < 1 or args.iterations < 1 or args.minutes <= 0:
-        raise ValueError("--envs, --iterations and --minutes must be positive")
+    if args.envs < 1 or args.minutes <= 0:
+        raise ValueError("--envs and --minutes must be positive")
+    if args.iterations < 0:
+        raise ValueError("--iterations must not be negative (0 with --init: evaluate those "
+                         "weights)")
     d = TrainConfig()
     return TrainConfig(
         envs=args.envs, iterations=args.iterations, minutes=args.minutes,

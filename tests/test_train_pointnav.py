@@ -51,7 +51,8 @@ def test_train_resume_log_weights_and_eval(tmp_path):
 @pytest.mark.parametrize("flags, match", [
     (["--input-size", "200"], "exceeds the sensor"),
     (["--resolution", "abc"], "bad --resolution"),
-    (["--envs", "0"], "must be positive")])
+    (["--envs", "0"], "must be positive"),
+    (["--iterations", "-1"], "must not be negative")])
 def test_bad_training_flags(tmp_path, capsys, flags, match):
     assert cli.main(["pointnav", "train", "--out", str(tmp_path)] + flags) == 2
     assert match in capsys.readouterr().err
