@@ -389,6 +389,11 @@ def _cmd_bench(args):
     print(bench_sim.format_table(rows))
 
 
+# Bound of the on-disk compile cache (oldest entries go first). A bound also makes JAX lock the
+# directory around reads and writes, so processes side by side can share it.
+COMPILE_CACHE_BYTES = 4 * 2 ** 30
+
+
 def compile_cache_dir() -> str:
     """Where ``ofjax`` keeps compiled programs between runs: $JAX_COMPILATION_CACHE_DIR if set,
     else $XDG_CACHE_HOME/ofjax/xla (~/.cache/ofjax/xla). A second run, a sweep's later points
@@ -407,7 +412,7 @@ def main(argv=None) -> int:
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     import jax
     jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
-    jax.config.update("jax_compilation_cache_max_size", 4 * 2 ** 30)  # bytes; oldest go first
+    jax.config.update("jax_compilation_cache_max_size", COMPILE_CACHE_BYTES)
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.argv = argv

@@ -17,6 +17,8 @@ import tempfile
 
 import jax
 
+from experiments.cli import COMPILE_CACHE_BYTES
+
 _OWNER = "OFJAX_TEST_XLA_CACHE" not in os.environ
 if _OWNER:
     os.environ["OFJAX_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="ofjax-tests-xla-cache-")
@@ -24,9 +26,8 @@ if _OWNER:
 _CACHE = os.environ["OFJAX_TEST_XLA_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses inherit it
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-# A size bound turns on JAX's file lock around cache reads and writes, which several processes
-# sharing the directory need (the ofjax CLI sets the same bound).
-jax.config.update("jax_compilation_cache_max_size", 4 * 2 ** 30)
+# the CLI's bound: with one, JAX locks the directory, which the processes sharing it need
+jax.config.update("jax_compilation_cache_max_size", COMPILE_CACHE_BYTES)
 
 # Files that each take a minute or more on the 2-core CI machine. They are scheduled first, so
 # that neither xdist worker is left running one of them alone at the end.
@@ -37,4 +38,5 @@ _SLOW_FIRST = ("test_resume.py", "test_distributed.py", "test_train_pointnav.py"
 
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within
+    # a stable sort: the other files keep their order
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -39,8 +39,13 @@ def test_train_resume_log_weights_and_eval(tmp_path):
     assert (tmp_path / "run" / "curves.png").stat().st_size > 1000
     assert 0.0 <= second["eval/success"] <= 1.0 and 0.0 <= second["eval/spl"] <= 1.0
     # A new run folder warm-started from those weights begins at exactly them.
-    warm = dataclasses.replace(TINY, iterations=0, eval_houses=0, init=out + "/weights")
-    tp.train(warm, str(tmp_path / "warm"), progress=False)
+    # ... and with --iterations 0 it only scores them: the held-out result of the run they
+    # came from (`ofjax pointnav train --iterations 0 --init DIR`)
+    warm = dataclasses.replace(TINY, iterations=0, init=out + "/weights")
+    scored = tp.train(warm, str(tmp_path / "warm"), progress=False)
+    assert scored["iterations"] == 0
+    for k in ("eval/episodes", "eval/success", "eval/spl"):
+        assert scored[k] == second[k], k
     w0, _ = load_params(str(tmp_path / "warm" / "weights"))
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(w3), jax.tree.leaves(w0)))
     other = dataclasses.replace(warm, policy=dataclasses.replace(TINY.policy, hidden_size=8))
