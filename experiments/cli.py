@@ -302,8 +302,7 @@ def _cmd_run(args):
     if args.resume and args.out is None:
         raise UsageError("--resume needs the --out of the run to continue")
     try:
-        distributed.check_flags(args.num_processes, args.process_id, args.coordinator,
-                                args.resume)
+        distributed.check_flags(args.num_processes, args.process_id, args.coordinator)
         if args.num_processes and args.num_processes > 1 and args.out is None:
             raise ValueError("--num-processes needs an --out that all processes share")
         if args.num_processes:  # before anything uses JAX

@@ -21,7 +21,11 @@ process 0's HOST:PORT. The scheme is the simplest that gives the single-process 
 No array crosses processes: each process's programs run on its local devices alone. The
 barriers are ``jax.experimental.multihost_utils.sync_global_devices``, a tiny all-reduce; on
 CPU, jax 0.10.2 does cross-process collectives through gloo by default (set here explicitly).
-A multi-process run cannot be resumed (``--resume`` is refused): rerun it into a new folder.
+``--resume`` continues a killed multi-process run when started with the same N (config.json
+records N; another N is refused as another config). If results.jsonl is there, the merge was
+done and nothing is rerun. Otherwise each process cuts its part file back to its whole batches
+(a torn last line or an unfinished batch goes; the same seed gives the same rows again) and
+runs the rest of its share; the merge then gives the uninterrupted run's results.jsonl.
 It runs the simulated VLMs inside the compiled loop only (an external VLM is refused).
 """
 from __future__ import annotations
@@ -35,7 +39,7 @@ TIMING_NAME = "timing.p{}.json"
 INIT_TIMEOUT_S = 300  # how long a process waits for the others to connect
 
 
-def check_flags(num_processes, process_id, coordinator, resume: bool) -> None:
+def check_flags(num_processes, process_id, coordinator) -> None:
     """ValueError (one line) unless the three flags come together and fit each other."""
     given = [num_processes is not None, process_id is not None, bool(coordinator)]
     if not any(given):
@@ -49,9 +53,6 @@ def check_flags(num_processes, process_id, coordinator, resume: bool) -> None:
     if not re.fullmatch(r"\[?[\w.:-]+\]?:\d{1,5}", coordinator) or not (
             0 < int(coordinator.rsplit(":", 1)[1]) < 65536):
         raise ValueError(f"bad --coordinator {coordinator!r}: expected HOST:PORT")
-    if resume and num_processes > 1:
-        raise ValueError("--resume continues single-process runs only; rerun a "
-                         "multi-process run into a new --out")
 
 
 def initialize(coordinator: str, num_processes: int, process_id: int) -> None:
@@ -97,17 +98,47 @@ def part_path(out: str, index: int) -> str:
     return os.path.join(out, PART_NAME.format(index))
 
 
-def write_timing(out: str, index: int, timing: list, compile_s: float, memory) -> None:
+def resume_part(out: str, index: int, starts: list, sizes: list) -> tuple[list, int]:
+    """Cuts process ``index``'s part file back to the rows of its whole batches (its batches
+    start at ``starts`` and hold ``sizes`` rows, in run order), in place, so the rows kept are
+    never rewritten. Returns (the starts still to run, the number of batches kept)."""
+    path = part_path(out, index)
+    if not os.path.exists(path):  # killed before this process's first batch finished
+        open(path, "w").close()
+        return list(starts), 0
+    with open(path, "rb") as f:
+        lines = f.read().split(b"\n")[:-1]  # the last piece is empty or a line torn by a kill
+    kept = rows = 0
+    while kept < len(sizes) and rows + sizes[kept] <= len(lines):
+        rows += sizes[kept]
+        kept += 1
+    os.truncate(path, sum(len(line) + 1 for line in lines[:rows]))
+    return list(starts[kept:]), kept
+
+
+def write_timing(out: str, index: int, timing: list, compile_s: float, memory,
+                 skipped: int = 0) -> None:
+    """This process's batch timings (``skipped``: its first batches, done by an earlier run
+    that was killed, which have no timing row here)."""
     path = os.path.join(out, TIMING_NAME.format(index))
     with open(path + ".tmp", "w") as f:
-        json.dump(dict(timing=timing, compile_seconds=compile_s, memory=memory), f)
+        json.dump(dict(timing=timing, compile_seconds=compile_s, memory=memory,
+                       skipped=skipped), f)
     os.replace(path + ".tmp", path)
+
+
+def remove_parts(out: str, count: int) -> None:
+    for i in range(count):
+        for path in (part_path(out, i), os.path.join(out, TIMING_NAME.format(i))):
+            if os.path.exists(path):
+                os.remove(path)
 
 
 def merge(out: str, total: int, bsz: int, count: int):
     """Process 0, after the last barrier: the part files -> results.jsonl (episode order); the
-    parts' timings -> (batch timing rows in run order, compile seconds (the slowest
-    process's), memory plan). Deletes the part files once results.jsonl is whole."""
+    parts' timings -> (this invocation's batch timing rows in run order, compile seconds (the
+    slowest process's), memory plan, episodes done by an earlier invocation). Deletes the part
+    files once results.jsonl is whole."""
     lines = []
     for i in range(count):
         with open(part_path(out, i), "rb") as f:
@@ -116,7 +147,7 @@ def merge(out: str, total: int, bsz: int, count: int):
     for i in range(count):
         with open(os.path.join(out, TIMING_NAME.format(i))) as f:
             timings.append(json.load(f))
-    merged, batches, taken = [], [], [0] * count
+    merged, batches, taken, resumed = [], [], [0] * count, 0
     for b, lo in enumerate(range(0, total, bsz)):
         p, rows = b % count, min(bsz, total - lo)
         got = lines[p][taken[p]: taken[p] + rows]
@@ -124,16 +155,18 @@ def merge(out: str, total: int, bsz: int, count: int):
             raise RuntimeError(f"{part_path(out, p)} lacks rows of episodes {lo}:{lo + rows}")
         merged += got
         taken[p] += rows
-        batches.append(timings[p]["timing"][b // count])
+        own = b // count - timings[p]["skipped"]
+        if own >= 0:
+            batches.append(timings[p]["timing"][own])
+        else:
+            resumed += rows
     results = os.path.join(out, "results.jsonl")
     with open(results + ".tmp", "wb") as f:
         f.write(b"".join(line + b"\n" for line in merged))
         f.flush()
         os.fsync(f.fileno())
     os.replace(results + ".tmp", results)
-    for i in range(count):
-        os.remove(part_path(out, i))
-        os.remove(os.path.join(out, TIMING_NAME.format(i)))
+    remove_parts(out, count)
     compile_s = max(t["compile_seconds"] for t in timings)
     memory = next((t["memory"] for t in timings if t["memory"] is not None), None)
-    return batches, compile_s, memory
+    return batches, compile_s, memory, resumed

@@ -516,11 +516,24 @@ def _flat(tree: dict, prefix: str = "") -> dict:
     return out
 
 
+def check_config(out: str, resolved: dict) -> None:
+    """Resuming: RunFolderError unless the stored config.json is ``resolved`` (but for
+    ``UNCHECKED_FIELDS``). Read only, so every process of a run can check."""
+    with open(os.path.join(out, "config.json")) as f:
+        stored = _flat(json.load(f))
+    new = _flat(resolved)
+    differ = [k for k in sorted(set(stored) | set(new))
+              if k not in UNCHECKED_FIELDS and stored.get(k) != new.get(k)]
+    if differ:
+        raise RunFolderError(f"--resume: the run in {out} has another config; differing: "
+                             f"{', '.join(differ)}")
+
+
 def open_results(out: str, resolved: dict, resume: bool, bsz: int, total: int) -> int:
-    """Starts a run folder: writes config.json (``resolved``, JSON-ready); or, resuming,
-    checks the stored config.json against ``resolved`` and cuts results.jsonl back to its whole
-    batches of ``bsz`` rows (an unfinished batch is rerun: the same seed gives the same rows).
-    Returns the number of episodes (rows of ``total``) already done."""
+    """Starts a run folder: writes config.json (``resolved``, JSON-ready); or, resuming
+    (``check_config`` done), cuts results.jsonl back to its whole batches of ``bsz`` rows (an
+    unfinished batch is rerun: the same seed gives the same rows). Returns the number of
+    episodes (rows of ``total``) already done."""
     config, results = os.path.join(out, "config.json"), os.path.join(out, "results.jsonl")
     if not resume:
         os.makedirs(out, exist_ok=True)
@@ -529,14 +542,6 @@ def open_results(out: str, resolved: dict, resume: bool, bsz: int, total: int) -
             json.dump(resolved, f, indent=1, sort_keys=True)
         os.replace(tmp, config)
         return 0
-    with open(config) as f:
-        stored = _flat(json.load(f))
-    new = _flat(resolved)
-    differ = [k for k in sorted(set(stored) | set(new))
-              if k not in UNCHECKED_FIELDS and stored.get(k) != new.get(k)]
-    if differ:
-        raise RunFolderError(f"--resume: the run in {out} has another config; differing: "
-                             f"{', '.join(differ)}")
     if not os.path.exists(results):  # killed before its first batch finished
         return 0
     with open(results, "rb") as f:
@@ -624,11 +629,10 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
 
     In a multi-process run (``experiments.distributed``) each process runs its share of the
     batches into its own part file; process 0 writes config.json, merges the parts into
-    results.jsonl and writes summary.json, whose dict it returns (the others return None)."""
+    results.jsonl and writes summary.json, whose dict it returns (the others return None).
+    Such a run resumes with the same number of processes (config.json records it)."""
     t_start = time.perf_counter()
     me, nproc = distributed.process()
-    if nproc > 1 and resume:
-        raise RunFolderError("--resume continues single-process runs only")
     if nproc > 1 and cfg.external:
         raise ValueError("a multi-process run asks the simulated VLMs inside the loop only")
     check_out(cfg.out, resume)
@@ -638,18 +642,28 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
                     manager_params={k: np.asarray(v).item() for k, v in
-                                    dataclasses.asdict(cfg.manager_params()).items()})
+                                    dataclasses.asdict(cfg.manager_params()).items()},
+                    processes=nproc)
     resolved = json.loads(json.dumps(resolved, default=str))  # as config.json stores it
     bsz = batch_size(cfg, len(meta))
+    if resume:
+        check_config(cfg.out, resolved)
     distributed.barrier("ofjax-run-checked")  # all have checked --out before config.json is
     done = open_results(cfg.out, resolved, resume, bsz, len(meta)) if me == 0 else 0
     results = os.path.join(cfg.out, "results.jsonl")
-    starts = None
+    starts, skipped = None, 0
+    merged = nproc > 1 and resume and os.path.exists(results)  # killed after the merge
     if nproc > 1:  # batch b is process b % nproc's; its rows go to this process's part file
         os.makedirs(cfg.out, exist_ok=True)
         starts = distributed.owned(range(0, len(meta), bsz), me, nproc)
         results = distributed.part_path(cfg.out, me)
-        open(results, "w").close()
+        if merged:
+            starts = []
+        elif resume:
+            sizes = [min(bsz, len(meta) - lo) for lo in starts]
+            starts, skipped = distributed.resume_part(cfg.out, me, starts, sizes)
+        else:
+            open(results, "w").close()
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
     queue = make_queue(cfg) if cfg.external else None
     prompt_set = load_prompt_set(cfg.prompt_set).id
@@ -671,13 +685,18 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         if queue is not None:
             queue.close()
     if nproc > 1:
-        distributed.write_timing(cfg.out, me, timing, compile_s, memory)
+        if not merged:
+            distributed.write_timing(cfg.out, me, timing, compile_s, memory, skipped)
         distributed.barrier("ofjax-run-done")
         if me != 0:
             print(f"process {me}: {len(starts)} batches into {cfg.out}")
             return None
-        timing, compile_s, memory = distributed.merge(cfg.out, len(meta), bsz, nproc)
         results = os.path.join(cfg.out, "results.jsonl")
+        if merged:  # what is left of the part files goes
+            distributed.remove_parts(cfg.out, nproc)
+            done = len(meta)
+        else:
+            timing, compile_s, memory, done = distributed.merge(cfg.out, len(meta), bsz, nproc)
     rows_out = report.read_jsonl(results)
     loop_s = sum(b["loop_seconds"] for b in timing)
     # wall time, steps and rates are this invocation's; resumed_episodes says what it took over

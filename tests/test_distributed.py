@@ -7,13 +7,18 @@ and the process group when it starts). One single-process, one-device run is the
   3 is padded to 4 slots); results.jsonl equals the reference's byte for byte and the summary
   says 2 devices;
 * (b) two processes of one device each, started at once and meeting at a coordinator on a free
-  port, form one run (batch 0 on process 0, batch 1 on process 1); process 0's merged
+  port, form one run (batches 0 and 2 on process 0, batch 1 on process 1); process 0's merged
   results.jsonl equals the reference's byte for byte, no part file is left, and summary.json
   equals the reference's but for timings and the environment;
-* (c) bad combinations of --num-processes / --process-id / --coordinator exit 2 with one
+* (c) a second two-process run is killed (SIGKILL, both processes) as soon as process 0's first
+  batch is in its part file, a torn half line is appended to that file, and the two processes
+  are started again with --resume: the merged results.jsonl equals the reference's byte for
+  byte and the summary says which episodes the first invocation had done. Resuming the
+  finished two-process run with one process is refused (config.json records the count);
+* (d) bad combinations of --num-processes / --process-id / --coordinator exit 2 with one
   `ofjax: error:` line, before any JAX work.
 
-The reference and (a) run side by side, then the two processes of (b).
+The reference and (a) run side by side, then the processes of (b) beside those of (c).
 """
 from __future__ import annotations
 
@@ -23,18 +28,21 @@ import re
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FLAGS = ["run", "--episodes", "5", "--batch", "3", "--max-steps", "24", "--resolution",
+FLAGS = ["run", "--episodes", "7", "--batch", "3", "--max-steps", "24", "--resolution",
          "64x48", "--plots", "0", "--seed", "0", "--no-progress"]
 TIMEOUT_S = 900
 ERROR_LINE = re.compile(r"^ofjax: error: \S")
 # fields of summary.json that are timings (or the machine), free to differ between the runs
 TIMING = {"wall_seconds", "agent_steps_per_second", "loop_seconds", "compile_seconds",
           "batches", "environment", "program_memory"}
+EPISODES, FIRST_BATCH = 7, 3
+POLL_S = 0.05
 
 
 def _env(devices: int = 1) -> dict:
@@ -57,6 +65,11 @@ class Job:
             self.proc = subprocess.Popen([sys.executable, "-m", "experiments.cli", *args],
                                          stdout=out, stderr=err, stdin=subprocess.DEVNULL,
                                          env=env, cwd=ROOT)
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
     def wait(self) -> tuple[int, str]:
         try:
@@ -88,12 +101,40 @@ def runs(tmp_path_factory):
                  two_devices=Job(FLAGS + ["--out", str(base / "two_devices")], base,
                                  "two_devices", _env(2)))
     res = {k: job.wait() for k, job in first.items()}
-    group = ["--num-processes", "2", "--coordinator", f"127.0.0.1:{_free_port()}",
-             "--out", str(base / "two_processes")]
-    procs = [Job(FLAGS + group + ["--process-id", str(i)], base, f"process{i}", _env(1))
-             for i in range(2)]
+    procs = _group("two_processes", base, [])
+    killed = _group("killed", base, [])
+    part = base / "killed" / "results.p0.jsonl"
+    try:
+        deadline = time.monotonic() + TIMEOUT_S
+        while _rows(part) < FIRST_BATCH:
+            assert all(job.proc.poll() is None for job in killed), [
+                job.err_path.read_text()[-2000:] for job in killed]
+            assert time.monotonic() < deadline, "process 0's first batch did not finish in time"
+            time.sleep(POLL_S)
+    finally:
+        for job in killed:
+            job.kill()
+    res["rows_at_kill"] = [_rows(base / "killed" / f"results.p{i}.jsonl") for i in range(2)]
+    with open(part, "ab") as f:
+        f.write(b'{"episode_id": "torn')
+    resumed = _group("killed", base, ["--resume"], "resumed")
     res.update({f"process{i}": job.wait() for i, job in enumerate(procs)})
+    res.update({f"resumed{i}": job.wait() for i, job in enumerate(resumed)})
+    res["one_process"] = Job(FLAGS + ["--out", str(base / "two_processes"), "--resume"], base,
+                             "one_process", _env(1)).wait()
     return base, res
+
+
+def _group(out: str, base: Path, flags: list, name: str = "") -> list:
+    """The two processes of one run into ``base / out``, started at once."""
+    group = ["--num-processes", "2", "--coordinator", f"127.0.0.1:{_free_port()}",
+             "--out", str(base / out), *flags]
+    return [Job(FLAGS + group + ["--process-id", str(i)], base, f"{name or out}{i}", _env(1))
+            for i in range(2)]
+
+
+def _rows(path: Path) -> int:
+    return path.read_bytes().count(b"\n") if path.exists() else 0
 
 
 def _summary(path: Path) -> dict:
@@ -105,12 +146,12 @@ def test_episodes_sharded_over_two_devices_give_the_same_rows(runs):
     _ok(res["ref"], "the one-device run")
     _ok(res["two_devices"], "the two-device run")
     ref = (base / "ref" / "results.jsonl").read_bytes()
-    assert ref.count(b"\n") == 5
+    assert ref.count(b"\n") == EPISODES
     assert (base / "two_devices" / "results.jsonl").read_bytes() == ref
     one, two = _summary(base / "ref"), _summary(base / "two_devices")
     assert one["environment"]["devices_used"] == 1
     assert two["environment"]["devices_used"] == 2 and two["environment"]["processes"] == 1
-    assert [b["slots"] for b in two["batches"]] == [4, 4]  # 3 and 2 episodes, padded
+    assert [b["slots"] for b in two["batches"]] == [4, 4, 4]  # 3, 3 and 1 episodes, padded
     assert {k: v for k, v in two.items() if k not in TIMING} == {
         k: v for k, v in one.items() if k not in TIMING}
 
@@ -121,16 +162,46 @@ def test_two_processes_form_one_run_with_the_same_rows(runs):
     _ok(res["process0"], "process 0")
     _ok(res["process1"], "process 1")
     out = base / "two_processes"
+    _same_run(base, out)
+    two = _summary(out)
+    assert two["environment"]["processes"] == 2 and two["environment"]["devices_used"] == 2
+    assert [b["episodes"] for b in two["batches"]] == [3, 3, 1]
+
+
+def _same_run(base: Path, out: Path, resumed: bool = False) -> None:
+    """``out`` holds the reference's rows byte for byte, no part file, and its summary but
+    for timings and what a resumed run's invocation did (its agent steps, what it took
+    over)."""
     assert (out / "results.jsonl").read_bytes() == (base / "ref" / "results.jsonl").read_bytes()
     assert sorted(p.name for p in out.iterdir()) == [
         "config.json", "results.jsonl", "summary.json", "trajectories"]  # no part files left
     assert (out / "config.json").read_text() == (base / "ref" / "config.json").read_text(
-        ).replace(str(base / "ref"), str(out))
+        ).replace(str(base / "ref"), str(out)).replace('"processes": 1', '"processes": 2')
     one, two = _summary(base / "ref"), _summary(out)
-    assert two["environment"]["processes"] == 2 and two["environment"]["devices_used"] == 2
-    assert [b["episodes"] for b in two["batches"]] == [3, 2]
-    assert {k: v for k, v in two.items() if k not in TIMING} == {
-        k: v for k, v in one.items() if k not in TIMING}
+    free = TIMING | {"resumed_episodes", "agent_steps"} if resumed else TIMING
+    assert {k: v for k, v in two.items() if k not in free} == {
+        k: v for k, v in one.items() if k not in free}
+
+
+def test_killed_two_process_run_resumes_to_the_same_rows(runs):
+    base, res = runs
+    _ok(res["resumed0"], "resumed process 0")
+    _ok(res["resumed1"], "resumed process 1")
+    p0, p1 = res["rows_at_kill"]
+    assert FIRST_BATCH <= p0 < EPISODES - FIRST_BATCH, "process 0 finished before the kill"
+    _same_run(base, base / "killed", resumed=True)
+    s = _summary(base / "killed")
+    kept = FIRST_BATCH + (FIRST_BATCH if p1 >= FIRST_BATCH else 0)
+    assert s["resumed_episodes"] == kept
+    assert sum(b["episodes"] for b in s["batches"]) == EPISODES - kept
+
+
+def test_resume_with_another_process_count_is_refused(runs):
+    base, res = runs
+    code, err = res["one_process"]
+    lines = [line for line in err.splitlines() if line.startswith("ofjax")]
+    assert code == 2 and "Traceback" not in err and len(lines) == 1, err[-2000:]
+    assert "differing: processes" in lines[0], lines[0]
 
 
 BAD = {
@@ -140,8 +211,6 @@ BAD = {
                          "127.0.0.1:1"], "--process-id"),
     "bad_coordinator": (["--num-processes", "2", "--process-id", "0", "--coordinator",
                          "localhost"], "--coordinator"),
-    "resume": (["--num-processes", "2", "--process-id", "0", "--coordinator", "127.0.0.1:1",
-                "--resume"], "--resume"),
 }
 
 
