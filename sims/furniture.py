@@ -27,7 +27,8 @@ PART_RGB = {
     "sink": {"base": (0.84, 0.84, 0.80), "basin": (0.99, 0.99, 1.00), "mirror": (0.68, 0.80, 0.86)},
     "bathtub": {"shell": (0.96, 0.96, 0.96), "water": (0.66, 0.84, 0.95)},
     "counter": {"base": (0.90, 0.87, 0.80), "top": (0.24, 0.24, 0.26), "upper": (0.86, 0.84, 0.78)},
-    "shelf": {"side": (0.48, 0.34, 0.21), "board": (0.56, 0.40, 0.26)},
+    "shelf": {"side": (0.48, 0.34, 0.21), "board": (0.56, 0.40, 0.26),
+              "base": (0.48, 0.34, 0.21)},
     "desk": {"top": (0.34, 0.30, 0.28), "leg": (0.24, 0.22, 0.20)},
     "picture": {"frame": (0.30, 0.22, 0.12), "canvas": (0.78, 0.52, 0.30)},
     "cushion": {"pad": (0.85, 0.55, 0.25)},
@@ -153,10 +154,13 @@ def _counter(rng):
 
 
 def _shelf(rng):
+    """A bookcase on a closed base: the base rises above the agent capsule's rounded end, so the
+    agent cannot roll into the bottom compartment (a thin board at the floor would let it)."""
     w, d, h = rng.uniform(0.8, 1.2), rng.uniform(0.3, 0.4), rng.uniform(1.5, 2.0)
     parts = [_p("side", -w / 2, 0, 0, -w / 2 + 0.03, d, h),
-             _p("side", w / 2 - 0.03, 0, 0, w / 2, d, h)]
-    for z in (0.05, h / 2, h - 0.03):
+             _p("side", w / 2 - 0.03, 0, 0, w / 2, d, h),
+             _p("base", -w / 2 + 0.03, 0, 0, w / 2 - 0.03, d, 0.25)]
+    for z in (h / 2, h - 0.03):
         parts.append(_p("board", -w / 2 + 0.03, 0, z - 0.03, w / 2 - 0.03, d, z))
     return parts
 

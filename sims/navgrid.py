@@ -23,8 +23,6 @@ import jax.numpy as jnp
 from sims.house import House, box_bounds
 from sims.raycast import cast_rays
 
-# Boxes whose top is below this height are floor slabs and never block the agent.
-_FLOOR_CLEARANCE = 0.02  # m
 # Neighbour offsets (di, dj) of the 8-connected grid: 4 orthogonal, then 4 diagonal.
 _OFFSETS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
 
@@ -36,9 +34,10 @@ class NavGridConfig:
     Attributes:
       resolution: cell side, m.
       shape: (Hg, Wg) cells; fixed so that grids of different houses batch.
-      agent_radius: m; a cell is navigable when its centre is farther than this from every box
-        that blocks the agent.
-      agent_height: m; a box blocks when its z-range overlaps (0.02, agent_height).
+      agent_radius, agent_height, agent_clearance: m; the agent's capsule (``sims.mjcf``): this
+        radius about a vertical axis from agent_clearance + agent_radius to agent_height -
+        agent_radius, so it spans (agent_clearance, agent_height). A cell is navigable where
+        the capsule at its centre touches no box.
       view_radius: m; view points lie within this xy distance of the object's footprint.
       camera_height: m; height of the visibility rays' origin.
       view_window: cells; side of the square around each object searched for view points. It
@@ -50,6 +49,7 @@ class NavGridConfig:
     shape: tuple[int, int] = (160, 160)
     agent_radius: float = 0.18
     agent_height: float = 0.88
+    agent_clearance: float = 0.05
     view_radius: float = 1.0
     camera_height: float = 0.88
     view_window: int = 52
@@ -100,22 +100,34 @@ def rect_distance(p, rect):
     return jnp.sqrt(dx * dx + dy * dy)
 
 
-def blocking_boxes(house: House, cfg: NavGridConfig):
-    """(G,) bool: valid boxes whose z-range overlaps (0.02, agent_height) (not floor/ceiling)."""
+def axis_gap(house: House, cfg: NavGridConfig):
+    """(G,) float32 z gap, m, between each box's z-range and the axis of the agent's capsule
+    (0 where they overlap)."""
     lo, hi = box_bounds(house)
-    return (house.box_valid & (lo[:, 2] < cfg.agent_height)
-            & (hi[:, 2] > _FLOOR_CLEARANCE))
+    z0, z1 = cfg.agent_clearance + cfg.agent_radius, cfg.agent_height - cfg.agent_radius
+    return jnp.maximum(jnp.maximum(lo[:, 2] - z1, z0 - hi[:, 2]), 0.0)
+
+
+def blocking_boxes(house: House, cfg: NavGridConfig):
+    """(G,) bool: valid boxes the agent's capsule can touch, those whose z-range overlaps
+    (agent_clearance, agent_height) (not the floor slab or the ceiling)."""
+    return house.box_valid & (axis_gap(house, cfg) < cfg.agent_radius)
 
 
 def navigable(house: House, cfg: NavGridConfig):
-    """(Hg, Wg) bool: cell centre inside a valid room and > agent_radius from every blocking box."""
+    """(Hg, Wg) bool: cell centre inside a valid room where the agent's capsule touches no box:
+    for every blocking box, hypot(xy distance to its footprint, ``axis_gap``) > agent_radius.
+    That is ``sims.world.collides``'s test, so the physics lets the agent stand at exactly the
+    navigable cell centres. Beside a low box (a shower tray) the capsule's rounded end lets the
+    agent come closer than agent_radius, here as in the physics."""
     c = cell_centers(house.bounds[:2], cfg.shape, cfg.resolution)[:, :, None, :]
     r = house.room_rect
     in_room = ((c[..., 0] >= r[:, 0]) & (c[..., 0] <= r[:, 2])
                & (c[..., 1] >= r[:, 1]) & (c[..., 1] <= r[:, 3]) & house.room_valid)
     lo, hi = box_bounds(house)
     footprint = jnp.concatenate([lo[:, :2], hi[:, :2]], axis=-1)  # (G, 4)
-    d = jnp.where(blocking_boxes(house, cfg), rect_distance(c, footprint), jnp.inf)
+    d = jnp.where(blocking_boxes(house, cfg),
+                  jnp.hypot(rect_distance(c, footprint), axis_gap(house, cfg)), jnp.inf)
     return jnp.any(in_room, axis=-1) & (jnp.min(d, axis=-1) > cfg.agent_radius)
 
 
@@ -220,8 +232,8 @@ def distance_at(field, xy, origin, res):
     own cell is not navigable (the agent's centre may sit up to half a cell closer to a wall than
     any navigable centre) still gets a finite distance through a navigable neighbour. Where all 9
     are inf (the physics lets the agent stand where the grid has no free cell within one cell:
-    in a shelf's bottom compartment, say), the 5x5 block is asked the same way, as habitat
-    snaps an off-mesh position to the navmesh.
+    in a gap between boxes narrower than a cell, say), the 5x5 block is asked the same way, as
+    habitat snaps an off-mesh position to the navmesh.
 
     Args:
       field: (Hg, Wg) float32 distance field, m.  xy: (2,) world position, m.

@@ -94,24 +94,31 @@ def test_geodesic_no_corner_cutting():
     assert d[0, 0] == 0.0 and np.isinf(d[1, 1]) and np.isinf(d[0, 1])
 
 
-def test_navigable_respects_rooms_and_agent_radius(house):
+def test_navigable_is_the_capsule_test_at_cell_centres(house):
+    # NumPy: inside a room, and the capsule (radius 0.18, axis from 0.05 + 0.18 to
+    # 0.88 - 0.18 m) at the centre clear of every box by hypot(xy distance, z gap to its axis)
     nav = np.asarray(navgrid.navigable(house, FULL))
-    centres = np.asarray(navgrid.cell_centers(house.bounds[:2], FULL.shape, FULL.resolution))
+    p = np.asarray(navgrid.cell_centers(house.bounds[:2], FULL.shape, FULL.resolution))
+    p = p.reshape(-1, 2)
     lo, hi = box_bounds(house)
-    block = house.box_valid & (lo[:, 2] < 0.88) & (hi[:, 2] > 0.02)
+    gap = np.maximum(np.maximum(lo[:, 2] - 0.70, 0.23 - hi[:, 2]), 0)
+    block = house.box_valid & (lo[:, 2] < 0.88) & (hi[:, 2] > 0.05)
     assert np.array_equal(np.asarray(navgrid.blocking_boxes(house, FULL)), block)
+    assert np.array_equal(block, house.box_valid & (gap < 0.18))
     assert block.sum() < house.box_valid.sum()  # floors and ceiling do not block
-    p = centres[nav]
-    assert len(p) > 1000
+    assert (block & (gap > 0)).any()  # boxes the capsule's rounded ends reach: tops, trays
     dx = np.maximum(np.maximum(lo[None, block, 0] - p[:, None, 0],
                                p[:, None, 0] - hi[None, block, 0]), 0)
     dy = np.maximum(np.maximum(lo[None, block, 1] - p[:, None, 1],
                                p[:, None, 1] - hi[None, block, 1]), 0)
-    assert np.hypot(dx, dy).min() > FULL.agent_radius
+    clear = np.sqrt(dx**2 + dy**2 + gap[None, block] ** 2).min(axis=1)
     r = house.room_rect[house.room_valid]
     inside = ((p[:, None, 0] >= r[:, 0]) & (p[:, None, 0] <= r[:, 2])
-              & (p[:, None, 1] >= r[:, 1]) & (p[:, None, 1] <= r[:, 3]))
-    assert inside.any(axis=1).all()
+              & (p[:, None, 1] >= r[:, 1]) & (p[:, None, 1] <= r[:, 3])).any(axis=1)
+    want = inside & (clear > FULL.agent_radius)
+    away = np.abs(clear - FULL.agent_radius) > 1e-5  # float32 may go either way at a tie
+    assert want.sum() > 1000
+    np.testing.assert_array_equal(nav.reshape(-1)[away], want[away])
 
 
 def test_geodesic_matches_dijkstra_on_a_house(house):

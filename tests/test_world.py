@@ -8,7 +8,9 @@ import jax.numpy as jnp
 
 from sims.generator import generate_house, toy_house
 from sims.house import HouseSpec, stack_houses
-from sims.mjcf import fovy_deg, house_to_mjcf, template_xml
+from sims.mjcf import AGENT_CLEARANCE, AGENT_HEIGHT, AGENT_RADIUS, fovy_deg, house_to_mjcf, \
+    template_xml
+from sims.navgrid import NavGridConfig, cell_centers, navigable
 from sims.world import (MOVE_FORWARD, STOP, TURN_LEFT, TURN_RIGHT, World, collides, collides_mjx,
                         step_pose)
 
@@ -179,6 +181,30 @@ def test_closed_form_collision_matches_mjx_and_plain_mujoco(world, houses):
         # 1 of 900 poses, 6 cm deep; cf. google-deepmind/mujoco#1473); it never adds one.
         differ = clear & (fast[e] != ref[e])
         assert differ.mean() < 0.01 and not ref[e][differ].any()
+
+
+def test_navigable_cells_are_where_the_physics_lets_the_agent_stand(world, houses):
+    # The grid's capsule is the physics' capsule, so at every in-room cell centre "navigable"
+    # and "collision-free" agree, under table tops and beside low boxes too.
+    cfg = NavGridConfig()
+    assert (cfg.agent_radius, cfg.agent_height, cfg.agent_clearance) == (
+        AGENT_RADIUS, AGENT_HEIGHT, AGENT_CLEARANCE)
+    batch = houses[3:6]
+    model, in_axes = world.batched_model(stack_houses(batch))
+    centres = jnp.stack([cell_centers(h.bounds[:2], cfg.shape, cfg.resolution).reshape(-1, 2)
+                         for h in batch])
+    poses = jnp.concatenate([centres, jnp.zeros(centres.shape[:2] + (1,))], -1)
+    hit = jax.jit(jax.vmap(jax.vmap(collides, in_axes=(None, 0)), in_axes=(in_axes, 0)))(
+        model, poses)
+    nav = jax.vmap(lambda h: navigable(h, cfg))(stack_houses(batch))
+    for e, h in enumerate(batch):
+        c = np.asarray(centres[e])
+        r = h.room_rect[h.room_valid]
+        inside = ((c[:, None, 0] >= r[:, 0]) & (c[:, None, 0] <= r[:, 2])
+                  & (c[:, None, 1] >= r[:, 1]) & (c[:, None, 1] <= r[:, 3])).any(axis=1)
+        n, free = np.asarray(nav[e]).reshape(-1)[inside], ~np.asarray(hit[e])[inside]
+        assert n.sum() > 300
+        np.testing.assert_array_equal(n, free)
 
 
 def test_one_compile_for_all_houses_and_actions(walk, houses):
