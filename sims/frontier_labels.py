@@ -12,7 +12,7 @@ caller accumulates over the trajectory). Definitions, in order:
   1. Surface point P of pixel (u, v): the pixel centre's ray scaled by its depth, in the world
      (``sims.render.camera_pose``); no return (depth 0) reads as the camera's max_depth, as the
      network's preprocessing reads it. The pixel sees the floor iff depth > 0 and P_z <
-     floor_clearance (0.02 m: floor slabs, as ``navgrid`` counts them).
+     floor_clearance (0.02 m; the floor slab's top is z = 0).
   2. Seen cells of the keyframe: cell c is seen iff its centre on the floor (z = 0) lies in front
      of the camera at z-depth <= max_depth, projects into the image, and the pixel nearest to
      its projection (index floor(u + 0.5), floor(v + 0.5) with the ``ofjax.camera`` pixel

@@ -119,9 +119,10 @@ def runs(tmp_path_factory):
         f.write(b'{"episode_id": "torn')
     resumed = _group("killed", base, ["--resume"], "resumed")
     res.update({f"process{i}": job.wait() for i, job in enumerate(procs)})
+    one = Job(FLAGS + ["--out", str(base / "two_processes"), "--resume"], base, "one_process",
+              _env(1))
     res.update({f"resumed{i}": job.wait() for i, job in enumerate(resumed)})
-    res["one_process"] = Job(FLAGS + ["--out", str(base / "two_processes"), "--resume"], base,
-                             "one_process", _env(1)).wait()
+    res["one_process"] = one.wait()
     return base, res
 
 
