@@ -98,24 +98,6 @@ def part_path(out: str, index: int) -> str:
     return os.path.join(out, PART_NAME.format(index))
 
 
-def resume_part(out: str, index: int, starts: list, sizes: list) -> tuple[list, int]:
-    """Cuts process ``index``'s part file back to the rows of its whole batches (its batches
-    start at ``starts`` and hold ``sizes`` rows, in run order), in place, so the rows kept are
-    never rewritten. Returns (the starts still to run, the number of batches kept)."""
-    path = part_path(out, index)
-    if not os.path.exists(path):  # killed before this process's first batch finished
-        open(path, "w").close()
-        return list(starts), 0
-    with open(path, "rb") as f:
-        lines = f.read().split(b"\n")[:-1]  # the last piece is empty or a line torn by a kill
-    kept = rows = 0
-    while kept < len(sizes) and rows + sizes[kept] <= len(lines):
-        rows += sizes[kept]
-        kept += 1
-    os.truncate(path, sum(len(line) + 1 for line in lines[:rows]))
-    return list(starts[kept:]), kept
-
-
 def write_timing(out: str, index: int, timing: list, compile_s: float, memory,
                  skipped: int = 0) -> None:
     """This process's batch timings (``skipped``: its first batches, done by an earlier run

@@ -94,6 +94,23 @@ def append_jsonl(path, records: list[dict]):
         os.fsync(f.fileno())
 
 
+def cut_jsonl(path, sizes: list) -> int:
+    """Resuming: cuts the file in place back to its longest run of whole batches (batch k holds
+    ``sizes[k]`` lines; a torn last line or an unfinished batch goes; the rows kept are never
+    rewritten, so a kill now loses nothing). Returns the number of whole batches kept (0 for
+    a missing file: killed before the first batch finished)."""
+    if not os.path.exists(path):
+        return 0
+    with open(path, "rb") as f:
+        lines = f.read().split(b"\n")[:-1]  # the last piece is empty or a line torn by a kill
+    kept = rows = 0
+    while kept < len(sizes) and rows + sizes[kept] <= len(lines):
+        rows += sizes[kept]
+        kept += 1
+    os.truncate(path, sum(len(line) + 1 for line in lines[:rows]))
+    return kept
+
+
 def read_jsonl(path) -> list[dict]:
     with open(path) as f:
         return [json.loads(line) for line in f]

@@ -542,14 +542,12 @@ def open_results(out: str, resolved: dict, resume: bool, bsz: int, total: int) -
             json.dump(resolved, f, indent=1, sort_keys=True)
         os.replace(tmp, config)
         return 0
-    if not os.path.exists(results):  # killed before its first batch finished
-        return 0
-    with open(results, "rb") as f:
-        lines = f.read().split(b"\n")[:-1]  # the last piece is empty or a line torn by a kill
-    done = total if len(lines) >= total else len(lines) // bsz * bsz
-    # cut in place: the rows kept are never rewritten, so a kill now loses nothing
-    os.truncate(results, sum(len(line) + 1 for line in lines[:done]))
-    return done
+    return min(report.cut_jsonl(results, batch_sizes(bsz, total)) * bsz, total)
+
+
+def batch_sizes(bsz: int, total: int, starts=None) -> list:
+    """Rows of the batches of ``bsz`` that start at ``starts`` (default: all of ``total``)."""
+    return [min(bsz, total - lo) for lo in (range(0, total, bsz) if starts is None else starts)]
 
 
 def environment(external: bool = False) -> dict:
@@ -660,8 +658,9 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         if merged:
             starts = []
         elif resume:
-            sizes = [min(bsz, len(meta) - lo) for lo in starts]
-            starts, skipped = distributed.resume_part(cfg.out, me, starts, sizes)
+            skipped = report.cut_jsonl(results, batch_sizes(bsz, len(meta), starts))
+            starts = starts[skipped:]
+            open(results, "a").close()  # merge reads every part, also one with no batch left
         else:
             open(results, "w").close()
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
