@@ -33,6 +33,8 @@ import time
 
 from aiohttp import web
 
+from ofjax.serving.loop_thread import LoopThread
+
 FAULTS = ("429", "500", "503", "timeout", "drop", "malformed", "truncated", "wrong_labels",
           "out_of_range")
 _LABELS = re.compile(r"labeled frontiers ([A-Z](?:\s*,\s*[A-Z])*)")
@@ -118,10 +120,8 @@ class ChatServer:
         self.log: list[tuple[float, str, str | None]] = []  # (time, body digest, fault)
         self.active = self.max_active = 0
         self.images_per_request = collections.Counter()
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, daemon=True)
-        self._thread.start()
-        port = asyncio.run_coroutine_threadsafe(self._start(port), self._loop).result()
+        self._io = LoopThread("chat-server")
+        port = self._io.run(self._start(port))
         self.url = f"http://127.0.0.1:{port}/v1"
 
     async def _start(self, port: int) -> int:
@@ -184,10 +184,8 @@ class ChatServer:
         return web.json_response(reply)
 
     def close(self) -> None:
-        asyncio.run_coroutine_threadsafe(self._runner.cleanup(), self._loop).result()
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=5)
-        self._loop.close()
+        self._io.run(self._runner.cleanup())
+        self._io.stop()
 
     def __enter__(self):
         return self

@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from ofjax.serving.cache import AnswerCache, cache_key
+from ofjax.serving.loop_thread import LoopThread
 from ofjax.serving.query import Backend, BackendError, Query
 
 
@@ -107,17 +108,11 @@ class VLMQueue:
         self._reasons = collections.Counter()
         self._first = self._last = None
         self._closed = False
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="vlm-queue",
-                                        daemon=True)
-        self._thread.start()
-        self._pending: asyncio.Queue = self._call(self._make_queue())
+        self._io = LoopThread("vlm-queue")
+        self._pending: asyncio.Queue = self._io.run(self._make_queue())
         self._next_start = 0.0
         for _ in range(cfg.max_concurrency):
-            asyncio.run_coroutine_threadsafe(self._worker(), self._loop)
-
-    def _call(self, coro):
-        return asyncio.run_coroutine_threadsafe(coro, self._loop).result()
+            self._io.submit(self._worker())
 
     @staticmethod
     async def _make_queue():
@@ -142,7 +137,7 @@ class VLMQueue:
         if text is not None:
             self._finish(item, text, None, cached=True)
         else:
-            self._loop.call_soon_threadsafe(self._pending.put_nowait, item)
+            self._io.call_soon(self._pending.put_nowait, item)
         return item.future
 
     def submit_many(self, queries) -> list[concurrent.futures.Future]:
@@ -168,7 +163,7 @@ class VLMQueue:
     async def _wait_rate(self) -> None:
         if self.cfg.rate_limit <= 0:
             return
-        now = self._loop.time()
+        now = asyncio.get_running_loop().time()
         start = max(now, self._next_start)
         self._next_start = start + 1.0 / self.cfg.rate_limit
         await asyncio.sleep(start - now)
@@ -263,10 +258,8 @@ class VLMQueue:
             if aclose is not None:
                 await aclose()
 
-        self._call(stop())
-        self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=5)
-        self._loop.close()
+        self._io.run(stop())
+        self._io.stop()
 
     def __enter__(self):
         return self
