@@ -36,7 +36,8 @@ if [ -n "$EVAL" ]; then
   [ -e "$run/log.jsonl" ] && done_its=$(tail -1 "$run/log.jsonl" |
     python3 -c "import json,sys; print(json.load(sys.stdin)['iteration'])")
   timeout "${TE:-240}" $ofjax pointnav train --out "$run" --no-progress --envs "${ENVS:-256}" \
-    --iterations "$done_its" --eval-houses "${EVAL_HOUSES:-64}" ${INIT:+--init "$INIT"} 2>&1 |
+    --iterations "$done_its" --eval-houses "${EVAL_HOUSES:-64}" ${INIT:+--init "$INIT"} \
+    ${ROLLOUT:+--rollout-steps "$ROLLOUT"} 2>&1 |
     quiet | tail -14
 fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
