@@ -50,6 +50,10 @@ class PlannerConfig:
     depth_max: float = 5.0  # m: points beyond are ignored (0 means no return)
     pixel_stride: int = 4  # project every n-th pixel in both image axes
     max_iters: int = 48  # relaxation sweeps per ``act`` at most
+    # Sweeps per iteration of the relaxation loop: each iteration pays a fixed cost (the loop's
+    # predicate; under sparse_batch the gather and scatter of the episodes still relaxing) that
+    # several sweeps share, at the price of up to sweeps_per_iter - 1 sweeps past the stop.
+    sweeps_per_iter: int = 2
     # Under vmap over at least this many episodes, sweep only the episodes still relaxing
     # (sparse_batch.while_loop); smaller batches sweep every episode until the slowest is done
     # (a smaller program; beyond any batch: the benchmarks' reference path).
@@ -279,11 +283,15 @@ def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: 
     def body(consts, c):
         free = consts[0]
         d, e, it, _ = c
-        # diagonal_ok per sweep rather than as a constant: under vmap the loop gathers its
-        # constants for the episodes still relaxing at every sweep, and one bool map is less
-        # to gather than five.
-        new = relax(d, free, diagonal_ok(free), cfg)
-        return new, e + cfg.resolution, it + 1, jnp.any(new < d)
+        # diagonal_ok per iteration rather than as a constant: under vmap the loop gathers its
+        # constants for the episodes still relaxing at every iteration, and one bool map is
+        # less to gather than five.
+        diag = diagonal_ok(free)
+        for _ in range(cfg.sweeps_per_iter):
+            d, prev = relax(d, free, diag, cfg), d
+        # Only the last sweep decides convergence: a fixed point changes nothing.
+        k = cfg.sweeps_per_iter
+        return d, e + k * cfg.resolution, it + k, jnp.any(d < prev)
 
     # Under vmap only the episodes still relaxing are swept (sparse_batch): the batch no longer
     # pays its slowest episode's sweeps (a new goal: up to max_iters) in every episode.

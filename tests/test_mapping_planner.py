@@ -180,10 +180,12 @@ def test_distance_field_matches_dijkstra():
         np.testing.assert_allclose(ours[fin], ref[fin], rtol=1e-5, atol=1e-5)
 
 
-def test_cached_field_exact_at_agent_as_map_grows():
-    """Warm starts (new obstacles, the agent's exempt cell moving) give the exact agent value."""
+@pytest.mark.parametrize("sweeps_per_iter", [1, 3])
+def test_cached_field_exact_at_agent_as_map_grows(sweeps_per_iter):
+    """Warm starts (new obstacles, the agent's exempt cell moving) give the exact agent value,
+    also when an iteration of the relaxation holds several sweeps."""
     rng = np.random.default_rng(1)
-    cfg, n = SMALL, SMALL.map_size
+    cfg, n = dataclasses.replace(SMALL, sweeps_per_iter=sweeps_per_iter), SMALL.map_size
     refresh = jax.jit(mp.refresh_field, static_argnums=5)
     state = mp.init(jnp.zeros(3), cfg)
     goal = np.array([n // 2, n // 2])
