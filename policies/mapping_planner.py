@@ -49,7 +49,7 @@ class PlannerConfig:
     inflation_radius: float = 0.25  # m: agent radius 0.18 + margin for cell quantisation
     depth_max: float = 5.0  # m: points beyond are ignored (0 means no return)
     pixel_stride: int = 4  # project every n-th pixel in both image axes
-    max_iters: int = 48  # relaxation sweeps per ``act`` at most
+    max_iters: int = 48  # relaxation sweeps per ``act`` at most (rounded up to whole iterations)
     # Sweeps per iteration of the relaxation loop: each iteration pays a fixed cost (the loop's
     # predicate; under sparse_batch the gather and scatter of the episodes still relaxing) that
     # several sweeps share, at the price of up to sweeps_per_iter - 1 sweeps past the stop.
@@ -64,6 +64,10 @@ class PlannerConfig:
     snap_radius: float = 1.0  # m: a goal on an obstacle moves to the nearest free cell this near
     bump_distance: float = 0.3  # m: a blocked forward step marks obstacles this far ahead
     bump_halfwidth: float = 0.1  # m: ... and this far to either side
+
+    def __post_init__(self):
+        if self.sweeps_per_iter < 1:
+            raise ValueError(f"sweeps_per_iter must be >= 1, got {self.sweeps_per_iter}")
 
 
 @struct.dataclass

@@ -207,6 +207,11 @@ def test_cached_field_exact_at_agent_as_map_grows(sweeps_per_iter):
             np.testing.assert_allclose(d, ref, rtol=1e-5, atol=1e-5)
 
 
+def test_sweeps_per_iter_must_be_positive():
+    with pytest.raises(ValueError, match="sweeps_per_iter"):
+        mp.PlannerConfig(sweeps_per_iter=0)
+
+
 @pytest.mark.parametrize("seed", range(3))
 def test_update_map_matches_numpy(seed):
     rng = np.random.default_rng(seed)
