@@ -145,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="point-goal controller: map (occupancy grid + shortest path) or "
                           "pointnav (the learned PointNav policy in --weights)")
     run.add_argument("--weights", default="",
-                     help="pointnav weights folder (ofjax pointnav convert / train)")
+                     help="pointnav weights folder (ofjax pointnav convert / train; default: "
+                          "the policy trained here, weights/pointnav_mjx)")
     run.add_argument("--frontiers", default="geometric", choices=("geometric", "learned"),
                      help="frontier detector: geometric (depth edges against the floor) or "
                           "learned (FrontierNet in --frontier-weights)")

@@ -45,6 +45,7 @@ if [ -n "$COMPARE" ]; then
   for c in map pointnav; do
     echo "== ObjectNav, $COMPARE episodes, controller $c"
     w=; [ $c = pointnav ] && w="--weights $run/weights"
+    rm -rf "/tmp/objnav_$c"  # a fresh run each call, not a resume of an older one
     # the policy reads 224 x 224 depth: both controllers see the same 320 x 240 camera
     timeout "${TC:-200}" $ofjax run --episodes "$COMPARE" --batch "$COMPARE" --controller $c $w \
       --resolution 320x240 --vlm semantic --out "/tmp/objnav_$c" --no-progress --plots 0 2>&1 \

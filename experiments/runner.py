@@ -38,6 +38,10 @@ MAX_BATCH = 1024
 FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.vlm_loop)
 DEFAULT_VLM_CACHE = "~/.cache/ofjax/vlm"
+# The PointNav policy PPO-trained in these houses (BENCHMARKS.md, issue 5), float16 on disk:
+# what `--controller pointnav` drives with when no --weights is given.
+SHIPPED_POINTNAV = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                                "weights", "pointnav_mjx")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -94,7 +98,7 @@ class RunConfig:
     vlm_history: int = 0  # past keyframes sent with each frontier query (prompt set paper_history)
     vlm_service: bool = False  # a simulated VLM answers through ofjax.serving (queue, parser)
     controller: str = "map"  # or "pointnav": the learned policy in ``weights``
-    weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train)
+    weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train); "": shipped
     frontiers: str = "geometric"  # or "learned": FrontierNet in ``frontier_weights``
     frontier_weights: str = ""  # learned: a FrontierNet weights folder (ofjax frontiernet convert)
     manager: tuple = ()  # (field, value) pairs: ManagerParams thresholds other than the paper's
@@ -135,8 +139,10 @@ class RunConfig:
         if self.controller not in loop.CONTROLLERS:
             raise ValueError(f"unknown --controller {self.controller!r}; choose from "
                              f"{', '.join(loop.CONTROLLERS)}")
-        if (self.controller == "pointnav") != bool(self.weights):
-            raise ValueError("--controller pointnav and --weights go together")
+        if self.controller == "pointnav" and not self.weights:
+            object.__setattr__(self, "weights", SHIPPED_POINTNAV)
+        if self.weights and self.controller != "pointnav":
+            raise ValueError("--weights is the pointnav controller's: pass --controller pointnav")
         if self.weights:  # load now: a bad folder or too small a camera fails before compiling
             side = controller_weights(self.weights)[1].input_size
             if min(self.width, self.height) < side:

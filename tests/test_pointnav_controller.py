@@ -84,11 +84,25 @@ def test_ofjax_run_with_the_pointnav_controller(tmp_path, weights, capsys):
     config = json.loads((out / "config.json").read_text())
     assert config["loop"]["controller"] == "pointnav"
     assert config["loop"]["pointnav"]["policy"]["input_size"] == 64
-    # Errors: the pair of flags, and a camera smaller than the network's input.
-    assert cli.main(RUN + ["--controller", "pointnav"]) == 2
-    assert "go together" in capsys.readouterr().err
+    # Errors: weights without the controller, and a camera smaller than the network's input.
+    assert cli.main(RUN + ["--weights", str(tmp_path / "w")]) == 2
+    assert "pass --controller pointnav" in capsys.readouterr().err
     assert cli.main(RUN + ["--resolution", "64x48", "--controller", "pointnav", "--weights",
                            str(tmp_path / "w")]) == 2
     assert "64x64 depth" in capsys.readouterr().err
     assert cli.main(RUN + ["--controller", "pointnav", "--weights", str(tmp_path)]) == 2
     assert "no PointNav weights" in capsys.readouterr().err
+
+
+def test_the_shipped_policy_is_the_default_pointnav_weights():
+    """weights/pointnav_mjx (PPO-trained here, float16 on disk) loads as the float32 network
+    its config names, and is what `--controller pointnav` drives with when no --weights is
+    given."""
+    from experiments import runner
+    cfg = runner.RunConfig(controller="pointnav")
+    assert cfg.weights == runner.SHIPPED_POINTNAV
+    params, policy = runner.controller_weights(cfg.weights)
+    assert policy == pointnav.PointNavConfig(backbone="resnet18", base_planes=32, input_size=112)
+    leaves = jax.tree.leaves(params)
+    assert all(leaf.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(leaf))) for leaf in leaves)
+    assert min(cfg.width, cfg.height) >= policy.input_size  # the default camera is enough
