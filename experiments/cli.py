@@ -147,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--weights", default="",
                      help="pointnav weights folder (ofjax pointnav convert / train; default: "
                           "the policy trained here, weights/pointnav_mjx)")
+    run.add_argument("--pointnav-sample", action="store_true",
+                     help="pointnav: draw actions from the policy's distribution (as "
+                          "habitat-baselines evaluates) instead of its argmax (as VLFM drives)")
     run.add_argument("--frontiers", default="geometric", choices=("geometric", "learned"),
                      help="frontier detector: geometric (depth edges against the floor) or "
                           "learned (FrontierNet in --frontier-weights)")
@@ -278,7 +281,8 @@ def _flag_fields(args) -> dict:
 RUN_FLAGS = ("seed", "vlm", "method", "split", "goal_context", "batch", "max_steps", "plots",
              "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode",
              "prompt_set", "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history",
-             "vlm_service", "controller", "weights", "frontiers", "frontier_weights")
+             "vlm_service", "controller", "weights", "pointnav_sample", "frontiers",
+             "frontier_weights")
 
 
 def run_config_kwargs(args, given: set[str]) -> dict:

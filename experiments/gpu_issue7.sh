@@ -5,9 +5,9 @@
 #    map controller (SIZES1; REF_SIZES: sparse vs dense loop side by side) and FrontierNet +
 #    PointNav network, random weights (SIZES2).
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
-#    compilation, in one batch.
+#    episode generation and compilation, in one batch; then again from the caches.
 # 3. A threshold x method sweep: side by side in one program vs one point after another.
-# 4. Where a step's time goes at 4,096 episodes (experiments.bench_loop).
+# 4. Where a step's time goes at 4,096 episodes (PROFILE_BATCH; experiments.bench_loop).
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
 set -o pipefail
@@ -33,10 +33,15 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       --max-steps "${MAX_STEPS:-500}"
   fi
   if [[ $parts == *eval* ]]; then
-    echo "== hm3d-like benchmark split (2,000 episodes), one batch, wall time with compiles"
+    # twice: the first run generates the episodes and compiles; the second reads both from the
+    # caches (~/.cache/ofjax/episodes, ~/.cache/ofjax/xla), as a rerun or a sweep's next point
     TIMEFORMAT="wall %R s"
-    time timeout "${T3:-120}" $ofjax run --episodes benchmark --batch 2000 --vlm semantic \
-      --no-progress --plots 0 --out /tmp/eval2000 | tail -3
+    for pass in first second; do
+      echo "== hm3d-like benchmark split (2,000 episodes), one batch, $pass run"
+      rm -rf /tmp/eval2000
+      time timeout "${T3:-120}" $ofjax run --episodes benchmark --batch 2000 --vlm semantic \
+        --no-progress --plots 0 --out /tmp/eval2000 | tail -3
+    done
   fi
   if [[ $parts == *sweep* ]]; then
     echo "== sweep: 3 tau_merge x 3 T_stall x 2 methods, ${SWEEP_EPISODES:-256} episodes"
@@ -47,7 +52,9 @@ parts=${PARTS:-e2e,eval,sweep,profile}
   fi
   if [[ $parts == *profile* ]]; then
     echo "== where the time goes, 4,096 episodes"
-    timeout "${T5:-120}" python3 -m experiments.bench_loop --batch 4096 --repeats 3 --vlm semantic
+    # --verbose: each component's time as it is measured, so a call cut short still reports
+    timeout "${T5:-120}" python3 -m experiments.bench_loop --batch "${PROFILE_BATCH:-4096}" \
+      --repeats 3 --warm-chunks 1 --vlm semantic --verbose
   fi
 } 2>&1 | grep -v -e "Failed to import" -e "exceeds the base limit" -e "rematerialization" \
   -e "bfc_allocator" | tee "$out/log.txt"

@@ -227,9 +227,10 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
                                 presence, s.arrived, s.unreachable, cfg.agent, params.manager)
     goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
     if cfg.controller == "pointnav":
+        # a stream of its own: sampling actions leaves the simulated backends' draws as they were
         ctrl, action, info = pointnav_controller.act(params.controller, s.ctrl, frame.depth,
                                                      s.pose, goal_xy, goal_yaw, use_yaw,
-                                                     cfg.pointnav)
+                                                     cfg.pointnav, jax.random.fold_in(key, 7))
     else:
         ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
         ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)

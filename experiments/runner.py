@@ -28,6 +28,7 @@ from ofjax.serving.queue import QueueConfig, VLMQueue
 from policies import mapping_planner as planner
 from policies import pointnav_controller
 from policies.pointnav_convert import load_params
+from sims import episode_cache
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid
 from sims.house import CATEGORIES
@@ -99,6 +100,7 @@ class RunConfig:
     vlm_service: bool = False  # a simulated VLM answers through ofjax.serving (queue, parser)
     controller: str = "map"  # or "pointnav": the learned policy in ``weights``
     weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train); "": shipped
+    pointnav_sample: bool = False  # pointnav: sampled actions instead of the argmax (VLFM's)
     frontiers: str = "geometric"  # or "learned": FrontierNet in ``frontier_weights``
     frontier_weights: str = ""  # learned: a FrontierNet weights folder (ofjax frontiernet convert)
     manager: tuple = ()  # (field, value) pairs: ManagerParams thresholds other than the paper's
@@ -141,8 +143,9 @@ class RunConfig:
                              f"{', '.join(loop.CONTROLLERS)}")
         if self.controller == "pointnav" and not self.weights:
             object.__setattr__(self, "weights", SHIPPED_POINTNAV)
-        if self.weights and self.controller != "pointnav":
-            raise ValueError("--weights is the pointnav controller's: pass --controller pointnav")
+        if (self.weights or self.pointnav_sample) and self.controller != "pointnav":
+            raise ValueError("--weights and --pointnav-sample are the pointnav controller's: "
+                             "pass --controller pointnav")
         if self.weights:  # load now: a bad folder or too small a camera fails before compiling
             side = controller_weights(self.weights)[1].input_size
             if min(self.width, self.height) < side:
@@ -215,7 +218,8 @@ class RunConfig:
         the whole house from any start (a capacity, not knowledge the agent uses). Success is
         the split's (OVON counts 0.25 m from a view point, HM3D and MP3D 0.1 m)."""
         cells = 2 * max(grid_shape)
-        pointnav = (pointnav_controller.ControllerConfig(controller_weights(self.weights)[1])
+        pointnav = (pointnav_controller.ControllerConfig(controller_weights(self.weights)[1],
+                                                         sample=self.pointnav_sample)
                     if self.weights else pointnav_controller.ControllerConfig())
         agent = (ofa.AgentConfig(frontiers="learned",
                                  frontiernet=detector_weights(self.frontier_weights)[1])
@@ -265,7 +269,8 @@ def _select_episodes(split: str, seed: int, episodes: int, categories: tuple,
     while len(rows) < cfg.episodes:
         if start > 50 * per_round + 1000:
             raise ValueError("could not find enough feasible episodes for these categories")
-        eps = ep_lib.make_episodes(cfg.split, cfg.seed, range(start, start + per_round), ep_cfg)
+        eps = episode_cache.make_episodes(cfg.split, cfg.seed, range(start, start + per_round),
+                                          ep_cfg)
         for i in range(len(eps.feasible)):
             if len(rows) >= cfg.episodes:
                 break

@@ -12,7 +12,8 @@ and when the time budget (``--minutes``) runs out, so a sequence of runs of at m
 trains one policy. DIR/log.jsonl gets one line per iteration and DIR/curves.png the curves;
 DIR/weights holds the latest params in the ``--controller pointnav --weights`` format.
 ``--eval-houses`` held-out houses (indices from 100,000 on, never trained on) are scored with
-the deterministic policy at the end: PointNav success and SPL.
+the policy at the end: PointNav success and SPL with argmax actions (eval/success, eval/spl)
+and with sampled ones (eval/sampled_success, eval/sampled_spl).
 """
 from __future__ import annotations
 
@@ -152,25 +153,28 @@ def iteration(env: Env, params, opt_state, carry: ppo.Carry, key, cfg: Programs)
     return params, opt_state, carry, stats
 
 
-def evaluate(params, env: Env, cfg: Programs) -> dict:
-    """Deterministic (argmax) policy on every pool episode of ``env``'s houses, once each.
+def evaluate(params, env: Env, cfg: Programs, sampled: bool = False) -> dict:
+    """The policy on every pool episode of ``env``'s houses, once each: argmax actions (as
+    VLFM drives with it), or with ``sampled`` actions drawn from its distribution (as
+    habitat-baselines evaluates; a fixed key per pool episode, so reproducible).
 
     Returns {"success": (B, E), "spl": (B, E)} NumPy arrays.
     """
-    succ, spl = _evaluate(env, params, cfg)
+    succ, spl = _evaluate(env, params, cfg, sampled)
     return {"success": np.asarray(succ), "spl": np.asarray(spl)}
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
-def _evaluate(env: Env, params, cfg: Programs):
+@functools.partial(jax.jit, static_argnames=("cfg", "sampled"))
+def _evaluate(env: Env, params, cfg: Programs, sampled: bool):
     """(success (B, E), spl (B, E)): the pool episodes one after another in one program
     (lax.map: a batch of B at a time keeps training's memory footprint)."""
     e = env.pool.start_pose.shape[1]
-    succ, spl = jax.lax.map(lambda ep: _eval_episode(env, params, ep, cfg), jnp.arange(e))
+    succ, spl = jax.lax.map(lambda ep: _eval_episode(env, params, ep, cfg, sampled),
+                            jnp.arange(e))
     return succ.T, spl.T
 
 
-def _eval_episode(env: Env, params, ep, cfg: Programs):
+def _eval_episode(env: Env, params, ep, cfg: Programs, sampled: bool):
     """(success (B,), spl (B,)) of pool episode ``ep`` of every house, run to its end."""
     apply = _apply(cfg.policy)
     b = env.pool.start_pose.shape[0]
@@ -179,17 +183,19 @@ def _eval_episode(env: Env, params, ep, cfg: Programs):
                                                 env.res)
     carry = (s, _observe(env, s, cfg), jnp.zeros(b, jnp.int32), jnp.zeros(b),
              pointnav.initial_state(b, cfg.policy), jnp.zeros(b, bool), jnp.zeros(b),
-             jnp.zeros(b))
+             jnp.zeros(b), jax.random.fold_in(jax.random.PRNGKey(1), ep))
 
     def one(c, _):
-        s, obs, prev, mask, h, ended, succ, spl = c
+        s, obs, prev, mask, h, ended, succ, spl, key = c
         logits, _, h = apply(params, obs, prev, mask, h)
-        action = jnp.argmax(logits, -1).astype(jnp.int32)
+        key, sub = jax.random.split(key)
+        action = (jax.random.categorical(sub, logits) if sampled
+                  else jnp.argmax(logits, -1)).astype(jnp.int32)
         s, obs, _, done, info = _env_step(env, cfg, s, action)
         first = done & ~ended  # the episode's own end; later ones are auto-reset episodes
         succ = jnp.where(first, info["success"].astype(jnp.float32), succ)
         spl = jnp.where(first, info["spl"], spl)
-        return (s, obs, action, jnp.ones(b), h, ended | done, succ, spl), None
+        return (s, obs, action, jnp.ones(b), h, ended | done, succ, spl, key), None
 
     c, _ = jax.lax.scan(one, carry, None, length=cfg.task.max_steps)
     return c[6], c[7]
@@ -232,10 +238,12 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     if done.iterations >= cfg.iterations and cfg.eval_houses:
         held_out = jax.device_put(make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses),
                                   jax.devices()[0])
-        scores = evaluate(params, held_out, cfg.programs)
-        summary.update({"eval/episodes": int(scores["success"].size),
-                        "eval/success": float(scores["success"].mean()),
-                        "eval/spl": float(scores["spl"].mean())})
+        summary["eval/episodes"] = held_out.pool.start_pose.shape[0] * \
+            held_out.pool.start_pose.shape[1]
+        for prefix, sampled in (("eval/", False), ("eval/sampled_", True)):
+            scores = evaluate(params, held_out, cfg.programs, sampled)
+            summary.update({prefix + "success": float(scores["success"].mean()),
+                            prefix + "spl": float(scores["spl"].mean())})
     return training.write_summary(out, summary)
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
 import jax.numpy as jnp
 from flax import struct
 
@@ -33,12 +34,15 @@ class ControllerConfig:
         (VLFM's 0.1 m).
       stop_radius: m, arrived within this of the goal even if the policy keeps going.
       turn_tolerance: rad, half of the 30 deg turn (as the map-based controller).
+      sample: draw each action from the policy's distribution (as habitat-baselines evaluates
+        a PointNav policy) instead of its argmax (as VLFM drives with it).
     """
 
     policy: pointnav.PointNavConfig = pointnav.PointNavConfig()
     goal_reset_distance: float = 0.1
     stop_radius: float = 0.25
     turn_tolerance: float = math.radians(15.0)
+    sample: bool = False
 
 
 @struct.dataclass
@@ -59,12 +63,13 @@ def init(cfg: ControllerConfig) -> ControllerState:
 
 
 def act(weights, state: ControllerState, depth, pose, goal_xy, goal_yaw, use_yaw,
-        cfg: ControllerConfig):
+        cfg: ControllerConfig, key=None):
     """One step toward ``goal_xy`` (2,) m, then (if ``use_yaw``) ``goal_yaw`` rad.
 
     Args:
       weights: the policy's params.  depth: (H, W) z-depth, m (0: no return); H, W at least
-        the policy's input size.  pose: (3,) [x, y, yaw].
+        the policy's input size.  pose: (3,) [x, y, yaw].  key: PRNG key of this step's
+        draw (``cfg.sample`` only).
     Returns:
       state, action () int32 (never STOP), info dict as ``mapping_planner.act``'s: ``arrived``,
       ``aligned``, ``unreachable`` (always False: a policy cannot prove it), ``policy_stop``.
@@ -77,7 +82,12 @@ def act(weights, state: ControllerState, depth, pose, goal_xy, goal_yaw, use_yaw
         weights, pointnav.preprocess_depth(depth, cfg.policy)[None],
         pointnav.pointgoal(pose, goal_xy)[None], state.prev_action[None], mask[None],
         state.hidden[None], cfg.policy)
-    chosen = jnp.argmax(logits[0]).astype(jnp.int32)
+    if cfg.sample:
+        if key is None:
+            raise ValueError("ControllerConfig.sample needs a key for each step")
+        chosen = jax.random.categorical(key, logits[0]).astype(jnp.int32)
+    else:
+        chosen = jnp.argmax(logits[0]).astype(jnp.int32)
     policy_stop = chosen == STOP
     arrived = policy_stop | (jnp.linalg.norm(goal_xy - pose[:2]) <= cfg.stop_radius)
     yaw_err = wrap_angle(goal_yaw - pose[2])

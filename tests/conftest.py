@@ -8,7 +8,8 @@ options and the jax / XLA versions, and the directory is new for every session.
 
 Under pytest-xdist (pyproject's addopts) the controller makes the directory before it starts
 the workers, which inherit it through ``OFJAX_TEST_XLA_CACHE``: a program one worker compiled
-is a cache read for the other. Only the process that made the directory removes it.
+is a cache read for the other. Only the process that made the directory removes it. Generated
+episodes (``sims.episode_cache``) are shared the same way, in a directory of their own.
 """
 import atexit
 import os
@@ -18,11 +19,14 @@ import tempfile
 import jax
 
 from experiments.cli import COMPILE_CACHE_BYTES
+from sims import episode_cache
 
 _OWNER = "OFJAX_TEST_XLA_CACHE" not in os.environ
 if _OWNER:
     os.environ["OFJAX_TEST_XLA_CACHE"] = tempfile.mkdtemp(prefix="ofjax-tests-xla-cache-")
     atexit.register(shutil.rmtree, os.environ["OFJAX_TEST_XLA_CACHE"], ignore_errors=True)
+    os.environ[episode_cache.ENV] = tempfile.mkdtemp(prefix="ofjax-tests-episodes-")
+    atexit.register(shutil.rmtree, os.environ[episode_cache.ENV], ignore_errors=True)
 _CACHE = os.environ["OFJAX_TEST_XLA_CACHE"]
 os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE  # subprocesses inherit it
 jax.config.update("jax_compilation_cache_dir", _CACHE)

@@ -1,4 +1,5 @@
 """policies.pointnav_controller, and `ofjax run --controller pointnav --weights DIR`."""
+import dataclasses
 import json
 
 import jax
@@ -55,6 +56,27 @@ def test_near_the_goal_it_arrives_turns_to_the_yaw_then_idles(weights, act):
     assert bool(info["aligned"]) and int(action) == IDLE_ACTION
 
 
+def test_sampled_actions_follow_the_policy_and_need_a_key(weights):
+    """sample=True draws from softmax(logits): a certain actor gives its action, a flat one
+    (over the three moves) gives each of them; a sampling controller without a key fails."""
+    sample = dataclasses.replace(CFG, sample=True)
+    pose, goal = jnp.array([0.0, 0.0, 0.0]), jnp.array([4.0, 1.0])
+
+    def actions(bias, n):
+        w = {**weights, "actor": {"kernel": np.zeros_like(weights["actor"]["kernel"]),
+                                  "bias": np.asarray(bias, np.float32)}}
+        keys = jax.random.split(jax.random.PRNGKey(3), n)
+        step = jax.jit(jax.vmap(lambda k: pc.act(w, pc.init(sample), _depth(), pose, goal, 0.0,
+                                                 False, sample, k)[1]))
+        return np.asarray(step(keys))
+
+    assert set(actions([-1e4, -1e4, 1e4, -1e4], 16)) == {2}
+    counts = np.bincount(actions([-1e4, 0.0, 0.0, 0.0], 300), minlength=4)
+    assert counts[0] == 0 and np.all(counts[1:] > 60), counts  # ~100 each
+    with pytest.raises(ValueError, match="needs a key"):
+        pc.act(weights, pc.init(sample), _depth(), pose, goal, 0.0, False, sample)
+
+
 def test_vmaps_over_episodes(weights):
     n = 3
     s = jax.vmap(lambda _: pc.init(CFG))(jnp.arange(n))
@@ -85,8 +107,9 @@ def test_ofjax_run_with_the_pointnav_controller(tmp_path, weights, capsys):
     assert config["loop"]["controller"] == "pointnav"
     assert config["loop"]["pointnav"]["policy"]["input_size"] == 64
     # Errors: weights without the controller, and a camera smaller than the network's input.
-    assert cli.main(RUN + ["--weights", str(tmp_path / "w")]) == 2
-    assert "pass --controller pointnav" in capsys.readouterr().err
+    for flags in (["--weights", str(tmp_path / "w")], ["--pointnav-sample"]):
+        assert cli.main(RUN + flags) == 2
+        assert "pass --controller pointnav" in capsys.readouterr().err
     assert cli.main(RUN + ["--resolution", "64x48", "--controller", "pointnav", "--weights",
                            str(tmp_path / "w")]) == 2
     assert "64x64 depth" in capsys.readouterr().err
@@ -101,6 +124,9 @@ def test_the_shipped_policy_is_the_default_pointnav_weights():
     from experiments import runner
     cfg = runner.RunConfig(controller="pointnav")
     assert cfg.weights == runner.SHIPPED_POINTNAV
+    assert not cfg.loop_config((40, 40)).pointnav.sample
+    sampled = runner.RunConfig(controller="pointnav", pointnav_sample=True)
+    assert sampled.loop_config((40, 40)).pointnav.sample
     params, policy = runner.controller_weights(cfg.weights)
     assert policy == pointnav.PointNavConfig(backbone="resnet18", base_planes=32, input_size=112)
     leaves = jax.tree.leaves(params)

@@ -44,7 +44,8 @@ def test_train_resume_log_weights_and_eval(tmp_path):
     warm = dataclasses.replace(TINY, iterations=0, init=out + "/weights")
     scored = tp.train(warm, str(tmp_path / "warm"), progress=False)
     assert scored["iterations"] == 0
-    for k in ("eval/episodes", "eval/success", "eval/spl"):
+    for k in ("eval/episodes", "eval/success", "eval/spl", "eval/sampled_success",
+              "eval/sampled_spl"):
         assert scored[k] == second[k], k
     w0, _ = load_params(str(tmp_path / "warm" / "weights"))
     assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(w3), jax.tree.leaves(w0)))
@@ -61,3 +62,25 @@ def test_train_resume_log_weights_and_eval(tmp_path):
 def test_bad_training_flags(tmp_path, capsys, flags, match):
     assert cli.main(["pointnav", "train", "--out", str(tmp_path)] + flags) == 2
     assert match in capsys.readouterr().err
+
+
+def test_sampled_evaluation_is_argmax_when_the_policy_is_certain():
+    """An actor that puts all its mass on one action samples that action, so the sampled and
+    argmax evaluations agree episode by episode; a flat actor's sampled evaluation is the same
+    on a second call (a fixed key per pool episode)."""
+    params = pointnav.init_params(jax.random.PRNGKey(0), TINY.policy)
+    env = tp.make_env(TINY, tp.EVAL_HOUSE_OFFSET, 2)
+
+    def with_actor(bias):
+        actor = {"kernel": np.zeros_like(params["actor"]["kernel"]),
+                 "bias": np.asarray(bias, np.float32)}
+        return {**params, "actor": actor}
+
+    forward = with_actor([-1e4, 1e4, -1e4, -1e4])  # always MOVE_FORWARD
+    a, s = (tp.evaluate(forward, env, TINY.programs, sampled) for sampled in (False, True))
+    np.testing.assert_array_equal(a["success"], s["success"])
+    np.testing.assert_allclose(a["spl"], s["spl"])
+    flat = with_actor([0.0, 0.0, 0.0, 0.0])
+    one, two = (tp.evaluate(flat, env, TINY.programs, True) for _ in range(2))
+    np.testing.assert_array_equal(one["success"], two["success"])
+    np.testing.assert_array_equal(one["spl"], two["spl"])

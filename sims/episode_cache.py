@@ -1,0 +1,89 @@
+"""Generated episodes kept on disk between runs (the part habitat's episode dataset files play).
+
+A split's episodes are a pure function of (split, seed, house indices, EpisodeConfig) and of
+the simulator's code, and generating them (house layouts, navigation grids, view points, one
+geodesic goal field per episode) is most of a run's set-up: about a second per house on a
+CPU. A repeated run, a sweep's later processes and a resumed run read them back instead.
+
+Entries are keyed by a SHA-256 of those arguments and of every source file of ``sims`` (its
+``*.py`` and data files), so an edit to the simulator never reads episodes an older version
+made. Entries are zlib-compressed pickles (the view-point masks compress ~20x: about 25 KB
+per episode of hm3d-like) written whole (a temporary file renamed into place), so processes side by
+side can share the directory; one that cannot be read is made again and replaced.
+
+The directory is $OFJAX_EPISODE_CACHE if set (empty: no cache), else
+$XDG_CACHE_HOME/ofjax/episodes (~/.cache/ofjax/episodes).
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+import tempfile
+import zlib
+
+from sims import episodes as ep_lib
+
+ENV = "OFJAX_EPISODE_CACHE"
+_SIMS = os.path.dirname(os.path.abspath(__file__))
+
+
+def cache_dir() -> str:
+    """The cache directory, "" for none (see the module docstring)."""
+    explicit = os.environ.get(ENV)
+    if explicit is not None:
+        return os.path.expanduser(explicit)
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "ofjax", "episodes")
+
+
+@functools.lru_cache(maxsize=1)
+def code_digest() -> str:
+    """SHA-256 over the sims package's source and data files (names and contents)."""
+    h = hashlib.sha256()
+    for base, dirs, files in sorted(os.walk(_SIMS)):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for name in sorted(files):
+            if name.endswith((".py", ".json")):
+                path = os.path.join(base, name)
+                h.update(os.path.relpath(path, _SIMS).encode() + b"\0")
+                with open(path, "rb") as f:
+                    h.update(f.read() + b"\0")
+    return h.hexdigest()
+
+
+def key(split: str, seed: int, house_indices, cfg: ep_lib.EpisodeConfig) -> str:
+    """The entry name of these arguments under the current code."""
+    args = repr((split, int(seed), [int(k) for k in house_indices], cfg))
+    return hashlib.sha256((code_digest() + args).encode()).hexdigest()[:32]
+
+
+def make_episodes(split: str, seed: int, house_indices,
+                  cfg: ep_lib.EpisodeConfig = ep_lib.EpisodeConfig(),
+                  directory: str | None = None) -> ep_lib.Episodes:
+    """``sims.episodes.make_episodes`` through the cache in ``directory`` (default
+    ``cache_dir()``; "" generates every time)."""
+    directory = cache_dir() if directory is None else directory
+    if not directory:
+        return ep_lib.make_episodes(split, seed, house_indices, cfg)
+    path = os.path.join(directory, key(split, seed, house_indices, cfg) + ".episodes")
+    try:
+        with open(path, "rb") as f:
+            eps = pickle.loads(zlib.decompress(f.read()))
+        if isinstance(eps, ep_lib.Episodes):
+            return eps
+    except (OSError, zlib.error, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+        pass  # none yet, or a damaged entry: made (again) below
+    eps = ep_lib.make_episodes(split, seed, house_indices, cfg)
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            # level 1: nearly the best ratio here, at a tenth of a second per 64 episodes
+            f.write(zlib.compress(pickle.dumps(eps, protocol=pickle.HIGHEST_PROTOCOL), 1))
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+    return eps
