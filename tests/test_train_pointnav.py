@@ -69,7 +69,7 @@ def test_sampled_evaluation_is_argmax_when_the_policy_is_certain():
     argmax evaluations agree episode by episode; a flat actor's sampled evaluation is the same
     on a second call (a fixed key per pool episode)."""
     params = pointnav.init_params(jax.random.PRNGKey(0), TINY.policy)
-    env = tp.make_env(TINY, tp.EVAL_HOUSE_OFFSET, 2)
+    env = tp.make_env(TINY, tp.EVAL_HOUSE_OFFSET, TINY.eval_houses)  # train's: no new compile
 
     def with_actor(bias):
         actor = {"kernel": np.zeros_like(params["actor"]["kernel"]),
