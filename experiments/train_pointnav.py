@@ -238,11 +238,10 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     if done.iterations >= cfg.iterations and cfg.eval_houses:
         held_out = jax.device_put(make_env(cfg, EVAL_HOUSE_OFFSET, cfg.eval_houses),
                                   jax.devices()[0])
-        summary["eval/episodes"] = held_out.pool.start_pose.shape[0] * \
-            held_out.pool.start_pose.shape[1]
         for prefix, sampled in (("eval/", False), ("eval/sampled_", True)):
             scores = evaluate(params, held_out, cfg.programs, sampled)
-            summary.update({prefix + "success": float(scores["success"].mean()),
+            summary.update({"eval/episodes": int(scores["success"].size),
+                            prefix + "success": float(scores["success"].mean()),
                             prefix + "spl": float(scores["spl"].mean())})
     return training.write_summary(out, summary)
 

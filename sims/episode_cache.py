@@ -2,14 +2,15 @@
 
 A split's episodes are a pure function of (split, seed, house indices, EpisodeConfig) and of
 the simulator's code, and generating them (house layouts, navigation grids, view points, one
-geodesic goal field per episode) is most of a run's set-up: about a second per house on a
-CPU. A repeated run, a sweep's later processes and a resumed run read them back instead.
+geodesic goal field per episode) is most of a run's set-up: 0.5-0.7 s per episode on a
+2-core CPU. A repeated run, a sweep's later processes and a resumed run read them back instead.
 
-Entries are keyed by a SHA-256 of those arguments and of every source file of ``sims`` (its
-``*.py`` and data files), so an edit to the simulator never reads episodes an older version
-made. Entries are zlib-compressed pickles (the view-point masks compress ~20x: about 25 KB
-per episode of hm3d-like) written whole (a temporary file renamed into place), so processes side by
-side can share the directory; one that cannot be read is made again and replaced.
+Entries are keyed by a SHA-256 of those arguments, of every source file of ``sims`` (its
+``*.py`` and data files) and of the numpy and jax versions, so an edit to the simulator or an
+upgrade never reads episodes an older version made. Entries are zlib-compressed pickles (the
+view-point masks compress ~20x: about 25 KB per episode of hm3d-like) written whole (a
+temporary file renamed into place), so processes side by side can share the directory; one
+that cannot be read is made again and replaced.
 
 The directory is $OFJAX_EPISODE_CACHE if set (empty: no cache), else
 $XDG_CACHE_HOME/ofjax/episodes (~/.cache/ofjax/episodes).
@@ -22,6 +23,9 @@ import os
 import pickle
 import tempfile
 import zlib
+
+import jax
+import numpy as np
 
 from sims import episodes as ep_lib
 
@@ -42,8 +46,8 @@ def cache_dir() -> str:
 def code_digest() -> str:
     """SHA-256 over the sims package's source and data files (names and contents)."""
     h = hashlib.sha256()
-    for base, dirs, files in sorted(os.walk(_SIMS)):
-        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+    for base, dirs, files in os.walk(_SIMS):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")  # a fixed order, top-down
         for name in sorted(files):
             if name.endswith((".py", ".json")):
                 path = os.path.join(base, name)
@@ -55,7 +59,8 @@ def code_digest() -> str:
 
 def key(split: str, seed: int, house_indices, cfg: ep_lib.EpisodeConfig) -> str:
     """The entry name of these arguments under the current code."""
-    args = repr((split, int(seed), [int(k) for k in house_indices], cfg))
+    args = repr((np.__version__, jax.__version__, split, int(seed),
+                 [int(k) for k in house_indices], cfg))
     return hashlib.sha256((code_digest() + args).encode()).hexdigest()[:32]
 
 
