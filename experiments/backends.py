@@ -25,6 +25,7 @@ from sims import vocabulary
 from sims.furniture import GROUPS
 from sims.house import CATEGORIES, ROOM_TYPES, House
 from sims.navgrid import distance_at
+from sims.render import visible_instances
 from sims.splits import load_split
 from sims.trirender import TriMesh
 
@@ -222,7 +223,7 @@ class SimSegmenter:
         """Label image of target masks: (H, W) int32, 0 = background, m in 1..M = mask m."""
         house = truth.house
         n_obj = house.obj_category.shape[0]
-        visible = jnp.zeros(n_obj + 1, bool).at[inst].set(True)[1:] & house.obj_valid
+        visible = visible_instances(inst, n_obj) & house.obj_valid
         is_goal = house.obj_category == truth.goal
         looks = jnp.asarray(lookalike_matrix())[truth.goal]
         looks = looks[house.obj_category]

@@ -34,7 +34,8 @@ from policies import pointnav_controller
 from sims import metrics as nav_metrics
 from sims import world as sim_world
 from sims.navgrid import distance_at
-from sims.render import Camera, Frame, camera_pose, intrinsics, render
+from sims.render import (Camera, Frame, camera_pose, intrinsics, render,
+                         visible_instances)
 from sims.trirender import render_mesh
 
 STOP = 0
@@ -186,14 +187,17 @@ def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     cam = cfg.camera
     K = jnp.asarray(intrinsics(cam))
     T_wc = camera_pose(s.pose, cam)
-    frame = (render(truth.house, s.pose, cam) if truth.mesh is None
-             else render_mesh(truth.mesh, s.pose, cam))
+    # The named scopes label the compiled ops: experiments/profile_loop.py groups time by them.
+    with jax.named_scope("render"):
+        frame = (render(truth.house, s.pose, cam) if truth.mesh is None
+                 else render_mesh(truth.mesh, s.pose, cam))
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
 
     def detect(rgb, depth, T_wc, K, agent, mp, net):
         return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
-    fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
-                           params.frontiers, min_batch=cfg.sparse_min_batch)
+    with jax.named_scope("detect"):
+        fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
+                               params.frontiers, min_batch=cfg.sparse_min_batch)
     wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
@@ -223,27 +227,34 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
          cfg: LoopConfig) -> EpisodeState:
     K = jnp.asarray(intrinsics(cfg.camera))
     frame, T_wc = obs.frame, obs.T_wc
-    agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge, labels,
-                                presence, s.arrived, s.unreachable, cfg.agent, params.manager)
-    goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
-    if cfg.controller == "pointnav":
-        # a stream of its own: sampling actions leaves the simulated backends' draws as they were
-        ctrl, action, info = pointnav_controller.act(params.controller, s.ctrl, frame.depth,
-                                                     s.pose, goal_xy, goal_yaw, use_yaw,
-                                                     cfg.pointnav, jax.random.fold_in(key, 7))
-    else:
-        ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
-        ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
+    with jax.named_scope("agent"):
+        agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge,
+                                    labels, presence, s.arrived, s.unreachable, cfg.agent,
+                                    params.manager)
+        goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
+    with jax.named_scope("controller"):
+        if cfg.controller == "pointnav":
+            # a stream of its own: sampling actions leaves the simulated backends' draws as
+            # they were
+            ctrl, action, info = pointnav_controller.act(
+                params.controller, s.ctrl, frame.depth, s.pose, goal_xy, goal_yaw, use_yaw,
+                cfg.pointnav, jax.random.fold_in(key, 7))
+        else:
+            ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
+            ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw,
+                                             cfg.planner)
     stop = ofa.wants_stop(agent_state)
     action = jnp.where(stop, STOP, action)
 
-    pose, blocked = sim_world.step_pose(model, s.pose, action)
-    dtg = distance_at(truth.goal_field, pose[:2], truth.grid_origin, cfg.grid_res)
-    metrics = nav_metrics.update(s.metrics, pose[:2], dtg, stop)
-    house = truth.house
-    visible = jnp.zeros(house.obj_valid.shape[0] + 1, bool).at[frame.inst].set(True)[1:]
-    paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb,
-                                      truth.goal_mask & house.obj_valid, visible)
+    with jax.named_scope("physics"):
+        pose, blocked = sim_world.step_pose(model, s.pose, action)
+    with jax.named_scope("metrics"):
+        dtg = distance_at(truth.goal_field, pose[:2], truth.grid_origin, cfg.grid_res)
+        metrics = nav_metrics.update(s.metrics, pose[:2], dtg, stop)
+        house = truth.house
+        visible = visible_instances(frame.inst, house.obj_valid.shape[0])
+        paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb,
+                                          truth.goal_mask & house.obj_valid, visible)
     t = s.t + 1
     new = EpisodeState(
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,
@@ -256,14 +267,17 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
 def step(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
          cfg: LoopConfig) -> EpisodeState:
     """One agent step with the simulated backends: observe, ask, think, act, score."""
-    obs = observe(truth, s, params, cfg)
+    with jax.named_scope("observe"):
+        obs = observe(truth, s, params, cfg)
     key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
     fr = obs.frontiers
-    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
-    labels = cfg.segmenter(k_seg, truth, obs.frame.inst)
-    presence = cfg.vlm.presence(k_pres, truth, obs.frame.inst, obs.frame.depth)
-    return act(model, truth, s, obs, fr, probs, obs.keyframe, labels, presence, key, params,
-               cfg)
+    with jax.named_scope("vlm_segmenter"):
+        probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
+        labels = cfg.segmenter(k_seg, truth, obs.frame.inst)
+        presence = cfg.vlm.presence(k_pres, truth, obs.frame.inst, obs.frame.depth)
+    with jax.named_scope("act"):
+        return act(model, truth, s, obs, fr, probs, obs.keyframe, labels, presence, key,
+                   params, cfg)
 
 
 def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,

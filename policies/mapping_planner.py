@@ -58,6 +58,9 @@ class PlannerConfig:
     # (sparse_batch.while_loop); smaller batches sweep every episode until the slowest is done
     # (a smaller program; beyond any batch: the benchmarks' reference path).
     sparse_min_batch: int = 32
+    # W: cells per side of the window around the goal cell that is relaxed first; the whole map
+    # is swept only where that does not prove the agent's value (``refresh_field``). 0: off.
+    window: int = 128
     turn_tolerance: float = math.radians(15.0)  # half of the 30 deg turn
     stop_radius: float = 0.25  # m: arrived within this of the goal
     lookahead: float = 0.4  # m: waypoint distance along the path
@@ -68,6 +71,8 @@ class PlannerConfig:
     def __post_init__(self):
         if self.sweeps_per_iter < 1:
             raise ValueError(f"sweeps_per_iter must be >= 1, got {self.sweeps_per_iter}")
+        if self.window < 0:
+            raise ValueError(f"window must be >= 0 (0: off), got {self.window}")
 
 
 @struct.dataclass
@@ -263,29 +268,30 @@ def warm_start(state: PlannerState, blocked, goal_ij, cfg: PlannerConfig):
     return jnp.where(cold, fresh, warm), jnp.where(cold, 0.0, warm_e)
 
 
-def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: PlannerConfig):
-    """Relaxes the cached field until the agent's value is exact, it converges, or the budget ends.
+def _window(goal_ij, n: int, w: int):
+    """(origin (2,) int32, r ()): the W x W window around ``goal_ij`` (clipped into the N x N
+    map) and its reach r, the fewest cells from the goal to a window edge that is not the
+    map's (inf when the window is the map). Every path of length <= r res from the goal stays
+    in the window: each edge moves one cell at most and costs res at least."""
+    origin = jnp.clip(goal_ij - w // 2, 0, n - w)
+    lo = jnp.where(origin > 0, goal_ij - origin, jnp.inf)
+    hi = jnp.where(origin + w < n, origin + w - 1 - goal_ij, jnp.inf)
+    return origin, jnp.minimum(jnp.min(lo), jnp.min(hi))
 
-    After each sweep E grows by one axial edge (a cell at true distance <= E + res has its
-    shortest-path predecessor within E), so the loop stops once dist[agent] <= E; a sweep that
-    changes nothing means the whole field is exact (E = inf), which is how ``unreachable`` is
-    proven. Far cells may stay upper bounds; later calls continue from them.
 
-    Args:
-      blocked: (N, N) bool.  goal_ij, agent_ij: (2,) int32 cells.  active: () bool, False skips
-      relaxation (e.g. no goal cell).
-    Returns:
-      (state with the new cache, sweeps used () int32, converged () bool).
-    """
-    dist, exact = warm_start(state, blocked, goal_ij, cfg)
-
+def _relax_loop(dist, exact, iters, free, agent_ij, agent_in, active, cap,
+                cfg: PlannerConfig):
+    """Jacobi sweeps of ``dist`` on ``free`` until dist[agent] <= E (never where ``agent_in``
+    is False: the agent lies outside these cells), a sweep changes nothing, E reaches ``cap``
+    (m) or the sweep budget ends. Returns (dist, E, iters, changed)."""
     def cond(consts, c):
-        _, agent_ij, active = consts
+        _, agent_ij, agent_in, active, cap = consts
         d, e, it, changed = c
-        return active & changed & (d[agent_ij[0], agent_ij[1]] > e) & (it < cfg.max_iters)
+        proven = agent_in & (d[agent_ij[0], agent_ij[1]] <= e)
+        return active & changed & ~proven & (e < cap) & (it < cfg.max_iters)
 
     def body(consts, c):
-        free = consts[0]
+        free, cap = consts[0], consts[-1]
         d, e, it, _ = c
         # diagonal_ok per iteration rather than as a constant: under vmap the loop gathers its
         # constants for the episodes still relaxing at every iteration, and one bool map is
@@ -295,13 +301,56 @@ def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: 
             d, prev = relax(d, free, diag, cfg), d
         # Only the last sweep decides convergence: a fixed point changes nothing.
         k = cfg.sweeps_per_iter
-        return d, e + k * cfg.resolution, it + k, jnp.any(d < prev)
+        return d, jnp.minimum(e + k * cfg.resolution, cap), it + k, jnp.any(d < prev)
 
     # Under vmap only the episodes still relaxing are swept (sparse_batch): the batch no longer
     # pays its slowest episode's sweeps (a new goal: up to max_iters) in every episode.
-    dist, exact, iters, changed = sparse_batch.while_loop(
-        cond, body, (dist, exact, jnp.int32(0), jnp.bool_(True)), (~blocked, agent_ij, active),
-        min_batch=cfg.sparse_min_batch)
+    return sparse_batch.while_loop(cond, body, (dist, exact, iters, jnp.bool_(True)),
+                                   (free, agent_ij, agent_in, active, cap),
+                                   min_batch=cfg.sparse_min_batch)
+
+
+def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: PlannerConfig):
+    """Relaxes the cached field until the agent's value is exact, it converges, or the budget ends.
+
+    After each sweep E grows by one axial edge (a cell at true distance <= E + res has its
+    shortest-path predecessor within E), so the loop stops once dist[agent] <= E; a sweep that
+    changes nothing means the whole field is exact (E = inf), which is how ``unreachable`` is
+    proven. Far cells may stay upper bounds; later calls continue from them.
+
+    The sweeps run on the ``cfg.window`` cells around the goal first (the map is N^2, most of
+    it far from goal and agent): with reach r (``_window``) every path of length <= r res from
+    the goal lies inside, so there E grows as on the map, one edge per sweep, up to r res. Only
+    where that does not prove the agent's value (the agent outside or farther) is the whole
+    map swept, from the window's result, so an agent's value is proven after as many sweeps
+    as without the window, most of them W^2 cells instead of N^2. Sweeps of either kind only
+    lower values to lengths of real paths, so every finite value stays one.
+
+    Args:
+      blocked: (N, N) bool.  goal_ij, agent_ij: (2,) int32 cells.  active: () bool, False skips
+      relaxation (e.g. no goal cell).
+    Returns:
+      (state with the new cache, sweeps used () int32, converged () bool).
+    """
+    with jax.named_scope("warm_start"):
+        dist, exact = warm_start(state, blocked, goal_ij, cfg)
+    iters, n, w = jnp.int32(0), cfg.map_size, cfg.window
+    if 0 < w < n:
+        with jax.named_scope("relax_window"):
+            origin, reach = _window(goal_ij, n, w)
+            local = agent_ij - origin
+            inside = jnp.all((local >= 0) & (local < w))
+            d_w, exact, iters, _ = _relax_loop(
+                jax.lax.dynamic_slice(dist, origin, (w, w)), exact, iters,
+                jax.lax.dynamic_slice(~blocked, origin, (w, w)), jnp.clip(local, 0, w - 1),
+                inside, active, reach * cfg.resolution, cfg)
+            dist = jax.lax.dynamic_update_slice(dist, d_w, origin)
+    with jax.named_scope("relax"):
+        dist, exact, iters, changed = _relax_loop(dist, exact, iters, ~blocked, agent_ij,
+                                                  jnp.bool_(True), active,
+                                                  jnp.float32(jnp.inf), cfg)
+    # A window loop that proved the agent's value leaves the map loop nothing to do: its first
+    # test fails, and ``changed`` stays True (no sweep proved convergence).
     converged = ~changed
     state = state.replace(dist=dist, dist_blocked=blocked, dist_goal=goal_ij,
                           dist_exact=jnp.where(converged, jnp.inf, exact))
@@ -377,7 +426,8 @@ def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfi
     goal_xy = jnp.asarray(goal_xy, jnp.float32)
     n = cfg.map_size
     agent_ij = jnp.clip(world_to_cell(pose[:2], state.origin, cfg), 0, n - 1)
-    blocked = inflate(state.obstacle, cfg).at[agent_ij[0], agent_ij[1]].set(False)
+    with jax.named_scope("inflate"):
+        blocked = inflate(state.obstacle, cfg).at[agent_ij[0], agent_ij[1]].set(False)
     goal_ij, goal_ok = snap_goal(blocked, goal_xy, state.origin, cfg)
     new, iters, converged = refresh_field(state, blocked, goal_ij, agent_ij, goal_ok, cfg)
     # Without a goal cell, keep the old cache: the field computed above is meaningless.
@@ -390,7 +440,8 @@ def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfi
                          | (snapped & (path_dist <= cfg.stop_radius)))
     unreachable = ~arrived & (~goal_ok | (jnp.isinf(path_dist) & converged))
 
-    way = descend(state.dist, blocked, agent_ij, cfg)
+    with jax.named_scope("descend"):
+        way = descend(state.dist, blocked, agent_ij, cfg)
     target = jnp.where(jnp.all(way == goal_ij), goal_pt, cell_to_world(way, state.origin, cfg))
     delta = target - pose[:2]
     path_err = wrap_angle(jnp.arctan2(delta[1], delta[0]) - pose[2])

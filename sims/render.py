@@ -61,6 +61,16 @@ class Frame:
     inst: jax.Array
 
 
+def visible_instances(inst, num: int):
+    """(num,) bool: instance k (id k + 1) covers at least one pixel of ``inst`` (H, W) int32.
+
+    A compare-and-reduce over the pixels rather than a scatter of them (``zeros.at[inst]``):
+    on a GPU the scatter's thousands of writes to the same few slots serialise, and the two of
+    them in a loop step took a fifth of its time at 1,024 episodes (H200, 2026-12-21)."""
+    ids = jnp.arange(1, num + 1, dtype=inst.dtype)
+    return jnp.any(inst.reshape(1, -1) == ids[:, None], axis=1)
+
+
 def intrinsics(cam: Camera) -> np.ndarray:
     """(3, 3) float32 pinhole matrix K: fx = fy = W / (2 tan(hfov / 2)), principal point centred."""
     f = cam.width / (2.0 * np.tan(np.deg2rad(cam.hfov_deg) / 2.0))

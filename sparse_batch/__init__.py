@@ -37,10 +37,13 @@ def _tier_index(count, sizes):
     return jnp.sum(jnp.asarray(sizes[1:]) >= count).astype(jnp.int32)
 
 
+# Named scopes: experiments/profile_loop.py reports the block moves apart from the work.
+@jax.named_scope("sparse_gather")
 def _gather(tree, batched, rows):
     return jax.tree.map(lambda x, b: x[rows] if b else x, tree, batched)
 
 
+@jax.named_scope("sparse_scatter")
 def _scatter(tree, idx, new):
     return jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), tree, new)
 
@@ -156,7 +159,7 @@ def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
                 v, active = carry
                 idx, rows = _block_rows(active, size)
                 c = _gather(consts, c_batched, rows)
-                new = vbody(c, jax.tree.map(lambda x: x[rows], v))
+                new = vbody(c, _gather(v, jax.tree.map(lambda _: True, v), rows))
                 return _scatter(v, idx, new), active.at[idx].set(vcond(c, new), mode="drop")
             return part
 

@@ -180,12 +180,14 @@ def test_distance_field_matches_dijkstra():
         np.testing.assert_allclose(ours[fin], ref[fin], rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("sweeps_per_iter", [1, 3])
-def test_cached_field_exact_at_agent_as_map_grows(sweeps_per_iter):
+@pytest.mark.parametrize("sweeps_per_iter,window", [(1, 0), (3, 0), (2, 16)])
+def test_cached_field_exact_at_agent_as_map_grows(sweeps_per_iter, window):
     """Warm starts (new obstacles, the agent's exempt cell moving) give the exact agent value,
-    also when an iteration of the relaxation holds several sweeps."""
+    also when an iteration of the relaxation holds several sweeps, and with the window around
+    the goal relaxed first; every cell within the exactness radius E holds its distance."""
     rng = np.random.default_rng(1)
-    cfg, n = dataclasses.replace(SMALL, sweeps_per_iter=sweeps_per_iter), SMALL.map_size
+    cfg = dataclasses.replace(SMALL, sweeps_per_iter=sweeps_per_iter, window=window)
+    n = SMALL.map_size
     refresh = jax.jit(mp.refresh_field, static_argnums=5)
     state = mp.init(jnp.zeros(3), cfg)
     goal = np.array([n // 2, n // 2])
@@ -193,6 +195,8 @@ def test_cached_field_exact_at_agent_as_map_grows(sweeps_per_iter):
     for k in range(12):
         obstacle |= rng.random((n, n)) < 0.01
         agent = rng.integers(0, n, 2)
+        if window and k % 3 == 2:  # a new goal, at times by the map's edge or corner
+            goal = rng.integers(0, n, 2) if k != 8 else np.array([1, n - 2])
         blocked = np.array(mp.inflate(jnp.asarray(obstacle), cfg))
         blocked[agent[0], agent[1]] = False
         blocked[goal[0], goal[1]] = False
@@ -203,8 +207,44 @@ def test_cached_field_exact_at_agent_as_map_grows(sweeps_per_iter):
                                    rtol=1e-5, atol=1e-5)
         d = np.asarray(state.dist)
         assert np.all(d[np.isfinite(d)] >= ref[np.isfinite(d)] - 1e-4), "not an upper bound"
+        within = ref <= float(state.dist_exact)
+        np.testing.assert_allclose(d[within], ref[within], rtol=1e-5, atol=1e-5)
         if converged:
             np.testing.assert_allclose(d, ref, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("goal", [(20, 20), (2, 3), (37, 20)])
+def test_window_then_map_proves_far_agents(goal):
+    """A goal's window too small for the path (W = 10 on a 40-cell map): the map loop finishes
+    what the window began, and the agent's value is exact with or without the window."""
+    rng = np.random.default_rng(2)
+    cfg = dataclasses.replace(SMALL, window=10, max_iters=200)
+    blocked = np.array(random_blocked(rng, SMALL.map_size, 0.3))
+    goal = np.asarray(goal)
+    blocked[goal[0], goal[1]] = False
+    ref = dijkstra_field(blocked, goal, cfg.resolution)
+    reach = np.argwhere(np.isfinite(ref))
+    agent = reach[np.argmax(ref[tuple(reach.T)])]  # the farthest reachable cell
+    state, iters, _ = jax.jit(mp.refresh_field, static_argnums=5)(
+        mp.init(jnp.zeros(3), cfg), jnp.asarray(blocked), jnp.asarray(goal, jnp.int32),
+        jnp.asarray(agent, jnp.int32), jnp.bool_(True), cfg)
+    np.testing.assert_allclose(state.dist[agent[0], agent[1]], ref[agent[0], agent[1]],
+                               rtol=1e-5, atol=1e-5)
+    origin, r = mp._window(jnp.asarray(goal, jnp.int32), SMALL.map_size, 10)
+    assert np.all(np.asarray(origin) >= 0) and np.all(np.asarray(origin) <= 30)
+    # every path of length <= r res from the goal stays in the window
+    o = np.asarray(origin)
+    cheb = np.max(np.abs(np.indices(blocked.shape) - goal[:, None, None]), axis=0)
+    inside = np.zeros_like(blocked)
+    inside[o[0]:o[0] + 10, o[1]:o[1] + 10] = True
+    assert np.all(inside[cheb <= float(r)])
+    # one edge (<= res sqrt 2) per sweep: the window's sweeps counted, none skipped
+    assert int(iters) >= ref[agent[0], agent[1]] / (cfg.resolution * math.sqrt(2.0)) - 1
+
+
+def test_window_must_not_be_negative():
+    with pytest.raises(ValueError, match="window"):
+        mp.PlannerConfig(window=-1)
 
 
 def test_sweeps_per_iter_must_be_positive():

@@ -14,7 +14,7 @@ from sims.house import House, HouseSpec, empty_house, stack_houses
 from sims.mjcf import house_to_mjcf
 from sims.raycast import cast_rays
 from sims.render import (Camera, camera_pose, geom_slots, intrinsics, ray_directions, render,
-                         render_mjx_reference)
+                         render_mjx_reference, visible_instances)
 
 SPEC = HouseSpec()
 CAM = Camera(width=40, height=30)
@@ -181,3 +181,14 @@ def test_sector_path_equals_all_boxes_path(block, sector):
         np.testing.assert_array_equal(np.asarray(getattr(cand, name)),
                                       np.asarray(getattr(full, name)), err_msg=name)
     assert (np.asarray(full.depth) > 0).mean() > 0.5
+
+
+def test_visible_instances_matches_numpy():
+    rng = np.random.default_rng(3)
+    for num in (1, 5, 24):
+        inst = rng.integers(0, num + 3, (12, 9)).astype(np.int32)  # ids past num are ignored
+        inst[rng.random(inst.shape) < 0.7] = 0
+        want = np.isin(np.arange(1, num + 1), inst)
+        got = np.asarray(jax.jit(visible_instances, static_argnums=1)(inst, num))
+        np.testing.assert_array_equal(got, want)
+    assert not np.asarray(visible_instances(np.zeros((4, 4), np.int32), 3)).any()
