@@ -12,7 +12,10 @@ The table ranks scope chains by device time; ``% of ops`` is their share of all 
 time, ``ms / step`` divides by the loop steps run (batch steps, not agent-steps). Ops without
 one of the scopes are ``(loop)``: the scan's own bookkeeping, key splits, the finished-episode
 selects. On a GPU the ops of one stream run one after another, so their sum against the wall
-time tells how busy the device was; the rest is launch latency and host work.
+time tells how busy the device was; the rest is launch latency and host work. XLA executes
+runs of small GPU kernels as CUDA graphs ("command buffers"), which the trace shows as one op
+each with no HLO name ("(runtime)"); for a complete attribution profile with
+``XLA_FLAGS=--xla_gpu_enable_command_buffer=`` (the untraced time then runs without them too).
 
 Usage: ``python -m experiments.profile_loop --batch 1024 --max-steps 200 --json out.json``.
 """
@@ -119,7 +122,9 @@ def op_times(trace_dir: str) -> dict[str, float]:
                     if "hlo_op" in stats or device:
                         events.append((e.start_ns, e.duration_ns,
                                        str(stats.get("hlo_op", e.name))))
-                for name, ns in _exclusive(events):
+                # a GPU stream's ops follow one another; a CPU thunk may hold others
+                for name, ns in (_exclusive(events) if not device else
+                                 [(n, d) for _, d, n in events]):
                     per_op[name] += ns * 1e-9
     return dict(per_op)
 

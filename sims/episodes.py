@@ -46,8 +46,9 @@ class EpisodeConfig:
       max_tries: start cells drawn before an episode is declared infeasible.
       house_batch: houses per device call (the last call is padded): one compilation for any
         number of houses from house_batch on (fewer go in one call of their size), and bounded
-        device memory (the view-point rays of a house hold
-        ~0.2 GB of hit distances).
+        device memory (the view-point rays of a house hold ~0.2 GB of hit distances). None:
+        8 on a CPU, 64 on an accelerator, where each call's geodesic sweeps are a chain of
+        small kernels whose launches a larger batch shares (the episodes do not depend on it).
       nav: grid settings.  house: house capacities. None (the default) takes each from the
         split's layout (``for_split``): a split's houses decide the grid and the capacities.
     """
@@ -56,14 +57,17 @@ class EpisodeConfig:
     min_start_distance: float = 1.0
     context: float = 0.0
     max_tries: int = 64
-    house_batch: int = 8
+    house_batch: int | None = None
     nav: navgrid.NavGridConfig | None = None
     house: HouseSpec | None = None
 
     def for_split(self, split: str) -> EpisodeConfig:
-        """This config with ``nav`` and ``house`` filled in from the split's layout where None."""
+        """This config with ``nav`` and ``house`` filled in from the split's layout where None,
+        and ``house_batch`` from the backend."""
         lay = load_split(split).layout
-        return dataclasses.replace(self, nav=self.nav or lay.nav, house=self.house or lay.spec)
+        batch = self.house_batch or (8 if jax.default_backend() == "cpu" else 64)
+        return dataclasses.replace(self, nav=self.nav or lay.nav, house=self.house or lay.spec,
+                                   house_batch=batch)
 
 
 @dataclasses.dataclass(frozen=True)
