@@ -138,10 +138,6 @@ class EpisodeState:
     key: jax.Array
 
 
-def _where(cond, new, old):
-    return jax.tree.map(lambda a, b: jnp.where(cond, a, b), new, old)
-
-
 def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState:
     """Initial state of one episode starting at ``start_pose`` (3,)."""
     d0 = distance_at(truth.goal_field, start_pose[:2], truth.grid_origin, cfg.grid_res)
@@ -216,10 +212,9 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
       key: the episode's PRNG key after this step.
     """
     # Under vmap the finished episodes of a batch (most of them, late in a batch) do no work.
-    new = sparse_batch.cond(~s.done, functools.partial(_act, cfg=cfg), model, truth, s, obs,
-                            proposals, probs, merge, labels, presence, key, params,
-                            min_batch=cfg.sparse_min_batch)
-    return _where(s.done, s, new)
+    return sparse_batch.cond(~s.done, functools.partial(_act, cfg=cfg), model, truth, s, obs,
+                             proposals, probs, merge, labels, presence, key, params,
+                             otherwise=s, min_batch=cfg.sparse_min_batch)
 
 
 def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,

@@ -378,17 +378,26 @@ def descend(dist, blocked, agent_ij, cfg: PlannerConfig):
     """Follows the field's shortest-path predecessors from the agent for ~``lookahead``.
 
     Returns the waypoint cell (2,) int32 (the goal cell if reached sooner, the agent's cell if the
-    agent has no finite neighbour).
+    agent has no finite neighbour). Reads only the cells the walk can reach (a window of the
+    map around the agent): a copy of the whole N^2 map per step would cost more than the walk.
     """
+    steps_n = int(round(cfg.lookahead / cfg.resolution))
     diag_cost = cfg.resolution * math.sqrt(2.0)
     steps = jnp.array(_NEIGHBOURS, jnp.int32)
     cost = jnp.array([cfg.resolution] * 4 + [diag_cost] * 4, jnp.float32)
-    dp = jnp.pad(dist, 1, constant_values=jnp.inf)
-    fp = jnp.pad(~blocked, 1, constant_values=False)
+    # the walk stays within steps_n cells of the agent and reads one cell beyond
+    size = min(2 * steps_n + 3, cfg.map_size)
+    origin = jnp.clip(agent_ij - (steps_n + 1), 0, cfg.map_size - size)
+    # padded by one: cells off the map read as inf / not free, as beyond the map's edge
+    dp = jnp.pad(jax.lax.dynamic_slice(dist, origin, (size, size)), 1,
+                 constant_values=jnp.inf)
+    fp = jnp.pad(jax.lax.dynamic_slice(~blocked, origin, (size, size)), 1,
+                 constant_values=False)
 
     def step(_, ij):
-        d3 = jax.lax.dynamic_slice(dp, (ij[0], ij[1]), (3, 3))
-        f3 = jax.lax.dynamic_slice(fp, (ij[0], ij[1]), (3, 3))
+        loc = ij - origin
+        d3 = jax.lax.dynamic_slice(dp, (loc[0], loc[1]), (3, 3))
+        f3 = jax.lax.dynamic_slice(fp, (loc[0], loc[1]), (3, 3))
         nb = d3[steps[:, 0] + 1, steps[:, 1] + 1]
         corner_ok = f3[steps[:, 0] + 1, 1] & f3[1, steps[:, 1] + 1]
         val = jnp.where(corner_ok, nb + cost, jnp.inf)
@@ -396,7 +405,7 @@ def descend(dist, blocked, agent_ij, cfg: PlannerConfig):
         better = nb[k] < d3[1, 1]
         return jnp.where(better & jnp.isfinite(val[k]), ij + steps[k], ij)
 
-    return jax.lax.fori_loop(0, int(round(cfg.lookahead / cfg.resolution)), step, agent_ij)
+    return jax.lax.fori_loop(0, steps_n, step, agent_ij)
 
 
 def wrap_angle(a):

@@ -18,7 +18,6 @@ values): the batching rule needs to know which inputs are per example.
 """
 from __future__ import annotations
 
-import functools
 from typing import Callable
 
 import jax
@@ -61,32 +60,37 @@ def _broadcast(tree, batched, n):
                         tree, batched)
 
 
-def cond(pred, fn: Callable, *operands, min_batch: int = 1, levels: int = 2):
-    """``fn(*operands)`` where ``pred``, else zeros of its output's shapes and dtypes.
+def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, levels: int = 2):
+    """``fn(*operands)`` where ``pred``, else ``otherwise``.
 
-    For one example this is ``lax.cond(pred, fn, zeros, *operands)``. Under vmap, ``fn`` runs
-    on the examples whose ``pred`` is set only (none: it does not run at all), in the smallest
-    block of ``tiers(n, levels)`` rows that holds them. A batch of fewer than ``min_batch``
-    is the plain ``lax.cond`` under vmap (``fn`` on every example): a smaller program to compile
-    where little is saved, and the reference path of benchmarks (``min_batch`` beyond any
-    batch).
+    ``otherwise``: a pytree of ``fn``'s output structure, shapes and dtypes (an example's old
+    state, say); None means zeros. For one example this is ``lax.cond(pred, fn, lambda *_:
+    otherwise, *operands)``. Under vmap, ``fn`` runs on the examples whose ``pred`` is set only
+    (none: it does not run at all), in the smallest block of ``tiers(n, levels)`` rows that
+    holds them, whose results are scattered into ``otherwise`` (no second pass to keep the
+    other examples' values). A batch of fewer than ``min_batch`` is the plain ``lax.cond``
+    under vmap (``fn`` on every example): a smaller program to compile where little is saved,
+    and the reference path of benchmarks (``min_batch`` beyond any batch).
     """
-    def dense(pred, *ops):
-        return jax.lax.cond(pred, fn, functools.partial(_zeros_of, fn), *ops)
+    if otherwise is None:
+        otherwise = _zeros_of(fn, *operands)
+
+    def dense(pred, other, *ops):
+        return jax.lax.cond(pred, lambda o, *a: fn(*a), lambda o, *a: o, other, *ops)
 
     f = jax.custom_batching.custom_vmap(dense)
 
     @f.def_vmap
-    def rule(n, in_batched, pred, *ops):
-        batched = tuple(in_batched[1:])
+    def rule(n, in_batched, pred, other, *ops):
+        batched = tuple(in_batched[2:])
         axes = jax.tree.map(lambda b: 0 if b else None, batched)
+        o_axes = jax.tree.map(lambda b: 0 if b else None, in_batched[1])
         if n < min_batch:
-            out = jax.vmap(dense, in_axes=(0 if in_batched[0] else None, *axes),
-                           axis_size=n)(pred, *ops)
+            out = jax.vmap(dense, in_axes=(0 if in_batched[0] else None, o_axes, *axes),
+                           axis_size=n)(pred, other, *ops)
             return out, jax.tree.map(lambda _: True, out)
         pred = pred if in_batched[0] else jnp.broadcast_to(pred, (n,))
-        shapes = jax.eval_shape(jax.vmap(fn, in_axes=tuple(axes), axis_size=n), *ops)
-        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+        other = _broadcast(other, in_batched[1], n)
         sizes = tiers(n, levels)
 
         def block(size):
@@ -94,23 +98,23 @@ def cond(pred, fn: Callable, *operands, min_batch: int = 1, levels: int = 2):
                 def whole(_):
                     out = jax.vmap(fn, in_axes=tuple(axes), axis_size=n)(*ops)
                     return jax.tree.map(lambda o, z: jnp.where(
-                        pred.reshape((n,) + (1,) * (o.ndim - 1)), o, z), out, zeros)
+                        pred.reshape((n,) + (1,) * (o.ndim - 1)), o, z), out, other)
                 return whole
 
             def part(_):
                 idx, rows = _block_rows(pred, size)
                 sub = _gather(ops, batched, rows)
                 out = jax.vmap(fn, in_axes=tuple(axes), axis_size=size)(*sub)
-                return _scatter(zeros, idx, out)
+                return _scatter(other, idx, out)
             return part
 
         count = pred.sum()
-        branches = [lambda _: zeros] + [block(s) for s in sizes]
+        branches = [lambda _: other] + [block(s) for s in sizes]
         index = jnp.where(count == 0, 0, 1 + _tier_index(count, sizes))
         out = jax.lax.switch(index, branches, None)
         return out, jax.tree.map(lambda _: True, out)
 
-    return f(pred, *operands)
+    return f(pred, otherwise, *operands)
 
 
 def _zeros_of(fn, *ops):

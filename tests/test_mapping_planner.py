@@ -313,3 +313,41 @@ def test_closed_loop_through_door_batched():
     arrived, bumped = np.asarray(arrived), np.asarray(bumped)
     assert arrived.any(axis=1).all(), f"not arrived: {np.flatnonzero(~arrived.any(axis=1))}"
     assert bumped.sum(axis=1).max() <= 3, bumped.sum(axis=1)
+
+
+def numpy_descend(dist, blocked, agent, cfg):
+    """descend's walk on the whole map in NumPy (inf / not free beyond the edge)."""
+    n = dist.shape[0]
+    ij = np.array(agent)
+    for _ in range(int(round(cfg.lookahead / cfg.resolution))):
+        def d(a, b):
+            return dist[a, b] if 0 <= a < n and 0 <= b < n else np.inf
+
+        def free(a, b):
+            return 0 <= a < n and 0 <= b < n and not blocked[a, b]
+        vals = []
+        for k, (di, dj) in enumerate(mp._NEIGHBOURS):
+            a, b = ij[0] + di, ij[1] + dj
+            ok = free(ij[0] + di, ij[1]) and free(ij[0], ij[1] + dj)
+            c = cfg.resolution * (math.sqrt(2.0) if k >= 4 else 1.0)
+            vals.append(np.float32(d(a, b)) + np.float32(c) if ok else np.inf)
+        k = int(np.argmin(vals))
+        a, b = ij[0] + mp._NEIGHBOURS[k][0], ij[1] + mp._NEIGHBOURS[k][1]
+        if d(a, b) < d(*ij) and np.isfinite(vals[k]):
+            ij = np.array([a, b])
+    return ij
+
+
+def test_descend_matches_numpy_walk_also_at_the_map_edge():
+    rng = np.random.default_rng(5)
+    fn = jax.jit(mp.descend, static_argnums=3)
+    n = SMALL.map_size
+    for t in range(12):
+        blocked = np.array(random_blocked(rng, n))
+        goal = np.argwhere(~blocked)[rng.integers((~blocked).sum())]
+        field = dijkstra_field(blocked, goal, SMALL.resolution).astype(np.float32)
+        agent = rng.integers(0, n, 2) if t % 3 else np.array([0, rng.integers(n)])[::t % 2 * 2 - 1]
+        blocked[agent[0], agent[1]] = False
+        got = np.asarray(fn(jnp.asarray(field), jnp.asarray(blocked),
+                            jnp.asarray(agent, jnp.int32), SMALL))
+        np.testing.assert_array_equal(got, numpy_descend(field, blocked, agent, SMALL))

@@ -44,6 +44,25 @@ def test_cond_matches_lax(n, count):
     np.testing.assert_array_equal(same["y"], jax.vmap(lambda x: branch(x, w))(x)["y"])
 
 
+@pytest.mark.parametrize("n, count", [(50, 0), (50, 3), (50, 30), (50, 50), (3, 2)])
+def test_cond_otherwise_matches_lax(n, count):
+    """``otherwise`` (each row's old value, batched, or one shared value) where pred is False:
+    through the zero, block and whole-batch branches alike."""
+    rng = np.random.default_rng(100 + n + count)
+    x = jnp.asarray(rng.normal(size=(n, 6)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
+    old = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape), a.dtype),
+                       jax.vmap(lambda x: branch(x, w))(x))
+    pred = jnp.asarray(rng.permutation(np.arange(n) < count))
+    ours = jax.jit(jax.vmap(lambda p, x, o: sb.cond(p, branch, x, w, otherwise=o)))(pred, x, old)
+    ref = jax.vmap(lambda p, x, o: jax.lax.cond(p, branch, lambda x, w: o, x, w))(pred, x, old)
+    assert_same(ours, ref)
+    shared = jax.tree.map(lambda a: a[0], old)
+    ours = jax.vmap(lambda p, x: sb.cond(p, branch, x, w, otherwise=shared))(pred, x)
+    ref = jax.vmap(lambda p, x: jax.lax.cond(p, branch, lambda x, w: shared, x, w))(pred, x)
+    assert_same(ours, ref)
+
+
 def test_cond_runs_branch_only_on_selected_rows():
     """The branch sees a block of the selected rows (1/8 of the batch here), not the batch."""
     seen = []
