@@ -258,10 +258,12 @@ def warm_start(state: PlannerState, blocked, goal_ij, cfg: PlannerConfig):
     cold = jnp.any(goal_ij != state.dist_goal)
     m = jnp.min(jnp.where(blocked & ~state.dist_blocked, state.dist, jnp.inf))
     lower = jnp.minimum(state.dist, state.dist_exact)
-    nb_lower = functools.reduce(jnp.minimum, [_shift(lower, di, dj, jnp.inf)
-                                              for di, dj in _NEIGHBOURS])
     freed = ~blocked & state.dist_blocked
-    reach = jnp.min(jnp.where(freed, nb_lower, jnp.inf))
+    # min over freed cells of their neighbours' bounds, read as the neighbours of freed cells:
+    # shifting one bool map is cheaper than eight float ones
+    beside = functools.reduce(jnp.logical_or, [_shift(freed, di, dj, False)
+                                               for di, dj in _NEIGHBOURS])
+    reach = jnp.min(jnp.where(beside, lower, jnp.inf))
     warm = jnp.where((state.dist < m) & ~blocked, state.dist, jnp.inf)
     warm_e = jnp.minimum(state.dist_exact, jnp.minimum(m, reach + cfg.resolution) - 1e-3)
     fresh = jnp.full_like(state.dist, jnp.inf).at[goal_ij[0], goal_ij[1]].set(0.0)

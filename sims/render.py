@@ -64,11 +64,21 @@ class Frame:
 def visible_instances(inst, num: int):
     """(num,) bool: instance k (id k + 1) covers at least one pixel of ``inst`` (H, W) int32.
 
-    A compare-and-reduce over the pixels rather than a scatter of them (``zeros.at[inst]``):
-    on a GPU the scatter's thousands of writes to the same few slots serialise, and the two of
-    them in a loop step took a fifth of its time at 1,024 episodes (H200, 2026-12-21)."""
-    ids = jnp.arange(1, num + 1, dtype=inst.dtype)
-    return jnp.any(inst.reshape(1, -1) == ids[:, None], axis=1)
+    Each pixel sets bit (id - 1) mod 32 of word (id - 1) // 32, and a bitwise-or reduction
+    over the pixels collects them: one pass over the image per 32 instances. A scatter of
+    the pixels (``zeros.at[inst].set``) serialises its thousands of writes to the same few
+    slots on a GPU (two of them took a fifth of a loop step at 1,024 episodes, H200,
+    2026-12-21), and a compare per instance reads the image ``num`` times."""
+    b = inst.reshape(-1).astype(jnp.int32) - 1  # bit index; -1: background
+    words = []
+    for w in range(-(-num // 32)):
+        mine = (b >= 32 * w) & (b < 32 * w + 32)
+        bits = jnp.where(mine, jnp.left_shift(jnp.uint32(1), (b - 32 * w).astype(jnp.uint32)),
+                         jnp.uint32(0))
+        words.append(jax.lax.reduce(bits, jnp.uint32(0), jax.lax.bitwise_or, (0,)))
+    k = jnp.arange(num)
+    word = jnp.stack(words)[k // 32]
+    return (jnp.right_shift(word, (k % 32).astype(jnp.uint32)) & 1).astype(bool)
 
 
 def intrinsics(cam: Camera) -> np.ndarray:

@@ -185,7 +185,7 @@ def test_sector_path_equals_all_boxes_path(block, sector):
 
 def test_visible_instances_matches_numpy():
     rng = np.random.default_rng(3)
-    for num in (1, 5, 24):
+    for num in (1, 5, 24, 32, 33, 70):
         inst = rng.integers(0, num + 3, (12, 9)).astype(np.int32)  # ids past num are ignored
         inst[rng.random(inst.shape) < 0.7] = 0
         want = np.isin(np.arange(1, num + 1), inst)
