@@ -329,13 +329,16 @@ def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: 
     lower values to lengths of real paths, so every finite value stays one.
 
     Args:
-      blocked: (N, N) bool.  goal_ij, agent_ij: (2,) int32 cells.  active: () bool, False skips
-      relaxation (e.g. no goal cell).
+      blocked: (N, N) bool.  goal_ij, agent_ij: (2,) int32 cells.  active: () bool, False
+      keeps the cache as it was (no goal cell: a field to it would mean nothing).
     Returns:
       (state with the new cache, sweeps used () int32, converged () bool).
     """
     with jax.named_scope("warm_start"):
         dist, exact = warm_start(state, blocked, goal_ij, cfg)
+        # fused into warm_start's own pass over the map: no second one to keep an old cache
+        dist = jnp.where(active, dist, state.dist)
+        exact = jnp.where(active, exact, state.dist_exact)
     iters, n, w = jnp.int32(0), cfg.map_size, cfg.window
     if 0 < w < n:
         with jax.named_scope("relax_window"):
@@ -354,7 +357,8 @@ def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: 
     # A window loop that proved the agent's value leaves the map loop nothing to do: its first
     # test fails, and ``changed`` stays True (no sweep proved convergence).
     converged = ~changed
-    state = state.replace(dist=dist, dist_blocked=blocked, dist_goal=goal_ij,
+    state = state.replace(dist=dist, dist_blocked=jnp.where(active, blocked, state.dist_blocked),
+                          dist_goal=jnp.where(active, goal_ij, state.dist_goal),
                           dist_exact=jnp.where(converged, jnp.inf, exact))
     return state, iters, converged
 
@@ -440,9 +444,8 @@ def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfi
     with jax.named_scope("inflate"):
         blocked = inflate(state.obstacle, cfg).at[agent_ij[0], agent_ij[1]].set(False)
     goal_ij, goal_ok = snap_goal(blocked, goal_xy, state.origin, cfg)
-    new, iters, converged = refresh_field(state, blocked, goal_ij, agent_ij, goal_ok, cfg)
-    # Without a goal cell, keep the old cache: the field computed above is meaningless.
-    state = jax.tree.map(lambda a, b: jnp.where(goal_ok, a, b), new, state)
+    # without a goal cell the cache stays as it was
+    state, iters, converged = refresh_field(state, blocked, goal_ij, agent_ij, goal_ok, cfg)
     path_dist = jnp.where(goal_ok, state.dist[agent_ij[0], agent_ij[1]], jnp.inf)
 
     snapped = jnp.any(goal_ij != world_to_cell(goal_xy, state.origin, cfg))

@@ -351,3 +351,20 @@ def test_descend_matches_numpy_walk_also_at_the_map_edge():
         got = np.asarray(fn(jnp.asarray(field), jnp.asarray(blocked),
                             jnp.asarray(agent, jnp.int32), SMALL))
         np.testing.assert_array_equal(got, numpy_descend(field, blocked, agent, SMALL))
+
+
+def test_inactive_refresh_keeps_the_cache():
+    """No goal cell (active False): the cache comes back as it was, though the map changed."""
+    rng = np.random.default_rng(7)
+    n = SMALL.map_size
+    refresh = jax.jit(mp.refresh_field, static_argnums=5)
+    blocked = np.array(random_blocked(rng, n))
+    goal, agent = np.argwhere(~blocked)[:2]
+    args = (jnp.asarray(goal, jnp.int32), jnp.asarray(agent, jnp.int32))
+    state, _, _ = refresh(mp.init(jnp.zeros(3), SMALL), jnp.asarray(blocked), *args,
+                          jnp.bool_(True), SMALL)
+    more = blocked | (rng.random((n, n)) < 0.05)
+    after, iters, converged = refresh(state, jnp.asarray(more), *args, jnp.bool_(False), SMALL)
+    for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(a, b)
+    assert int(iters) == 0 and not bool(converged)
