@@ -50,6 +50,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from ofjax.camera import pixel_rays, to_world
+from ofjax.segments import segment_sum
 
 FEATURE_SCALE = 1000  # integer units per unit of a clustering feature
 _FAR = 2**30  # squared feature distance standing in for "no seed here" (fits int32)
@@ -308,7 +309,7 @@ def _summarise(pf: PixelFrontiers, rows, assign, active, T_wc, cfg: FrontierConf
         are dropped by the segment scatters).
     """
     k = cfg.max_clusters
-    seg = functools.partial(jax.ops.segment_sum, segment_ids=assign, num_segments=k)
+    seg = functools.partial(segment_sum, segment_ids=assign, num_segments=k)
     u = pf.u.reshape(-1)[rows]
     v = pf.v.reshape(-1)[rows]
     centre, n = cluster_centres(u, v, assign, k)

@@ -53,6 +53,7 @@ from ofjax import frontiernet as fnet
 from ofjax.camera import pixel_rays, to_world
 from ofjax.frontiers import (FEATURE_SCALE, FrontierConfig, Frontiers, cluster_centres, kmeans,
                              sort_slots)
+from ofjax.segments import segment_sum
 
 G_MIN = 1.0  # m^3: the original's minimum cluster gain
 _SMALL = 10  # clusters with fewer members take the mean gain, not the band median
@@ -232,7 +233,7 @@ def robust_gain(gain, assign, n, k: int):
     pick = functools.partial(jnp.take_along_axis, ordered, axis=1)
     median = 0.5 * (pick(jnp.clip(a, 0, m - 1)[:, None])[:, 0]
                     + pick(jnp.clip(b, 0, m - 1)[:, None])[:, 0])
-    mean = jax.ops.segment_sum(gain, assign, num_segments=k) / jnp.maximum(n, 1)
+    mean = segment_sum(gain, assign, k) / jnp.maximum(n, 1)
     return jnp.where(n < _SMALL, mean, median)
 
 
@@ -253,7 +254,7 @@ def cluster(es: EdgeSamples, size: int, cfg: LearnedFrontierConfig, g_min) -> Fr
     v = es.v.reshape(-1)[rows]
     centre, n = cluster_centres(u, v, assign, k)
     gain = robust_gain(es.gain.reshape(-1)[rows], assign, n, k)
-    summed = jax.ops.segment_sum(es.heading.reshape(-1, 2)[rows], assign, num_segments=k)
+    summed = segment_sum(es.heading.reshape(-1, 2)[rows], assign, k)
     return sort_slots(Frontiers(
         pix=jnp.stack([u[centre], v[centre]], -1).astype(jnp.float32),
         pos=es.points.reshape(-1, 3)[rows][centre],

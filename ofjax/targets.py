@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from ofjax.camera import backproject, to_world
+from ofjax.segments import segment_sum
 
 
 def mask_centroids(labels, depth, T_wc, K, max_masks: int, min_pixels: int, max_depth=5.0):
@@ -26,7 +27,7 @@ def mask_centroids(labels, depth, T_wc, K, max_masks: int, min_pixels: int, max_
     ok = (labels > 0) & (depth > 0.0) & (depth <= max_depth)
     seg = jnp.where(ok, labels - 1, max_masks).reshape(-1)  # bucket M collects the rest
     pts = to_world(backproject(depth, K), T_wc).reshape(-1, 3)
-    total = jax.ops.segment_sum(pts, seg, num_segments=max_masks + 1)[:max_masks]
+    total = segment_sum(pts, seg, max_masks + 1)[:max_masks]
     count = jax.ops.segment_sum(jnp.ones_like(seg, jnp.float32), seg,
                                 num_segments=max_masks + 1)[:max_masks]
     valid = count >= min_pixels
