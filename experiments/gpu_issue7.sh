@@ -7,7 +7,9 @@
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
 #    episode generation and compilation, in one batch; then again from the caches.
 # 3. A threshold x method sweep: side by side in one program vs one point after another.
-# 4. Where a step's time goes at 4,096 episodes (PROFILE_BATCH; experiments.bench_loop).
+# 4. Where a step's time goes (experiments.profile_loop, PROFILE_BATCH episodes, command
+#    buffers off so that every kernel keeps its HLO name): the first 50 steps, then a whole
+#    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
 set -o pipefail
@@ -51,10 +53,14 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       --grid run.method=openfrontier,nearest_frontier --out /tmp/sweep | tail -2
   fi
   if [[ $parts == *profile* ]]; then
-    echo "== where the time goes, 4,096 episodes"
-    # --verbose: each component's time as it is measured, so a call cut short still reports
-    timeout "${T5:-120}" python3 -m experiments.bench_loop --batch "${PROFILE_BATCH:-4096}" \
-      --repeats 3 --warm-chunks 1 --vlm semantic --verbose
+    echo "== where the time goes, ${PROFILE_BATCH:-4096} episodes, the first 50 steps"
+    XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout "${T5:-150}" python3 -m \
+      experiments.profile_loop --batch "${PROFILE_BATCH:-4096}" --max-steps 50 \
+      --json "$out/profile_head.json"
+    echo "== ... a whole batch, traced from chunk ${TAIL_CHUNK:-4}"
+    XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout "${T6:-240}" python3 -m \
+      experiments.profile_loop --batch "${PROFILE_BATCH:-4096}" --max-steps 500 \
+      --trace-from-chunk "${TAIL_CHUNK:-4}" --json "$out/profile_tail.json"
   fi
 } 2>&1 | grep -v -e "Failed to import" -e "exceeds the base limit" -e "rematerialization" \
   -e "bfc_allocator" | tee "$out/log.txt"

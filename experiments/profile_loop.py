@@ -1,15 +1,18 @@
 """`python -m experiments.profile_loop`: where the device time of the episode loop goes.
 
 Runs the chunk program ``ofjax run`` compiles (``experiments.batches``) on B real episodes, from
-reset until every episode is done or ``--max-steps``, once untraced (warm-up, and the wall time
-to compare with) and once under ``jax.profiler``. Every device op in the trace (a GPU kernel, a
+reset until every episode is done or ``--max-steps``: once to warm up, once untraced, chunk by
+chunk (each chunk's wall time and the episodes still running at its start: how the cost of a
+step falls, or does not, as episodes finish), and once with the chunks from
+``--trace-from-chunk`` on under ``jax.profiler`` (0: all; a later one profiles a batch's tail,
+where few episodes are left). Every device op in the trace (a GPU kernel, a
 CPU thunk) is attributed to the named scopes it was traced under (``SCOPES``: the loop's
 ``jax.named_scope`` labels, e.g. ``act/controller/relax``) through the compiled HLO's op
 metadata, and its time summed per scope chain. Time is exclusive: an op that contains others
 (a CPU while-loop thunk) counts only what its children do not.
 
 The table ranks scope chains by device time; ``% of ops`` is their share of all attributed op
-time, ``ms / step`` divides by the loop steps run (batch steps, not agent-steps). Ops without
+time, ``ms / step`` divides by the loop steps traced (batch steps, not agent-steps). Ops without
 one of the scopes are ``(loop)``: the scan's own bookkeeping, key splits, the finished-episode
 selects. On a GPU the ops of one stream run one after another, so their sum against the wall
 time tells how busy the device was; the rest is launch latency and host work. XLA executes
@@ -17,7 +20,8 @@ runs of small GPU kernels as CUDA graphs ("command buffers"), which the trace sh
 each with no HLO name ("(runtime)"); for a complete attribution profile with
 ``XLA_FLAGS=--xla_gpu_enable_command_buffer=`` (the untraced time then runs without them too).
 
-Usage: ``python -m experiments.profile_loop --batch 1024 --max-steps 200 --json out.json``.
+Usage: ``python -m experiments.profile_loop --batch 1024 --max-steps 500 --trace-from-chunk 4
+--json out.json``.
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ import jax
 import numpy as np
 
 from experiments import runner
-from experiments.batches import Batches, sim_batch
+from experiments.batches import Batches
 from experiments.bench_run import random_weights
 
 # The loop's named scopes (experiments/loop.py, policies/mapping_planner.py, sparse_batch), in
@@ -138,8 +142,35 @@ def attribute(per_op: dict[str, float], scopes: dict[str, str]) -> dict[str, flo
     return dict(out)
 
 
-def profile(cfg: runner.RunConfig, trace_dir: str) -> dict:
-    """Prepares, compiles and runs ``cfg``'s first batch twice (the second traced)."""
+def _run_chunks(program, model, tr, s, params, lcfg, max_steps: int, trace_from: int = 0,
+                trace_dir: str = ""):
+    """Steps one batch chunk by chunk to its end; the chunks from ``trace_from`` on run under
+    the profiler when ``trace_dir`` is given. Returns (state, per-chunk rows: episodes running
+    at the chunk's start, agent-steps taken in it, seconds; traced agent-steps)."""
+    rows, traced = [], 0
+    for c in range(lcfg.num_chunks):
+        t_before = np.minimum(np.asarray(s.t), max_steps)
+        active = int((~np.asarray(s.done)).sum())
+        on = bool(trace_dir) and c == trace_from
+        if on:
+            jax.profiler.start_trace(trace_dir)
+        t0 = time.perf_counter()
+        s, _ = program(model, tr, s, params)
+        s = jax.block_until_ready(s)
+        sec = time.perf_counter() - t0
+        steps = int((np.minimum(np.asarray(s.t), max_steps) - t_before).sum())
+        rows.append(dict(active=active, agent_steps=steps, seconds=sec))
+        traced += steps if trace_dir and c >= trace_from else 0
+        if bool(np.asarray(s.done).all()):
+            break
+    if trace_dir and trace_from < len(rows):
+        jax.profiler.stop_trace()
+    return s, rows, traced
+
+
+def profile(cfg: runner.RunConfig, trace_dir: str, trace_from: int = 0) -> dict:
+    """Prepares, compiles and runs ``cfg``'s first batch twice: untraced (the wall times, per
+    chunk), then with the chunks from ``trace_from`` on traced."""
     t0 = time.perf_counter()
     inp = runner.prepare(cfg)
     prepare_s = time.perf_counter() - t0
@@ -151,42 +182,46 @@ def profile(cfg: runner.RunConfig, trace_dir: str) -> dict:
     program, _ = batches.compile(model, tr, s0, params)
     compile_s = time.perf_counter() - t0
     scopes = hlo_scopes(program.as_text())
-
-    chunks = []
-
-    def episodes():
-        chunks.clear()
-        s, _ = sim_batch(program, model, tr, s0, params, lcfg, lambda s: chunks.append(0))
-        return jax.block_until_ready(s)
-
+    run = (program, model, tr, s0, params, lcfg, cfg.max_steps)
+    _run_chunks(*run)  # warm-up
+    _, chunks, _ = _run_chunks(*run)
+    if trace_from >= len(chunks):
+        raise ValueError(f"--trace-from-chunk {trace_from}: the batch ended after "
+                         f"{len(chunks)} chunks")
     t0 = time.perf_counter()
-    s = episodes()
-    wall_s = time.perf_counter() - t0
-    with jax.profiler.trace(trace_dir):
-        t0 = time.perf_counter()
-        episodes()
-        traced_s = time.perf_counter() - t0
+    _, _, traced_steps = _run_chunks(*run, trace_from=trace_from, trace_dir=trace_dir)
+    traced_s = time.perf_counter() - t0
     per_op = op_times(trace_dir)
     by_scope = attribute(per_op, scopes)
-    agent_steps = int(np.minimum(np.asarray(s.t), cfg.max_steps).sum())
     return dict(device=jax.devices()[0].device_kind, batch=cfg.batch,
                 resolution=f"{cfg.width}x{cfg.height}", frontiers=cfg.frontiers,
-                controller=cfg.controller, steps=len(chunks) * lcfg.chunk_steps,
-                agent_steps=agent_steps, prepare_s=prepare_s, compile_s=compile_s,
-                wall_s=wall_s, traced_s=traced_s, op_s=sum(per_op.values()),
+                controller=cfg.controller, chunk_steps=lcfg.chunk_steps, chunks=chunks,
+                steps=len(chunks) * lcfg.chunk_steps,
+                agent_steps=sum(c["agent_steps"] for c in chunks), prepare_s=prepare_s,
+                compile_s=compile_s, wall_s=sum(c["seconds"] for c in chunks),
+                trace_from=trace_from, traced_steps=(len(chunks) - trace_from) * lcfg.chunk_steps,
+                traced_agent_steps=traced_steps, traced_s=traced_s, op_s=sum(per_op.values()),
                 by_scope=dict(sorted(by_scope.items(), key=lambda kv: -kv[1])),
                 top_ops={k: [sec, attribute({k: sec}, scopes).popitem()[0]] for k, sec in
                          sorted(per_op.items(), key=lambda kv: -kv[1])[:25]})
 
 
 def format_report(r: dict) -> str:
-    steps = max(r["steps"], 1)
+    steps = max(r["traced_steps"], 1)
     lines = [f"{r['device']}, batch {r['batch']}, {r['resolution']}, {r['frontiers']} + "
              f"{r['controller']}: {r['steps']} loop steps, {r['agent_steps']:,} agent-steps",
              f"prepare {r['prepare_s']:.1f} s, compile {r['compile_s']:.1f} s, run "
              f"{r['wall_s']:.2f} s untraced ({r['agent_steps'] / r['wall_s']:,.0f} "
-             f"agent-steps/s), {r['traced_s']:.2f} s traced; ops {r['op_s']:.2f} s",
-             f"{'scope':44s} {'op s':>8s} {'% of ops':>8s} {'ms / step':>9s}"]
+             f"agent-steps/s)",
+             f"per chunk of {r['chunk_steps']} steps (untraced): episodes running at its start, "
+             f"agent-steps, s, ms / step:"]
+    for i, c in enumerate(r["chunks"]):
+        lines.append(f"  {i:3d} {c['active']:7d} {c['agent_steps']:9d} {c['seconds']:8.3f} "
+                     f"{1e3 * c['seconds'] / r['chunk_steps']:8.2f}")
+    lines += [f"traced from chunk {r['trace_from']}: {r['traced_steps']} loop steps, "
+              f"{r['traced_agent_steps']:,} agent-steps in {r['traced_s']:.2f} s; device ops "
+              f"{r['op_s']:.2f} s",
+              f"{'scope':44s} {'op s':>8s} {'% of ops':>8s} {'ms / step':>9s}"]
     total = max(r["op_s"], 1e-12)
     for name, sec in r["by_scope"].items():
         lines.append(f"{name:44s} {sec:8.3f} {100 * sec / total:8.1f} "
@@ -208,6 +243,8 @@ def main(argv=None) -> dict:
     p.add_argument("--json", default="", help="also write the report's numbers here")
     p.add_argument("--trace-dir", default="", help="keep the raw trace here (TensorBoard / "
                    "xprof read it); default: a temporary folder")
+    p.add_argument("--trace-from-chunk", type=int, default=0,
+                   help="trace only the chunks from this one on (the tail of a batch)")
     a = p.parse_args(argv)
     width, height = (int(v) for v in a.resolution.split("x"))
     nets = {}
@@ -220,7 +257,7 @@ def main(argv=None) -> dict:
                                height=height, split=a.split, max_steps=a.max_steps,
                                progress=False, plots=0, frontiers=a.frontiers,
                                controller=a.controller, **nets)
-        r = profile(cfg, a.trace_dir or f"{tmp}/trace")
+        r = profile(cfg, a.trace_dir or f"{tmp}/trace", a.trace_from_chunk)
     print(format_report(r), flush=True)
     if a.json:
         with open(a.json, "w") as f:

@@ -72,10 +72,42 @@ def test_trace_of_named_scopes(tmp_path):
 
 def test_report_formats():
     r = dict(device="cpu", batch=2, resolution="64x48", frontiers="geometric", controller="map",
-             steps=10, agent_steps=20, prepare_s=1.0, compile_s=2.0, wall_s=0.5, traced_s=0.6,
+             chunk_steps=5, chunks=[dict(active=2, agent_steps=10, seconds=0.25)] * 2,
+             steps=10, agent_steps=20, prepare_s=1.0, compile_s=2.0, wall_s=0.5, trace_from=1,
+             traced_steps=5, traced_agent_steps=10, traced_s=0.3,
              op_s=0.4, by_scope={"act/controller/relax": 0.3, "(loop)": 0.1},
              top_ops={"fusion.1": [0.3, "act/controller/relax"]})
     text = pl.format_report(r)
     assert "act/controller/relax" in text and "40 agent-steps/s" in text
     with pytest.raises(SystemExit):
         pl.main(["--frontiers", "nonsense"])
+
+
+def test_run_chunks_bookkeeping(tmp_path):
+    """Per-chunk running episodes and agent-steps, the step limit, the stop once all are done,
+    and the trace over the later chunks only, on a stand-in chunk program."""
+    import dataclasses as dc
+
+    import numpy as np
+    from flax import struct
+
+    @struct.dataclass
+    class S:
+        t: jax.Array
+        done: jax.Array
+
+    lcfg = dc.make_dataclass("L", [("num_chunks", int), ("chunk_steps", int)])(5, 10)
+    length = np.array([7, 25, 40])  # episode lengths in steps; the limit is 30
+
+    def program(model, tr, s, params):
+        t = jnp.minimum(s.t + 10, jnp.asarray(length))
+        return S(t=t, done=(t >= jnp.asarray(length)) | (t >= 30)), None
+
+    s0 = S(t=jnp.zeros(3, jnp.int32), done=jnp.zeros(3, bool))
+    s, rows, traced = pl._run_chunks(program, None, None, s0, None, lcfg, 30, trace_from=1,
+                                     trace_dir=str(tmp_path))
+    assert [r["active"] for r in rows] == [3, 2, 2]
+    # 7 + 10 + 10; 10 + 10; 5 (the 25-step episode) + 10 (the limit)
+    assert [r["agent_steps"] for r in rows] == [27, 20, 15]
+    assert traced == 35 and bool(np.asarray(s.done).all())
+    assert list(tmp_path.rglob("*.xplane.pb"))
