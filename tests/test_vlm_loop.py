@@ -45,8 +45,12 @@ def test_lockstep_runs_agree_and_replay_from_the_cache(tmp_path, capsys):
 
 
 def test_overlapped_mode_merges_late_answers_with_history(tmp_path):
+    # An episode asks again only once its last answer is in, and how many steps an answer takes
+    # depends on the loop's speed: 48 steps (8 keyframes) leave room for three queries, so for
+    # a history of two, even where an answer takes up to two keyframe intervals.
+    run = RUN[:RUN.index("--max-steps") + 1] + ["48"] + RUN[RUN.index("--max-steps") + 2:]
     with ChatServer(latency=0.15) as server:
-        args = RUN + ["--vlm", "openai", "--vlm-url", server.url, "--vlm-model", "sim-vlm",
+        args = run + ["--vlm", "openai", "--vlm-url", server.url, "--vlm-model", "sim-vlm",
                       "--vlm-mode", "overlapped", "--vlm-cache", "", "--out", str(tmp_path),
                       "--prompt-set", "paper_history", "--vlm-history", "2"]
         assert cli.main(args) == 0
