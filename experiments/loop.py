@@ -122,6 +122,8 @@ class EpisodeState:
       metrics: habitat metric accumulators.
       paper_success: () bool STOP within 1 m of a visible goal instance (paper's variant).
       collisions: () int32 blocked forward steps.
+      sweeps: () int32 the map controller's relaxation sweeps so far (its cost; 0 for the
+        pointnav controller).
       key: PRNG key of the episode's simulated-backend noise.
     """
 
@@ -135,6 +137,7 @@ class EpisodeState:
     metrics: nav_metrics.NavMetrics
     paper_success: jax.Array
     collisions: jax.Array
+    sweeps: jax.Array
     key: jax.Array
 
 
@@ -148,7 +151,7 @@ def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState
               else planner.init(start_pose, cfg.planner)),
         arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
         metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
-        collisions=jnp.int32(0), key=key)
+        collisions=jnp.int32(0), sweeps=jnp.int32(0), key=key)
 
 
 @struct.dataclass
@@ -255,7 +258,8 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,
         arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
         paper_success=jnp.asarray(paper, bool),
-        collisions=s.collisions + blocked.astype(jnp.int32), key=key)
+        collisions=s.collisions + blocked.astype(jnp.int32),
+        sweeps=s.sweeps + info.get("iters", jnp.int32(0)), key=key)
     return new
 
 
@@ -320,5 +324,6 @@ def finalize(s: EpisodeState, cfg: LoopConfig) -> dict:
     out.update(
         paper_success=s.paper_success.astype(jnp.float32), called_stop=s.metrics.called_stop,
         has_target=m.has_target, failure=m.failure, collisions=s.collisions,
+        planner_sweeps=s.sweeps,
         vlm_queries=s.agent.som_queries + m.vlm_presence_queries)
     return out

@@ -58,6 +58,9 @@ def summarize(records: list[dict], wall_seconds: float, agent_steps: int, device
                          for c, rows in sorted(by_cat.items())},
         "failure_modes": {m: modes.get(m, 0) for m in FAILURE_MODES},
         "vlm_queries": int(sum(r["vlm_queries"] for r in records)),
+        # the map controller's cost: its distance-field sweeps per agent step
+        "planner_sweeps_per_step": (sum(r.get("planner_sweeps", 0) for r in records)
+                                    / max(sum(r["num_steps"] for r in records), 1)),
         "wall_seconds": wall_seconds,
         "agent_steps": agent_steps,
         "agent_steps_per_second": agent_steps / wall_seconds if wall_seconds > 0 else 0.0,

@@ -447,6 +447,7 @@ def records(fin, trajs, meta) -> list[dict]:
             path_length=float(fin["path_length"][i]), num_steps=steps,
             paper_success=int(fin["paper_success"][i] > 0.5),
             collisions=int(fin["collisions"][i]), vlm_queries=int(fin["vlm_queries"][i]),
+            planner_sweeps=int(fin["planner_sweeps"][i]),
             failure_mode=report.failure_mode(
                 success, bool(fin["called_stop"][i]), bool(fin["has_target"][i]),
                 int(fin["failure"][i]) == FAILURE_CODE_NO_FRONTIERS, poses)))

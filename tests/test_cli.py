@@ -39,7 +39,7 @@ FAILURE_MODES = {"success", "max_steps", "false_positive", "stuck", "no_frontier
 ROW_TYPES = {"episode_id": str, "scene_id": str, "object_category": str, "success": int,
              "spl": float, "soft_spl": float, "distance_to_goal": float,
              "geodesic_distance": float, "path_length": float, "num_steps": int,
-             "failure_mode": str, "vlm_queries": int}
+             "failure_mode": str, "vlm_queries": int, "planner_sweeps": int}
 SUMMARY_KEYS = {"success_rate", "spl", "soft_spl", "distance_to_goal", "per_category",
                 "failure_modes", "episodes", "wall_seconds", "agent_steps_per_second", "device"}
 FORWARD_STEP = 0.25  # m, MOVE_FORWARD (docs/DESIGN.md)
@@ -393,6 +393,8 @@ def test_results_rows(run_out):
             assert math.isfinite(r[key]) and r[key] >= 0.0, (key, r[key])
         assert r["geodesic_distance"] > 0.0
         assert 0 < r["num_steps"] <= RUN_MAX_STEPS and r["vlm_queries"] >= 0
+        # the map controller relaxes at least its first field; at most max_iters per step
+        assert 0 < r["planner_sweeps"] <= 48 * r["num_steps"]
         assert r["path_length"] <= FORWARD_STEP * r["num_steps"] + 1e-4
         # habitat's definitions
         d0, p, dtg = r["geodesic_distance"], r["path_length"], r["distance_to_goal"]
@@ -410,6 +412,8 @@ def test_summary_agrees_with_rows(run_out):
         return float(np.mean([r[key] for r in rs]))
 
     assert s["success_rate"] == pytest.approx(mean("success", rows), abs=1e-9)
+    assert s["planner_sweeps_per_step"] == pytest.approx(
+        sum(r["planner_sweeps"] for r in rows) / sum(r["num_steps"] for r in rows))
     for key in ("spl", "soft_spl", "distance_to_goal"):
         assert s[key] == pytest.approx(mean(key, rows), abs=1e-6), key
     by_cat = collections.defaultdict(list)
