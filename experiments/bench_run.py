@@ -62,19 +62,28 @@ def dense(lcfg: loop.LoopConfig) -> loop.LoopConfig:
         lcfg.planner, sparse_min_batch=never))
 
 
-def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) -> dict:
-    """Times full batches of ``cfg.episodes`` episodes; returns one table row. ``reference``:
-    the dense loop (``dense``)."""
+def first_batch(cfg: runner.RunConfig, reference: bool = False):
+    """``cfg``'s first batch of ``cfg.batch`` episodes as ``ofjax run`` builds and compiles it:
+    (program, (model, truth, state, params), loop config, prepare s, compile s).
+    ``reference``: the dense loop (``dense``)."""
+    t0 = time.perf_counter()
     inp = runner.prepare(cfg)
+    prepare_s = time.perf_counter() - t0
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
     if reference:
         lcfg = dense(lcfg)
-    batches = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.episodes,
+    batches = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
                       runner.network_weights(cfg))
     _, model, tr, s0, params = batches.inputs(0)
     t0 = time.perf_counter()
     program, _ = batches.compile(model, tr, s0, params)
-    compile_s = time.perf_counter() - t0
+    return program, (model, tr, s0, params), lcfg, prepare_s, time.perf_counter() - t0
+
+
+def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) -> dict:
+    """Times full batches of ``cfg.batch`` episodes; returns one table row. ``reference``:
+    the dense loop (``dense``)."""
+    program, (model, tr, s0, params), lcfg, _, compile_s = first_batch(cfg, reference)
 
     def episodes():
         s, _ = sim_batch(program, model, tr, s0, params, lcfg, lambda s: None)

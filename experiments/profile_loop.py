@@ -37,8 +37,7 @@ import jax
 import numpy as np
 
 from experiments import runner
-from experiments.batches import Batches
-from experiments.bench_run import random_weights
+from experiments.bench_run import first_batch, random_weights
 
 # The loop's named scopes (experiments/loop.py, policies/mapping_planner.py, sparse_batch), in
 # no particular order: an op's label is the chain of these found in its op_name path.
@@ -169,20 +168,11 @@ def _run_chunks(program, model, tr, s, params, lcfg, max_steps: int, trace_from:
 
 
 def profile(cfg: runner.RunConfig, trace_dir: str, trace_from: int = 0) -> dict:
-    """Prepares, compiles and runs ``cfg``'s first batch twice: untraced (the wall times, per
-    chunk), then with the chunks from ``trace_from`` on traced."""
-    t0 = time.perf_counter()
-    inp = runner.prepare(cfg)
-    prepare_s = time.perf_counter() - t0
-    lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
-    batches = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
-                      runner.network_weights(cfg))
-    _, model, tr, s0, params = batches.inputs(0)
-    t0 = time.perf_counter()
-    program, _ = batches.compile(model, tr, s0, params)
-    compile_s = time.perf_counter() - t0
+    """Prepares and compiles ``cfg``'s first batch and runs it three times: to warm up,
+    untraced (the wall times, per chunk), and with the chunks from ``trace_from`` on traced."""
+    program, args, lcfg, prepare_s, compile_s = first_batch(cfg)
     scopes = hlo_scopes(program.as_text())
-    run = (program, model, tr, s0, params, lcfg, cfg.max_steps)
+    run = (program, *args, lcfg, cfg.max_steps)
     _run_chunks(*run)  # warm-up
     _, chunks, _ = _run_chunks(*run)
     if trace_from >= len(chunks):
