@@ -10,6 +10,8 @@
 # 4. Where a step's time goes (experiments.profile_loop, PROFILE_BATCH episodes, command
 #    buffers off so that every kernel keeps its HLO name): the first 50 steps, then a whole
 #    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
+# BASELINE=DIR (an export of an earlier commit's packages) times section 1's geometric + map
+# batches with that tree too, side by side in the same call.
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
 set -o pipefail
@@ -26,9 +28,12 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     [ -n "$REF_SIZES" ] && timeout "${T0:-240}" python3 -m experiments.bench_run \
       --setups geometric+map --batch-sizes "$REF_SIZES" --repeats "${REPEATS:-3}" \
       --max-steps "${MAX_STEPS:-500}" --reference
-    timeout "${T1:-150}" python3 -m experiments.bench_run --setups geometric+map \
-      --batch-sizes "${SIZES1-256,1024,4096}" --repeats "${REPEATS:-3}" \
-      --max-steps "${MAX_STEPS:-500}"
+    bench1="python3 -m experiments.bench_run --setups geometric+map --batch-sizes
+      ${SIZES1-256,1024,4096} --repeats ${REPEATS:-3} --max-steps ${MAX_STEPS:-500}"
+    [ -n "$BASELINE" ] && echo "-- $BASELINE" && (cd "$BASELINE" &&
+      PYTHONPATH=/tmp/site:$PWD timeout "${T1:-150}" $bench1)
+    echo "-- this tree"
+    timeout "${T1:-150}" $bench1
     echo "== end to end: learned + pointnav (random weights)"
     timeout "${T2:-150}" python3 -m experiments.bench_run --setups learned+pointnav \
       --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
@@ -43,7 +48,16 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       rm -rf /tmp/eval2000
       time timeout "${T3:-120}" $ofjax run --episodes benchmark --batch 2000 --vlm semantic \
         --no-progress --plots 0 --out /tmp/eval2000 | tail -3
+      cp /tmp/eval2000/results.jsonl "/tmp/eval2000_$pass.jsonl"
+      cp /tmp/eval2000/summary.json "$out/eval2000_${pass}_summary.json"
     done
+    # deterministic per seed: the two runs' rows, field by field
+    python3 - <<'PY'
+import json
+a, b = ([json.loads(l) for l in open(f"/tmp/eval2000_{p}.jsonl")] for p in ("first", "second"))
+d = [x["episode_id"] for x, y in zip(a, b) if x != y]
+print(f"rows that differ between the two runs: {len(d)} of {len(a)}", d[:5])
+PY
   fi
   if [[ $parts == *sweep* ]]; then
     echo "== sweep: 3 tau_merge x 3 T_stall x 2 methods, ${SWEEP_EPISODES:-256} episodes"

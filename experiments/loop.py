@@ -79,6 +79,11 @@ class LoopConfig:
         episodes only and skip finished episodes (``sparse_batch.cond``); smaller batches
         compute every step of every episode and keep what is needed (the same results from a
         smaller program; beyond any batch: the benchmarks' reference path).
+      sparse_levels, sparse_ratio: the block sizes those sparse steps choose from (the batch,
+        1/ratio of it, ...: ``sparse_batch.tiers``). Episodes end over hundreds of steps with
+        ~10% running to the step limit; halving blocks keep a step's cost within 2x of its
+        running episodes' down to 1/4 of the batch (1/8 blocks: up to 8x), at one more copy of
+        a step in the compiled program per level.
     """
 
     camera: Camera = Camera()
@@ -93,6 +98,8 @@ class LoopConfig:
     grid_res: float = 0.1
     chunk_steps: int = 50
     sparse_min_batch: int = 32
+    sparse_levels: int = 3
+    sparse_ratio: int = 2
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -172,12 +179,16 @@ class Observation:
     presence_wanted: jax.Array
 
 
+def _sparse(cfg: LoopConfig) -> dict:
+    return dict(min_batch=cfg.sparse_min_batch, levels=cfg.sparse_levels, ratio=cfg.sparse_ratio)
+
+
 def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
             cfg: LoopConfig) -> Observation:
     """Render, detect on keyframes, and decide which questions this step asks. A finished
     episode observes nothing (all zeros: no keyframe, no question)."""
     return sparse_batch.cond(~s.done, functools.partial(_observe, cfg=cfg), truth, s, params,
-                             min_batch=cfg.sparse_min_batch)
+                             **_sparse(cfg))
 
 
 def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
@@ -194,9 +205,12 @@ def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
 
     def detect(rgb, depth, T_wc, K, agent, mp, net):
         return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
+    # About 1/keyframe_interval (1/6) of the running episodes are on a keyframe: blocks of 1/4
+    # of the batch hold them, and two sizes keep FrontierNet's copies in the program few.
     with jax.named_scope("detect"):
         fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
-                               params.frontiers, min_batch=cfg.sparse_min_batch)
+                               params.frontiers, min_batch=cfg.sparse_min_batch, levels=2,
+                               ratio=4)
     wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
@@ -217,7 +231,7 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
     # Under vmap the finished episodes of a batch (most of them, late in a batch) do no work.
     return sparse_batch.cond(~s.done, functools.partial(_act, cfg=cfg), model, truth, s, obs,
                              proposals, probs, merge, labels, presence, key, params,
-                             otherwise=s, min_batch=cfg.sparse_min_batch)
+                             otherwise=s, **_sparse(cfg))
 
 
 def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,

@@ -58,6 +58,12 @@ class PlannerConfig:
     # (sparse_batch.while_loop); smaller batches sweep every episode until the slowest is done
     # (a smaller program; beyond any batch: the benchmarks' reference path).
     sparse_min_batch: int = 32
+    # ... gathered into the smallest of the blocks batch, 1/2, ..., 1/2^(levels - 1) of it
+    # (sparse_batch.tiers): most episodes stop after a few sweeps, a few need the whole
+    # budget, so the episodes still sweeping fall through every size; halving blocks hold at
+    # most twice them (1/8 steps: up to 8x), and a sweep is small code to repeat per level.
+    sparse_levels: int = 6
+    sparse_ratio: int = 2
     # W: cells per side of the window around the goal cell that is relaxed first; the whole map
     # is swept only where that does not prove the agent's value (``refresh_field``). 0: off.
     window: int = 128
@@ -309,7 +315,8 @@ def _relax_loop(dist, exact, iters, free, agent_ij, agent_in, active, cap,
     # pays its slowest episode's sweeps (a new goal: up to max_iters) in every episode.
     return sparse_batch.while_loop(cond, body, (dist, exact, iters, jnp.bool_(True)),
                                    (free, agent_ij, agent_in, active, cap),
-                                   min_batch=cfg.sparse_min_batch)
+                                   min_batch=cfg.sparse_min_batch, levels=cfg.sparse_levels,
+                                   ratio=cfg.sparse_ratio)
 
 
 def refresh_field(state: PlannerState, blocked, goal_ij, agent_ij, active, cfg: PlannerConfig):

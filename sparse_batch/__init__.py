@@ -24,11 +24,14 @@ import jax
 import jax.numpy as jnp
 
 
-def tiers(n: int, levels: int = 3) -> tuple[int, ...]:
-    """Block sizes for a batch of ``n``: the whole batch, then 1/8, 1/64, ... of it (``levels``
-    sizes at most, distinct, at least one row), largest first. Each is one more copy of the
-    per-example function in the compiled program."""
-    return tuple(sorted({-(-n // 8 ** k) for k in range(levels)}, reverse=True))
+def tiers(n: int, levels: int = 3, ratio: int = 8) -> tuple[int, ...]:
+    """Block sizes for a batch of ``n``: the whole batch, then 1/ratio, 1/ratio^2, ... of it
+    (``levels`` sizes at most, distinct, at least one row), largest first. Each is one more copy
+    of the per-example function in the compiled program; a block holds at most ``ratio`` times
+    the rows that need work (down to the smallest block)."""
+    if ratio < 2:
+        raise ValueError(f"ratio must be >= 2, got {ratio}")
+    return tuple(sorted({-(-n // ratio ** k) for k in range(levels)}, reverse=True))
 
 
 def _tier_index(count, sizes):
@@ -60,13 +63,14 @@ def _broadcast(tree, batched, n):
                         tree, batched)
 
 
-def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, levels: int = 2):
+def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, levels: int = 2,
+         ratio: int = 8):
     """``fn(*operands)`` where ``pred``, else ``otherwise``.
 
     ``otherwise``: a pytree of ``fn``'s output structure, shapes and dtypes (an example's old
     state, say); None means zeros. For one example this is ``lax.cond(pred, fn, lambda *_:
     otherwise, *operands)``. Under vmap, ``fn`` runs on the examples whose ``pred`` is set only
-    (none: it does not run at all), in the smallest block of ``tiers(n, levels)`` rows that
+    (none: it does not run at all), in the smallest block of ``tiers(n, levels, ratio)`` rows that
     holds them, whose results are scattered into ``otherwise`` (no second pass to keep the
     other examples' values). A batch of fewer than ``min_batch`` is the plain ``lax.cond``
     under vmap (``fn`` on every example): a smaller program to compile where little is saved,
@@ -91,7 +95,7 @@ def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, leve
             return out, jax.tree.map(lambda _: True, out)
         pred = pred if in_batched[0] else jnp.broadcast_to(pred, (n,))
         other = _broadcast(other, in_batched[1], n)
-        sizes = tiers(n, levels)
+        sizes = tiers(n, levels, ratio)
 
         def block(size):
             if size == n:
@@ -122,12 +126,12 @@ def _zeros_of(fn, *ops):
 
 
 def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
-               min_batch: int = 1, levels: int = 3):
+               min_batch: int = 1, levels: int = 3, ratio: int = 8):
     """``lax.while_loop(lambda v: cond_fun(consts, v), lambda v: body_fun(consts, v), init_val)``.
 
     ``consts``: per-example (or shared) inputs the loop reads but does not change. Under vmap
     each iteration steps only the examples still running, gathered into the smallest block of
-    ``tiers(n, levels)`` that holds them; the loop ends when the last example stops. A batch
+    ``tiers(n, levels, ratio)`` that holds them; the loop ends when the last example stops. A batch
     of fewer than ``min_batch`` runs the plain ``lax.while_loop`` under vmap (every example
     until the last stops), as in ``cond``.
     """
@@ -147,7 +151,7 @@ def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
             return out, jax.tree.map(lambda _: True, out)
         vcond = jax.vmap(cond_fun, in_axes=(c_axes, 0))
         vbody = jax.vmap(body_fun, in_axes=(c_axes, 0))
-        sizes = tiers(n, levels)
+        sizes = tiers(n, levels, ratio)
 
         def block(size):
             if size == n:

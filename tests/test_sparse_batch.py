@@ -29,12 +29,16 @@ def lax_cond(pred, x, w):
 
 @pytest.mark.parametrize("n, count", [(50, 0), (50, 1), (50, 5), (50, 7), (50, 30), (50, 50),
                                       (1, 1), (3, 2)])
-def test_cond_matches_lax(n, count):
+@pytest.mark.parametrize("levels, ratio", [(2, 8), (3, 2)])
+def test_cond_matches_lax(n, count, levels, ratio):
+    """Every count hits one of the blocks (50, 7 with ratio 8; 50, 25, 13 with ratio 2), none
+    or the whole batch."""
     rng = np.random.default_rng(n + count)
     x = jnp.asarray(rng.normal(size=(n, 6)), jnp.float32)
     w = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
     pred = jnp.asarray(rng.permutation(np.arange(n) < count))
-    ours = jax.jit(jax.vmap(lambda p, x: sb.cond(p, branch, x, w)))(pred, x)
+    ours = jax.jit(jax.vmap(lambda p, x: sb.cond(p, branch, x, w, levels=levels, ratio=ratio)))(
+        pred, x)
     ref = jax.jit(jax.vmap(lambda p, x: lax_cond(p, x, w)))(pred, x)
     assert_same(ours, ref)
     # one example, and an unbatched predicate
@@ -151,6 +155,10 @@ def test_tiers():
     assert sb.tiers(4096, 2) == (4096, 512)
     assert sb.tiers(16) == (16, 2, 1)
     assert sb.tiers(1) == (1,)
+    assert sb.tiers(4096, 3, 2) == (4096, 2048, 1024)
+    assert sb.tiers(50, 3, 2) == (50, 25, 13)
+    with pytest.raises(ValueError, match="ratio"):
+        sb.tiers(8, 2, 1)
 
 
 def test_min_batch_reference_path():
