@@ -13,7 +13,7 @@
 #     ResNet-34's ~100 MB take a second call on the warm machine, T=0 WEIGHTS=1 PIECES="ae af
 #     ag" (the pieces stay in RUN until the next training stage).
 #   EVAL=1: score the current weights on EVAL_HOUSES held-out houses (EVAL_KEYFRAMES keyframes)
-#     without training.
+#     without training, unless the training stage has (it does once ITERATIONS are done).
 #   COMPARE=N: ofjax run on the same N ObjectNav episodes with the geometric and with the
 #     learned frontier detector (RUN's weights), semantic simulated VLM; both summaries and
 #     per-episode rows land in $OUT.
@@ -46,7 +46,8 @@ if [ -n "$WEIGHTS" ]; then
   ls "$run"/weights.tgz.*
   for p in ${PIECES:-aa ab ac ad}; do cp "$run/weights.tgz.$p" "$out/"; done
 fi
-if [ -n "$EVAL" ]; then
+# (a training stage that reached ITERATIONS has scored the held-out houses already)
+if [ -n "$EVAL" ] && ! grep -q '"eval/precision"' "$run/summary.json" 2>/dev/null; then
   # --iterations = the iterations done: no training, straight to the held-out evaluation
   done_its=$(tail -1 "$run/log.jsonl" | python3 -c "import json,sys; print(json.load(sys.stdin)['iteration'])")
   timeout "${TE:-300}" $ofjax frontiernet train --out "$run" --no-progress $net $data \
@@ -56,7 +57,7 @@ fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
 if [ -n "$DETECT" ]; then
   echo "== detection frames/s"
-  timeout "${TD:-200}" python3 -m experiments.bench_frontiers --batch-sizes 256,1024 \
+  timeout "${TD:-200}" python3 -m experiments.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
     --resolution "${RESOLUTION:-160x120}" --encoders "${ENCODER:-resnet34}" \
     --input-size "${INPUT:-320}" 2>&1 | quiet | tee "$out/detect.txt"
 fi

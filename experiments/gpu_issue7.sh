@@ -34,10 +34,12 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       PYTHONPATH=/tmp/site:$PWD timeout "${T1:-150}" $bench1)
     echo "-- this tree"
     timeout "${T1:-150}" $bench1
-    echo "== end to end: learned + pointnav (random weights)"
-    timeout "${T2:-150}" python3 -m experiments.bench_run --setups learned+pointnav \
-      --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
-      --max-steps "${MAX_STEPS:-500}"
+    if [ -n "${SIZES2-256,1024,4096}" ]; then  # SIZES2= (empty) skips this setup
+      echo "== end to end: learned + pointnav (random weights)"
+      timeout "${T2:-150}" python3 -m experiments.bench_run --setups learned+pointnav \
+        --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
+        --max-steps "${MAX_STEPS:-500}"
+    fi
   fi
   if [[ $parts == *eval* ]]; then
     # twice: the first run generates the episodes and compiles; the second reads both from the
