@@ -79,11 +79,12 @@ class LoopConfig:
         episodes only and skip finished episodes (``sparse_batch.cond``); smaller batches
         compute every step of every episode and keep what is needed (the same results from a
         smaller program; beyond any batch: the benchmarks' reference path).
-      sparse_levels, sparse_ratio: the block sizes those sparse steps choose from (the batch,
-        1/ratio of it, ...: ``sparse_batch.tiers``). Episodes end over hundreds of steps with
-        ~10% running to the step limit; halving blocks keep a step's cost within 2x of its
-        running episodes' down to 1/4 of the batch (1/8 blocks: up to 8x), at one more copy of
-        a step in the compiled program per level.
+      sparse_levels, sparse_ratio: the block sizes the skipping of finished episodes chooses
+        from (the batch, 1/ratio of it, ...: ``sparse_batch.tiers``; keyframe detection has
+        its own, in ``_observe``). Episodes end over hundreds of steps with ~10% running to
+        the step limit; halving blocks keep a step's cost within 2x of its running episodes'
+        down to 1/4 of the batch (blocks of 1/8: up to 8x), at one more copy of a step in the
+        compiled program per level (BENCHMARKS.md, 2026-12-22).
     """
 
     camera: Camera = Camera()

@@ -61,7 +61,7 @@ class PlannerConfig:
     # ... gathered into the smallest of the blocks batch, 1/2, ..., 1/2^(levels - 1) of it
     # (sparse_batch.tiers): most episodes stop after a few sweeps, a few need the whole
     # budget, so the episodes still sweeping fall through every size; halving blocks hold at
-    # most twice them (1/8 steps: up to 8x), and a sweep is small code to repeat per level.
+    # most twice them (blocks of 1/8: up to 8x), and a sweep is small code to repeat per level.
     sparse_levels: int = 6
     sparse_ratio: int = 2
     # W: cells per side of the window around the goal cell that is relaxed first; the whole map

@@ -105,9 +105,10 @@ def collatz_body(limit, v):
     return jnp.where(x % 2 == 0, x // 2, 3 * x + 1), steps + 1
 
 
-@pytest.mark.parametrize("n", [1, 7, 200])
-def test_while_loop_matches_lax(n):
-    """Per-example trip counts from 0 to ~120, a per-example and a shared constant."""
+@pytest.mark.parametrize("n, levels, ratio", [(1, 3, 8), (7, 3, 8), (200, 3, 8), (200, 6, 2)])
+def test_while_loop_matches_lax(n, levels, ratio):
+    """Per-example trip counts from 0 to ~120, a per-example and a shared constant; blocks of
+    1/8 and 1/64 or of six halvings (the planner's)."""
     rng = np.random.default_rng(n)
     x0 = jnp.asarray(rng.integers(1, 500, n), jnp.int32)
     x0 = x0.at[0].set(1)  # an example that never runs
@@ -118,8 +119,9 @@ def test_while_loop_matches_lax(n):
                                   lambda v: collatz_body(limit, v), (x, jnp.int32(0)))
 
     ref = jax.vmap(ref_one)(limits, x0)
-    ours = jax.jit(jax.vmap(lambda lim, x: sb.while_loop(collatz_cond, collatz_body,
-                                                         (x, jnp.int32(0)), lim)))(limits, x0)
+    ours = jax.jit(jax.vmap(lambda lim, x: sb.while_loop(
+        collatz_cond, collatz_body, (x, jnp.int32(0)), lim, levels=levels, ratio=ratio)))(
+        limits, x0)
     for a, b in zip(ours, ref):
         np.testing.assert_array_equal(a, b)
     shared = jax.vmap(lambda x: sb.while_loop(collatz_cond, collatz_body, (x, jnp.int32(0)),
