@@ -27,16 +27,17 @@ def lax_cond(pred, x, w):
     return jax.lax.cond(pred, branch, lambda x, w: zeros, x, w)
 
 
-@pytest.mark.parametrize("n, count", [(50, 0), (50, 1), (50, 5), (50, 7), (50, 30), (50, 50),
-                                      (1, 1), (3, 2)])
+@pytest.mark.parametrize("n, count", [(50, 0), (50, 1), (50, 5), (50, 7), (50, 20), (50, 30),
+                                      (50, 50), (1, 1), (3, 2)])
 @pytest.mark.parametrize("levels, ratio", [(2, 8), (3, 2)])
 def test_cond_matches_lax(n, count, levels, ratio):
-    """Every count hits one of the blocks (50, 7 with ratio 8; 50, 25, 13 with ratio 2), none
-    or the whole batch."""
+    """Counts that land in every block size (7 and 50 with ratio 8; 13, 25 and 50 with
+    ratio 2) and in none (0)."""
     rng = np.random.default_rng(n + count)
     x = jnp.asarray(rng.normal(size=(n, 6)), jnp.float32)
     w = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
     pred = jnp.asarray(rng.permutation(np.arange(n) < count))
+    assert sb.tiers(50, levels, ratio) == ((50, 7) if ratio == 8 else (50, 25, 13))
     ours = jax.jit(jax.vmap(lambda p, x: sb.cond(p, branch, x, w, levels=levels, ratio=ratio)))(
         pred, x)
     ref = jax.jit(jax.vmap(lambda p, x: lax_cond(p, x, w)))(pred, x)
