@@ -46,13 +46,16 @@ def program_memory(compiled, slots: int) -> dict | None:
     return plan
 
 
-def sim_batch(programs, model, tr, s, params, lcfg, on_chunk):
-    """Runs one batch in compiled chunks of steps; returns (state, poses (B, T + 1, 3))."""
+def sim_batch(programs, model, tr, s, params, lcfg, on_chunk=None):
+    """Runs one batch in compiled chunks of steps; returns (state, poses (B, T + 1, 3)).
+    ``on_chunk(state, poses)`` after each chunk: ``poses`` the list of host (B, k, 3) pieces so
+    far (the start pose, then each chunk's)."""
     poses = [np.asarray(s.pose)[:, None]]
     for _ in range(lcfg.num_chunks):
         s, p = programs(model, tr, s, params)
         poses.append(np.asarray(p))
-        on_chunk(s)
+        if on_chunk is not None:
+            on_chunk(s, poses)
         if bool(np.asarray(s.done).all()):
             break
     return s, np.concatenate(poses, 1)

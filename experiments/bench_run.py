@@ -86,7 +86,7 @@ def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) ->
     program, (model, tr, s0, params), lcfg, _, compile_s = first_batch(cfg, reference)
 
     def episodes():
-        s, _ = sim_batch(program, model, tr, s0, params, lcfg, lambda s: None)
+        s, _ = sim_batch(program, model, tr, s0, params, lcfg)
         return jax.block_until_ready(s)
 
     s = episodes()  # warm-up

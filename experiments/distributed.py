@@ -13,7 +13,7 @@ process 0's HOST:PORT. The scheme is the simplest that gives the single-process 
    file ``results.p<I>.jsonl`` and its batch timings to ``timing.p<I>.json``. Each process
    writes the trajectory pictures of its own batches (distinct files).
 4. All meet at a second barrier; process 0 merges the part files into results.jsonl in episode
-   order (batch b's rows are the next rows of part b % N), deletes them and writes
+   order (each row names its episode ``index``), deletes them and writes
    summary.json from the whole results.jsonl, as a single-process run does. results.jsonl is
    byte for byte the single-process run's; summary.json differs in timing fields and
    ``environment`` only.
@@ -23,9 +23,10 @@ barriers are ``jax.experimental.multihost_utils.sync_global_devices``, a tiny al
 CPU, jax 0.10.2 does cross-process collectives through gloo by default (set here explicitly).
 ``--resume`` continues a killed multi-process run when started with the same N (config.json
 records N; another N is refused as another config). If results.jsonl is there, the merge was
-done and nothing is rerun. Otherwise each process cuts its part file back to its whole batches
-(a torn last line or an unfinished batch goes; the same seed gives the same rows again) and
-runs the rest of its share; the merge then gives the uninterrupted run's results.jsonl.
+done and nothing is rerun. Otherwise each process cuts a torn last line off its part file and
+runs the rest of its share: a batch with rows still missing runs whole again (the same seed
+gives the same rows) and only the missing rows are appended; the merge then gives the
+uninterrupted run's results.jsonl.
 It runs the simulated VLMs inside the compiled loop only (an external VLM is refused).
 """
 from __future__ import annotations
@@ -33,6 +34,8 @@ from __future__ import annotations
 import json
 import os
 import re
+
+from experiments import report
 
 PART_NAME = "results.p{}.jsonl"
 TIMING_NAME = "timing.p{}.json"
@@ -99,13 +102,13 @@ def part_path(out: str, index: int) -> str:
 
 
 def write_timing(out: str, index: int, timing: list, compile_s: float, memory,
-                 skipped: int = 0) -> None:
+                 skipped: int = 0, resumed: int = 0) -> None:
     """This process's batch timings (``skipped``: its first batches, done by an earlier run
-    that was killed, which have no timing row here)."""
+    that was killed, which have no timing row here; ``resumed``: the rows that run wrote)."""
     path = os.path.join(out, TIMING_NAME.format(index))
     with open(path + ".tmp", "w") as f:
         json.dump(dict(timing=timing, compile_seconds=compile_s, memory=memory,
-                       skipped=skipped), f)
+                       skipped=skipped, resumed=resumed), f)
     os.replace(path + ".tmp", path)
 
 
@@ -117,38 +120,24 @@ def remove_parts(out: str, count: int) -> None:
 
 
 def merge(out: str, total: int, bsz: int, count: int):
-    """Process 0, after the last barrier: the part files -> results.jsonl (episode order); the
-    parts' timings -> (this invocation's batch timing rows in run order, compile seconds (the
-    slowest process's), memory plan, episodes done by an earlier invocation). Deletes the part
-    files once results.jsonl is whole."""
-    lines = []
+    """Process 0, after the last barrier: the part files -> results.jsonl (episode order,
+    ``report.write_in_order``); the parts' timings -> (this invocation's batch timing rows in
+    run order, compile seconds (the slowest process's), memory plan, episodes whose rows an
+    earlier invocation wrote). Deletes the part files once results.jsonl is whole."""
+    lines, timings = [], []
     for i in range(count):
         with open(part_path(out, i), "rb") as f:
-            lines.append(f.read().split(b"\n")[:-1])
-    timings = []
-    for i in range(count):
+            lines += f.read().split(b"\n")[:-1]
         with open(os.path.join(out, TIMING_NAME.format(i))) as f:
             timings.append(json.load(f))
-    merged, batches, taken, resumed = [], [], [0] * count, 0
-    for b, lo in enumerate(range(0, total, bsz)):
-        p, rows = b % count, min(bsz, total - lo)
-        got = lines[p][taken[p]: taken[p] + rows]
-        if len(got) != rows:
-            raise RuntimeError(f"{part_path(out, p)} lacks rows of episodes {lo}:{lo + rows}")
-        merged += got
-        taken[p] += rows
+    batches = []
+    for b in range(-(-total // bsz)):
+        p = b % count
         own = b // count - timings[p]["skipped"]
         if own >= 0:
             batches.append(timings[p]["timing"][own])
-        else:
-            resumed += rows
-    results = os.path.join(out, "results.jsonl")
-    with open(results + ".tmp", "wb") as f:
-        f.write(b"".join(line + b"\n" for line in merged))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(results + ".tmp", results)
+    report.write_in_order(os.path.join(out, "results.jsonl"), lines, total)
     remove_parts(out, count)
     compile_s = max(t["compile_seconds"] for t in timings)
     memory = next((t["memory"] for t in timings if t["memory"] is not None), None)
-    return batches, compile_s, memory, resumed
+    return batches, compile_s, memory, sum(t["resumed"] for t in timings)

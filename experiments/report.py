@@ -90,28 +90,44 @@ def table(summary: dict) -> str:
 
 def append_jsonl(path, records: list[dict]):
     """Appends one line per record and forces them to disk before returning, so that a killed
-    run keeps every batch it reported (a write torn by the kill is cut back on resume)."""
+    run keeps every episode it reported (a write torn by the kill is cut back on resume)."""
     with open(path, "a") as f:
         f.write("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
         f.flush()
         os.fsync(f.fileno())
 
 
-def cut_jsonl(path, sizes: list) -> int:
-    """Resuming: cuts the file in place back to its longest run of whole batches (batch k holds
-    ``sizes[k]`` lines; a torn last line or an unfinished batch goes; the rows kept are never
-    rewritten, so a kill now loses nothing). Returns the number of whole batches kept (0 for
-    a missing file: killed before the first batch finished)."""
+def cut_torn(path) -> list[bytes]:
+    """Resuming: cuts a last line torn by a kill off the file in place (the rows kept are never
+    rewritten, so a kill now loses nothing); returns the whole lines, [] for a missing file."""
     if not os.path.exists(path):
-        return 0
+        return []
     with open(path, "rb") as f:
         lines = f.read().split(b"\n")[:-1]  # the last piece is empty or a line torn by a kill
-    kept = rows = 0
-    while kept < len(sizes) and rows + sizes[kept] <= len(lines):
-        rows += sizes[kept]
-        kept += 1
-    os.truncate(path, sum(len(line) + 1 for line in lines[:rows]))
-    return kept
+    os.truncate(path, sum(len(line) + 1 for line in lines))
+    return lines
+
+
+def row_indices(lines: list[bytes]) -> list[int]:
+    """The run-level episode index of each results.jsonl line."""
+    return [json.loads(line)["index"] for line in lines]
+
+
+def write_in_order(path, lines: list[bytes], total: int) -> None:
+    """Writes results.jsonl in episode order from its ``total`` rows in any order (each row
+    names its ``index``), replacing ``path`` whole (a kill leaves the old file or the new).
+    RuntimeError unless the rows are episodes 0..total-1, each once."""
+    order = row_indices(lines)
+    if sorted(order) != list(range(total)):
+        missing = sorted(set(range(total)) - set(order))
+        raise RuntimeError(f"{path}: rows of episodes 0..{total - 1} expected; "
+                           f"{len(order)} rows, missing {missing[:8]}")
+    ranked = sorted(zip(order, lines))
+    with open(path + ".tmp", "wb") as f:
+        f.write(b"".join(line + b"\n" for _, line in ranked))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(path + ".tmp", path)
 
 
 def read_jsonl(path) -> list[dict]:

@@ -84,6 +84,8 @@ class RunConfig:
     goal_context: float = 0.0  # share of goals with a relation ("plant in the bathroom")
     batch: int | None = None
     max_steps: int = 500
+    # steps per compiled chunk: how often the host sees the batch (progress, finished rows)
+    chunk_steps: int = 50
     plots: int = 4
     progress: bool = True
     scene: str = ""  # mesh file: run the habitat episodes of episodes_file on it
@@ -121,6 +123,8 @@ class RunConfig:
         object.__setattr__(self, "tags", tuple(sorted(dict(self.tags).items())))
         if not self.method:
             raise ValueError("--method needs at least one method")
+        if self.chunk_steps <= 0:
+            raise ValueError("run.chunk_steps must be positive")
         for v in self.variants():  # unknown methods and fields fail here
             v.params(self.manager_params())
         known = VLM_KINDS + EXTERNAL_VLMS
@@ -228,6 +232,7 @@ class RunConfig:
                                controller=self.controller, pointnav=pointnav,
                                planner=planner.PlannerConfig(map_size=cells),
                                vlm=SimVLM(split=self.split), max_steps=self.max_steps,
+                               chunk_steps=self.chunk_steps,
                                success_distance=load_split(self.split).success_distance)
 
 
@@ -367,28 +372,31 @@ def network_weights(cfg: RunConfig) -> tuple:
 
 
 def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, progress: bool,
-                on_batch, first: int = 0, targets=None, queue=None, starts=None):
-    """Runs episodes ``first:`` (a multiple of the batch size) in device batches
-    (``experiments.batches``: sharded over the local devices, one program for all) and hands
-    each finished batch to ``on_batch(lo, fin, poses, manager)``: its first episode's index,
-    final metrics dict of (b,) arrays, poses (b, T' + 1, 3) with T' <= T (a batch that finished
-    early stops short) and manager states (b, ...). ``manager``: each episode's thresholds
-    (leading axis n, ``with_variants``). Returns (per-batch timing rows, compile seconds, the
-    compiled program's memory plan per device, the external VLM's stats or None).
+                on_rows, targets=None, queue=None, starts=None):
+    """Runs the batches of episodes that begin at ``starts`` (default: all; a multiple of the
+    batch size each) on the device (``experiments.batches``: sharded over the local devices,
+    one program for all) and hands every episode over as it ends, at the end of the chunk of
+    ``cfg.chunk_steps`` steps it ends in: ``on_rows(lo, idx, fin, poses, state)`` with lo the
+    batch's first episode, idx (k,) the finished episodes' places in the batch (those of one
+    chunk, in order), fin their final metrics (dict of (k,) arrays), poses (k, T' + 1, 3) up
+    to the chunk's end and ``state`` the whole batch's device state. ``manager``: each
+    episode's thresholds (leading axis n, ``with_variants``). Returns (per-batch timing rows,
+    compile seconds, the compiled program's memory plan per device, the external VLM's stats
+    or None).
 
     With ``queue`` (an external-VLM run) every step asks it the loop's questions
-    (``experiments.vlm_loop``) about ``targets`` (goal text per episode). ``starts``: the first
-    episodes of the batches to run (default: every batch from ``first``; a process of a
-    multi-process run gets its share, ``experiments.distributed``)."""
+    (``experiments.vlm_loop``) about ``targets`` (goal text per episode) and an episode is
+    handed over at the end of the step it ends in."""
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     batches = Batches(truth, start, keys, manager, lcfg, batch_size(cfg, start.shape[0]),
                       network_weights(cfg), external=queue is not None)
     n, bsz = batches.n, batches.size
-    starts = list(range(first, n, bsz) if starts is None else starts)
+    starts = list(range(0, n, bsz) if starts is None else starts)
     timing, compile_s, stats = [], 0.0, []
     bar = tqdm(total=sum(min(lo + bsz, n) - lo for lo in starts) * cfg.max_steps, unit="step",
                disable=not progress, desc="episodes", smoothing=0.0)
     programs = memory = sim_fn = None
+    final = jax.jit(jax.vmap(lambda x: loop.finalize(x, lcfg)))
     for lo in starts:
         hi, model, tr, s, params = batches.inputs(lo)
         if programs is None:
@@ -399,12 +407,23 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
                 programs = vlm_loop.batched_halves(batches.axes, lcfg)
                 vlm_loop.compile_halves(programs, model, tr, s, params)
             compile_s = time.perf_counter() - t0
-        done_steps = [0]
+        handed = np.zeros(hi - lo, bool)
+        done_steps, hand_s = [0], [0.0]
 
-        def on_step(state, lo=lo, hi=hi):
-            steps = int(np.minimum(np.asarray(state.t[: hi - lo]), cfg.max_steps).sum())
-            bar.update(steps - done_steps[0])
-            done_steps[0] = steps
+        def hand_over(state, poses, ended, lo=lo, handed=handed):
+            idx = np.flatnonzero(ended & ~handed)
+            if idx.size:
+                t0 = time.perf_counter()
+                handed[idx] = True
+                fin = jax.tree.map(lambda v: np.asarray(v)[idx], final(state))
+                on_rows(lo, idx, fin, np.concatenate([p[idx] for p in poses], 1), state)
+                hand_s[0] += time.perf_counter() - t0
+
+        def on_step(state, poses, lo=lo, hi=hi):
+            t = np.minimum(np.asarray(state.t)[: hi - lo], cfg.max_steps)
+            bar.update(int(t.sum()) - done_steps[0])
+            done_steps[0] = int(t.sum())
+            hand_over(state, poses, np.asarray(state.done)[: hi - lo])
 
         t0 = time.perf_counter()
         if queue is None:
@@ -419,15 +438,14 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
             s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
                                             cfg.max_steps, on_step, sim_fn)[:2]
             stats.append(service.stats)
+        hand_over(s, [path], np.ones(hi - lo, bool))  # those the step limit ended
         jax.block_until_ready(s)
         loop_s = time.perf_counter() - t0
         bar.update((hi - lo) * cfg.max_steps - done_steps[0])
-        fin = jax.vmap(lambda x: loop.finalize(x, lcfg))(s)
-        fin = jax.tree.map(lambda v: np.asarray(v)[: hi - lo], fin)
+        steps = np.asarray(final(s)["num_steps"])[: hi - lo]
+        # loop_seconds includes handing the rows over (the writes): the run's own time
         timing.append(dict(episodes=hi - lo, slots=batches.slots, loop_seconds=loop_s,
-                           agent_steps=int(fin["num_steps"].sum())))
-        on_batch(lo, fin, path[: hi - lo],
-                 jax.tree.map(lambda v: np.asarray(v)[: hi - lo], s.agent.manager))
+                           write_seconds=hand_s[0], agent_steps=int(steps.sum())))
     bar.close()
     merged = vlm_loop.ServiceStats.merge(stats) if queue is not None else None
     return timing, compile_s, memory, merged
@@ -454,12 +472,11 @@ def records(fin, trajs, meta) -> list[dict]:
     return rows
 
 
-def write_plots(out_dir, truth, lo, trajs, mgrs, rows, count: int):
-    """Trajectory pictures of the episodes among the first ``count`` of the run in one batch:
-    episodes lo:lo + b, with their poses (b, T' + 1, 3), manager states (b, ...) and rows."""
+def write_plots(out_dir, truth, episodes, trajs, mgrs, rows):
+    """Trajectory pictures of run episodes ``episodes`` (k,), with their poses (k, T' + 1, 3),
+    manager states (k, ...) and rows."""
     res = navgrid.NavGridConfig.resolution
-    for j in range(max(0, min(count - lo, len(rows)))):
-        i = lo + j
+    for j, i in enumerate(episodes):
         house = jax.tree.map(lambda v: np.asarray(v[i]), truth.house)
         m = jax.tree.map(lambda v: v[j], mgrs)
         r = rows[j]
@@ -541,25 +558,17 @@ def check_config(out: str, resolved: dict) -> None:
                              f"{', '.join(differ)}")
 
 
-def open_results(out: str, resolved: dict, resume: bool, bsz: int, total: int) -> int:
-    """Starts a run folder: writes config.json (``resolved``, JSON-ready); or, resuming
-    (``check_config`` done), cuts results.jsonl back to its whole batches of ``bsz`` rows (an
-    unfinished batch is rerun: the same seed gives the same rows). Returns the number of
-    episodes (rows of ``total``) already done."""
-    config, results = os.path.join(out, "config.json"), os.path.join(out, "results.jsonl")
-    if not resume:
-        os.makedirs(out, exist_ok=True)
-        tmp = config + ".tmp"  # renamed into place: a config.json is always whole
-        with open(tmp, "w") as f:
-            json.dump(resolved, f, indent=1, sort_keys=True)
-        os.replace(tmp, config)
-        return 0
-    return min(report.cut_jsonl(results, batch_sizes(bsz, total)) * bsz, total)
-
-
-def batch_sizes(bsz: int, total: int, starts=None) -> list:
-    """Rows of the batches of ``bsz`` that start at ``starts`` (default: all of ``total``)."""
-    return [min(bsz, total - lo) for lo in (range(0, total, bsz) if starts is None else starts)]
+def open_results(out: str, resolved: dict, resume: bool) -> None:
+    """Starts a run folder: writes config.json (``resolved``, JSON-ready) unless resuming
+    (``check_config`` done)."""
+    if resume:
+        return
+    config = os.path.join(out, "config.json")
+    os.makedirs(out, exist_ok=True)
+    tmp = config + ".tmp"  # renamed into place: a config.json is always whole
+    with open(tmp, "w") as f:
+        json.dump(resolved, f, indent=1, sort_keys=True)
+    os.replace(tmp, config)
 
 
 def environment(external: bool = False) -> dict:
@@ -622,8 +631,8 @@ def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
     variants = cfg.variants()
     truth, start, meta, manager = with_variants(truth, start, meta, variants,
                                                 cfg.manager_params())
-    for m in meta:
-        m.update(split=cfg.split, point={**dict(cfg.tags), **m["point"]})
+    for i, m in enumerate(meta):  # index: the episode's place in the run (results.jsonl's order)
+        m.update(index=i, split=cfg.split, point={**dict(cfg.tags), **m["point"]})
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
         jnp.arange(len(meta)) % n_eps))
     return RunInputs(truth, start, keys, manager, meta, variants, excluded)
@@ -659,48 +668,53 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     if resume:
         check_config(cfg.out, resolved)
     distributed.barrier("ofjax-run-checked")  # all have checked --out before config.json is
-    done = open_results(cfg.out, resolved, resume, bsz, len(meta)) if me == 0 else 0
+    if me == 0:
+        open_results(cfg.out, resolved, resume)
     results = os.path.join(cfg.out, "results.jsonl")
-    starts, skipped = None, 0
     merged = nproc > 1 and resume and os.path.exists(results)  # killed after the merge
-    if nproc > 1:  # batch b is process b % nproc's; its rows go to this process's part file
+    # batch b is process b % nproc's; its rows go to this process's part file
+    starts = [] if merged else distributed.owned(range(0, len(meta), bsz), me, nproc)
+    if nproc > 1:
         os.makedirs(cfg.out, exist_ok=True)
-        starts = distributed.owned(range(0, len(meta), bsz), me, nproc)
         results = distributed.part_path(cfg.out, me)
-        if merged:
-            starts = []
-        elif resume:
-            skipped = report.cut_jsonl(results, batch_sizes(bsz, len(meta), starts))
-            starts = starts[skipped:]
-            open(results, "a").close()  # merge reads every part, also one with no batch left
-        else:
-            open(results, "w").close()
+        open(results, "a" if resume else "w").close()  # merge reads every part
+    # episodes whose rows an earlier invocation wrote: a batch missing any runs whole again
+    # (the same seed gives the same rows) and appends only those it misses
+    written = set(report.row_indices(report.cut_torn(results))) if resume else set()
+    todo = [lo for lo in starts if not written.issuperset(range(lo, min(lo + bsz, len(meta))))]
+    skipped = len(starts) - len(todo)  # batches run in order: the whole ones are the first
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
     queue = make_queue(cfg) if cfg.external else None
     prompt_set = load_prompt_set(cfg.prompt_set).id
 
-    def on_batch(lo, fin, poses, mgrs):
-        rows = records(fin, poses, meta[lo: lo + len(poses)])
+    def on_rows(lo, idx, fin, poses, state):
+        new = np.array([lo + i not in written for i in idx], bool)
+        idx, poses, fin = idx[new], poses[new], jax.tree.map(lambda v: v[new], fin)
+        rows = records(fin, poses, [meta[lo + i] for i in idx])
         if queue is not None:
             rows = [dict(r, prompt_set=prompt_set, vlm_model=cfg.vlm_model) for r in rows]
-        # pictures first: once a batch's rows are on disk, so are its pictures
-        write_plots(cfg.out, truth, lo, poses, mgrs, rows, cfg.plots)
+        drawn = np.flatnonzero(lo + idx < cfg.plots)
+        if drawn.size:  # pictures first: once an episode's row is on disk, so is its picture
+            mgrs = jax.tree.map(lambda v: np.asarray(v)[idx[drawn]], state.agent.manager)
+            write_plots(cfg.out, truth, lo + idx[drawn], poses[drawn], mgrs,
+                        [rows[j] for j in drawn])
         report.append_jsonl(results, rows)
 
     try:
         timing, compile_s, memory, asked = run_batches(
-            truth, start, keys, manager, cfg, cfg.progress, on_batch, done,
-            [m["goal_text"] for m in meta], queue, starts)
+            truth, start, keys, manager, cfg, cfg.progress, on_rows,
+            [m["goal_text"] for m in meta], queue, todo)
     finally:
         queue_metrics = queue.metrics() if queue is not None else None
         if queue is not None:
             queue.close()
+    done = len(written)
     if nproc > 1:
         if not merged:
-            distributed.write_timing(cfg.out, me, timing, compile_s, memory, skipped)
+            distributed.write_timing(cfg.out, me, timing, compile_s, memory, skipped, done)
         distributed.barrier("ofjax-run-done")
         if me != 0:
-            print(f"process {me}: {len(starts)} batches into {cfg.out}")
+            print(f"process {me}: {len(todo)} batches into {cfg.out}")
             return None
         results = os.path.join(cfg.out, "results.jsonl")
         if merged:  # what is left of the part files goes
@@ -708,6 +722,9 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
             done = len(meta)
         else:
             timing, compile_s, memory, done = distributed.merge(cfg.out, len(meta), bsz, nproc)
+    else:  # rows land as episodes end; the finished file is in episode order
+        with open(results, "rb") as f:
+            report.write_in_order(results, f.read().split(b"\n")[:-1], len(meta))
     rows_out = report.read_jsonl(results)
     loop_s = sum(b["loop_seconds"] for b in timing)
     # wall time, steps and rates are this invocation's; resumed_episodes says what it took over

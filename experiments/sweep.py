@@ -104,11 +104,11 @@ def one_by_one(cfg: runner.RunConfig) -> dict:
                                   grid=(v.point,) if v.point else (), plots=0)
         inp = runner.prepare(one)
 
-        def on_batch(lo, fin, poses, _mgrs, inp=inp):
-            rows.extend(runner.records(fin, poses, inp.meta[lo: lo + len(poses)]))
+        def on_rows(lo, idx, fin, poses, _state, inp=inp):
+            rows.extend(runner.records(fin, poses, [inp.meta[lo + i] for i in idx]))
 
         timing, c, _, _ = runner.run_batches(inp.truth, inp.start, inp.keys, inp.manager, one,
-                                             False, on_batch)
+                                             False, on_rows)
         loop_s += sum(b["loop_seconds"] for b in timing)
         compile_s += c
     return dict(loop_seconds=loop_s, compile_seconds=compile_s, rows=rows)

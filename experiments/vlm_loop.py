@@ -233,18 +233,19 @@ def compile_halves(programs, model, tr, s, params) -> None:
 def run_episodes(model, tr, s, params, obs_fn, act_fn, service: ExternalVLM, max_steps: int,
                  on_step=None, sim_fn=None):
     """Steps one batch until every episode is done; returns (state, poses (B, T + 1, 3),
-    loop seconds). ``sim_fn``: ``sim_backend.batched_sim_answers`` for a simulated backend."""
+    loop seconds). ``sim_fn``: ``sim_backend.batched_sim_answers`` for a simulated backend.
+    ``on_step(state, poses)`` after each step, as ``batches.sim_batch``'s ``on_chunk``."""
     t0 = time.perf_counter()
-    poses = [np.asarray(s.pose)]
+    poses = [np.asarray(s.pose)[:, None]]
     for t in range(max_steps):
         obs = obs_fn(tr, s, params)
         sim = None if sim_fn is None else jax.tree.map(np.asarray, sim_fn(tr, s, obs))
         proposals, probs, merge, presence = service.answers(obs, s.done, t, sim)
         s = act_fn(model, tr, s, obs, proposals, probs, merge, presence, params)
-        poses.append(np.asarray(s.pose))
+        poses.append(np.asarray(s.pose)[:, None])
         if on_step is not None:
-            on_step(s)
+            on_step(s, poses)
         if bool(np.asarray(s.done).all()):
             break
     jax.block_until_ready(s)
-    return s, np.stack(poses, axis=1), time.perf_counter() - t0
+    return s, np.concatenate(poses, axis=1), time.perf_counter() - t0

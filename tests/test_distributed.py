@@ -192,7 +192,8 @@ def test_killed_two_process_run_resumes_to_the_same_rows(runs):
     assert FIRST_BATCH <= p0 < EPISODES - FIRST_BATCH, "process 0 finished before the kill"
     _same_run(base, base / "killed", resumed=True)
     s = _summary(base / "killed")
-    kept = FIRST_BATCH + (FIRST_BATCH if p1 >= FIRST_BATCH else 0)
+    assert p1 in (0, FIRST_BATCH)  # 24 steps are one chunk: a batch's rows land in one write
+    kept = p0 + p1
     assert s["resumed_episodes"] == kept
     assert sum(b["episodes"] for b in s["batches"]) == EPISODES - kept
 

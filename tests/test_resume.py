@@ -1,11 +1,14 @@
-"""`ofjax run --resume`: a run killed with SIGKILL after its first batch resumes from its
+"""`ofjax run --resume`: a run killed with SIGKILL in the middle of a batch resumes from its
 results.jsonl and ends byte-identical to an uninterrupted run, and the run folder is guarded.
 
-* One uninterrupted run (`ref`) and one that is killed as soon as its first batch's rows are on
-  disk run side by side; a torn half line is then appended to the killed run's results.jsonl
-  (what a kill inside the write leaves), and `--resume` continues it. Its results.jsonl equals
-  `ref`'s byte for byte; its summary.json is that of all rows and says what it took over; both
-  record the environment (device, versions, commit).
+* One uninterrupted run (`ref`) and one that is killed as soon as its first episode's row is on
+  disk run side by side. Rows land as episodes end (chunks of 8 steps here), so the kill finds
+  part of the first batch written, in the order its episodes ended. A torn half line is then
+  appended to the killed run's results.jsonl (what a kill inside the write leaves), and
+  `--resume` continues it: the unfinished batch runs again and adds only its missing rows.
+  Its results.jsonl (put in episode order when the run ends) equals `ref`'s byte for byte; its
+  summary.json is that of all rows and says what it took over; both record the environment
+  (device, versions, commit).
 * Refusals, one `error:` line each and no traceback: `--resume` with another config (naming the
   differing fields), `--resume` of a folder holding no run, and a new run into a folder holding
   one. The resumes share a JAX compilation cache with `ref`, so they do not compile again.
@@ -18,9 +21,10 @@ import time
 import pytest
 from test_cli import ERROR_LINE, RUN_TIMEOUT_S, Job, _check_ok
 
-FLAGS = ["run", "--episodes", "6", "--batch", "2", "--max-steps", "24", "--resolution",
-         "48x36", "--plots", "1", "--seed", "0", "--no-progress"]
-EPISODES, BATCH = 6, 2  # three batches: the kill lands after the first or second
+# episodes of the first batch end after 18, 36, 47 and 58 steps: the kill lands mid-batch
+FLAGS = ["run", "--episodes", "8", "--batch", "4", "--max-steps", "64", "--resolution",
+         "48x36", "--plots", "1", "--seed", "0", "--no-progress", "--set", "run.chunk_steps=8"]
+EPISODES, BATCH = 8, 4
 POLL_S = 0.05
 
 
@@ -37,12 +41,14 @@ def runs(tmp_path_factory):
                 killed=Job(FLAGS + ["--out", str(killed)], base, "killed"))
     try:
         deadline = time.monotonic() + RUN_TIMEOUT_S
-        while _rows_on_disk(killed / "results.jsonl") < BATCH:
+        while _rows_on_disk(killed / "results.jsonl") < 1:
             assert jobs["killed"].proc.poll() is None, jobs["killed"].err_path.read_text()
             assert time.monotonic() < deadline, "no batch finished in time"
             time.sleep(POLL_S)
         jobs["killed"].kill()  # SIGKILL
         rows_at_kill = _rows_on_disk(killed / "results.jsonl")
+        order_at_kill = [json.loads(line)["index"] for line in
+                         (killed / "results.jsonl").read_text().splitlines()]
         with open(killed / "results.jsonl", "ab") as f:
             f.write(b'{"episode_id": "torn')
         jobs["resumed"] = Job(FLAGS + ["--out", str(killed), "--resume"], base, "resumed")
@@ -61,15 +67,21 @@ def runs(tmp_path_factory):
     finally:
         for job in jobs.values():
             job.kill()
-    return dict(ref=ref, killed=killed, rows_at_kill=rows_at_kill, res=res)
+    return dict(ref=ref, killed=killed, rows_at_kill=rows_at_kill, order_at_kill=order_at_kill,
+                res=res)
 
 
 def test_killed_run_resumes_to_identical_results(runs):
     _check_ok(runs["res"]["ref"], "the uninterrupted run")
     _check_ok(runs["res"]["resumed"], "the resumed run")
-    assert BATCH <= runs["rows_at_kill"] < EPISODES, "the kill came after the run finished"
+    assert 1 <= runs["rows_at_kill"] < BATCH, "the kill came after the first batch finished"
     ref = (runs["ref"] / "results.jsonl").read_bytes()
-    assert ref.count(b"\n") == EPISODES
+    rows = [json.loads(line) for line in ref.splitlines()]
+    assert [r["index"] for r in rows] == list(range(EPISODES))
+    # written as they ended: the shortest episodes of the first batch first
+    steps = {r["index"]: r["num_steps"] for r in rows}
+    ended = sorted(range(BATCH), key=lambda i: (-(-steps[i] // 8), i))
+    assert runs["order_at_kill"] == ended[: runs["rows_at_kill"]]
     assert (runs["killed"] / "results.jsonl").read_bytes() == ref
     assert (runs["killed"] / "config.json").read_bytes() == (
         runs["ref"] / "config.json").read_bytes().replace(
@@ -80,13 +92,12 @@ def test_killed_run_resumes_to_identical_results(runs):
 def test_summary_is_of_all_rows_and_records_the_environment(runs):
     ref = json.loads((runs["ref"] / "summary.json").read_text())
     resumed = json.loads((runs["killed"] / "summary.json").read_text())
-    assert resumed["resumed_episodes"] == runs["rows_at_kill"] // BATCH * BATCH
+    assert resumed["resumed_episodes"] == runs["rows_at_kill"]
     assert ref["resumed_episodes"] == 0
     for key in ("episodes", "success_rate", "spl", "soft_spl", "failure_modes",
                 "per_category", "vlm_queries"):
         assert resumed[key] == ref[key], key
-    assert sum(b["episodes"] for b in resumed["batches"]) == EPISODES - resumed[
-        "resumed_episodes"]
+    assert sum(b["episodes"] for b in resumed["batches"]) == EPISODES  # the first one again
     for s in (ref, resumed):
         env = s["environment"]
         assert env["device"] == s["device"] and env["device_count"] >= 1

@@ -19,7 +19,7 @@ def run_rows(cfg: runner.RunConfig, min_batch: int):
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.episodes)
     _, model, tr, s0, params = b.inputs(0)
     program, _ = b.compile(model, tr, s0, params)
-    s, poses = sim_batch(program, model, tr, s0, params, lcfg, lambda s: None)
+    s, poses = sim_batch(program, model, tr, s0, params, lcfg)
     rows = jax.tree.map(np.asarray, jax.vmap(lambda st: loop.finalize(st, lcfg))(s))
     return rows, poses
 
