@@ -76,6 +76,7 @@ def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, leve
     under vmap (``fn`` on every example): a smaller program to compile where little is saved,
     and the reference path of benchmarks (``min_batch`` beyond any batch).
     """
+    fn = jax.jit(fn)  # traced once per example shape; each block size batches that jaxpr
     if otherwise is None:
         otherwise = _zeros_of(fn, *operands)
 
@@ -135,6 +136,8 @@ def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
     of fewer than ``min_batch`` runs the plain ``lax.while_loop`` under vmap (every example
     until the last stops), as in ``cond``.
     """
+    cond_fun, body_fun = jax.jit(cond_fun), jax.jit(body_fun)  # as in ``cond``
+
     def dense(consts, val):
         return jax.lax.while_loop(lambda v: cond_fun(consts, v),
                                   lambda v: body_fun(consts, v), val)
