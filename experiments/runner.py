@@ -397,6 +397,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
                disable=not progress, desc="episodes", smoothing=0.0)
     programs = memory = sim_fn = None
     final = jax.jit(jax.vmap(lambda x: loop.finalize(x, lcfg)))
+    ended_count = [0]  # episodes ended in this invocation (the bar's postfix)
     for lo in starts:
         hi, model, tr, s, params = batches.inputs(lo)
         if programs is None:
@@ -415,6 +416,8 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
             if idx.size:
                 t0 = time.perf_counter()
                 handed[idx] = True
+                ended_count[0] += idx.size
+                bar.set_postfix(ended=ended_count[0], refresh=False)
                 fin = jax.tree.map(lambda v: np.asarray(v)[idx], final(state))
                 on_rows(lo, idx, fin, np.concatenate([p[idx] for p in poses], 1), state)
                 hand_s[0] += time.perf_counter() - t0
