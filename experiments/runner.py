@@ -409,7 +409,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
                 vlm_loop.compile_halves(programs, model, tr, s, params)
             compile_s = time.perf_counter() - t0
         handed = np.zeros(hi - lo, bool)
-        done_steps, hand_s = [0], [0.0]
+        done_steps, hand_s, agent_steps = [0], [0.0], [0]
 
         def hand_over(state, poses, ended, lo=lo, handed=handed):
             idx = np.flatnonzero(ended & ~handed)
@@ -419,6 +419,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
                 ended_count[0] += idx.size
                 bar.set_postfix(ended=ended_count[0], refresh=False)
                 fin = jax.tree.map(lambda v: np.asarray(v)[idx], final(state))
+                agent_steps[0] += int(fin["num_steps"].sum())  # every episode comes here once
                 on_rows(lo, idx, fin, np.concatenate([p[idx] for p in poses], 1), state)
                 hand_s[0] += time.perf_counter() - t0
 
@@ -445,10 +446,9 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
         jax.block_until_ready(s)
         loop_s = time.perf_counter() - t0
         bar.update((hi - lo) * cfg.max_steps - done_steps[0])
-        steps = np.asarray(final(s)["num_steps"])[: hi - lo]
         # loop_seconds includes handing the rows over (the writes): the run's own time
         timing.append(dict(episodes=hi - lo, slots=batches.slots, loop_seconds=loop_s,
-                           write_seconds=hand_s[0], agent_steps=int(steps.sum())))
+                           write_seconds=hand_s[0], agent_steps=agent_steps[0]))
     bar.close()
     merged = vlm_loop.ServiceStats.merge(stats) if queue is not None else None
     return timing, compile_s, memory, merged
