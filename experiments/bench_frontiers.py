@@ -5,12 +5,15 @@ split, ``runner.select_episodes`` as ``ofjax run`` builds them, at the sensor re
 timed as one jitted batched call each:
 
   geometric   ofjax.frontiers.detect, vmapped over the frames
-  network     FrontierNet alone (crop + resize to S x S, the U-Net; ``frontiernet.predict``)
-  learned     ofjax.learned_frontiers.detect: the network, decoding and post-processing
+  network     FrontierNet alone (crop + resize to S x S, the U-Net), at most
+              ``--network-frames`` frames at once (``frontiernet.predict_bounded``)
+  learned     ofjax.learned_frontiers.detect: the network (so bounded), decoding and
+              post-processing
 
 for each ``--encoders`` entry (random weights: the arithmetic does not depend on them, and the
 post-processing works on fixed-shape arrays). Each figure is the median of ``--repeats`` timed
-calls (``jax.block_until_ready``) after compilation and one warm-up call, as frames/s.
+calls (``jax.block_until_ready``) after compilation and one warm-up call, as frames/s. Rows
+print as they are measured, so a size that runs out of memory keeps the ones before it.
 
 Usage: ``python -m experiments.bench_frontiers --batch-sizes 256,1024 --resolution 160x120``.
 """
@@ -48,9 +51,12 @@ def _timed(fn, args, repeats: int) -> tuple[float, float]:
     return time.perf_counter() - t0, median_seconds(fn, args, repeats)
 
 
-def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int) -> list[dict]:
-    """One row per (batch, path): {"batch", "path", "frames_per_s", "ms", "compile_s"}."""
+def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int,
+          network_frames: int, on_row=None) -> list[dict]:
+    """One row per (batch, path): {"batch", "path", "frames_per_s", "ms", "compile_s"};
+    ``on_row(row)`` as each is measured (a later size that fails keeps the earlier ones)."""
     rows = []
+    post = learned_frontiers.LearnedFrontierConfig(network_frames=network_frames)
     geometric = jax.jit(jax.vmap(lambda r, d, t, k: geo.detect(r, d, t, k),
                                  in_axes=(0, 0, 0, None)))
     nets = {e: fnet.FrontierNetConfig(encoder=e, input_size=input_size) for e in encoders}
@@ -60,10 +66,11 @@ def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int) -> 
         paths = [("geometric", geometric, (rgb, depth, T_wc, K))]
         for e, c in nets.items():
             def network(v, r, d, c=c):
-                return fnet.predict(v, fnet.network_input(*fnet.crop_frames(r, d, c)), c)
+                return fnet.predict_bounded(v, fnet.network_input(*fnet.crop_frames(r, d, c)),
+                                            c, network_frames)
 
             def learned(v, r, d, t, k, c=c):
-                return learned_frontiers.detect(v, r, d, t, k, c)
+                return learned_frontiers.detect(v, r, d, t, k, c, post)
 
             paths += [(f"network {e}", jax.jit(network), (variables[e], rgb, depth)),
                       (f"learned {e}", jax.jit(learned), (variables[e], rgb, depth, T_wc, K))]
@@ -71,15 +78,18 @@ def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int) -> 
             first, s = _timed(fn, args, repeats)
             rows.append({"batch": b, "path": name, "frames_per_s": b / s, "ms": 1e3 * s,
                          "compile_s": first})
+            if on_row is not None:
+                on_row(rows[-1])
     return rows
 
 
-def table(rows: list[dict]) -> str:
-    out = ["| batch | path | frames/s | ms per batch | compile + first call (s) |",
-           "|---|---|---|---|---|"]
-    out += [f"| {r['batch']:,} | {r['path']} | {r['frames_per_s']:,.0f} | {r['ms']:.2f} | "
-            f"{r['compile_s']:.1f} |" for r in rows]
-    return "\n".join(out)
+HEADER = ("| batch | path | frames/s | ms per batch | compile + first call (s) |\n"
+          "|---|---|---|---|---|")
+
+
+def table_row(r: dict) -> str:
+    return (f"| {r['batch']:,} | {r['path']} | {r['frames_per_s']:,.0f} | {r['ms']:.2f} | "
+            f"{r['compile_s']:.1f} |")
 
 
 def main(argv=None) -> None:
@@ -89,14 +99,17 @@ def main(argv=None) -> None:
     p.add_argument("--encoders", default="resnet34,resnet18")
     p.add_argument("--input-size", type=int, default=fnet.FrontierNetConfig().input_size)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--network-frames", type=int,
+                   default=learned_frontiers.LearnedFrontierConfig().network_frames,
+                   help="most frames through FrontierNet at once (bounds its memory)")
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.resolution.lower().split("x"))
     print(f"device: {jax.devices()[0].device_kind}, {args.resolution}, network input "
-          f"{args.input_size}")
-    rows = bench([int(b) for b in args.batch_sizes.split(",")],
-                 Camera(width=width, height=height), args.encoders.split(","), args.input_size,
-                 args.repeats)
-    print(table(rows))
+          f"{args.input_size}, at most {args.network_frames} frames per network call")
+    print(HEADER, flush=True)
+    bench([int(b) for b in args.batch_sizes.split(",")], Camera(width=width, height=height),
+          args.encoders.split(","), args.input_size, args.repeats, args.network_frames,
+          on_row=lambda r: print(table_row(r), flush=True))
 
 
 if __name__ == "__main__":

@@ -57,7 +57,7 @@ fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
 if [ -n "$DETECT" ]; then
   echo "== detection frames/s"
-  timeout "${TD:-200}" python3 -m experiments.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
+  timeout "${TD:-240}" python3 -m experiments.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
     --resolution "${RESOLUTION:-160x120}" --encoders "${ENCODER:-resnet34}" \
     --input-size "${INPUT:-320}" 2>&1 | quiet | tee "$out/detect.txt"
 fi

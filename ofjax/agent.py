@@ -90,7 +90,7 @@ def perceive(rgb, depth, T_wc, K, state: AgentState, cfg: AgentConfig,
         for ``cfg.frontiers == "learned"``, a traced argument; unused by the geometric detector.
     Returns:
       Frontiers with K slots, pix in the frame's pixels. Under vmap over episodes the network
-      runs once on the batch of frames (its convolutions fold the vmapped axis into theirs).
+      runs on the batch of frames, at most ``cfg.learned.network_frames`` at once.
     """
     # Both detectors filter with the manager's threshold, so its relaxation works on either.
     g_min = params.g_min * state.manager.g_min_scale

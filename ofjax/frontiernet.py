@@ -400,6 +400,54 @@ def predict(variables, rgbd, cfg: FrontierNetConfig):
 predict_jit = jax.jit(predict, static_argnames="cfg")
 
 
+def _in_groups(variables, rgbd, cfg: FrontierNetConfig, max_frames: int):
+    if rgbd.shape[0] <= max_frames:
+        return predict(variables, rgbd, cfg)
+
+    def one(x):
+        df, logits = predict(variables, x[None], cfg)
+        return df[0], logits[0]
+    return jax.lax.map(one, rgbd, batch_size=max_frames)
+
+
+def predict_bounded(variables, rgbd, cfg: FrontierNetConfig, max_frames: int):
+    """``predict`` that puts at most ``max_frames`` frames through the network at once, also
+    when it is vmapped.
+
+    The U-Net's activations grow with the frames it sees together (at S = 320 in float32, 500
+    vmapped episodes asked an H100 for one 29 GiB buffer). Past ``max_frames`` the frames go
+    through in consecutive groups (``lax.map``). BatchNorm runs on its running statistics, so
+    frames do not interact and each gets the same arithmetic as in ``predict`` (up to the float
+    rounding of another convolution batch size). Under vmap (over episodes, or a
+    ``sparse_batch`` block of them) the vmapped axis is folded into the frames first, so the
+    bound holds for the whole batch; vmapped weights are not folded (plain vmap).
+
+    Args: as ``predict``; max_frames: static, >= 1.
+    Returns: (df (..., N, S, S), logits (..., N, S, S, C)) as ``predict``.
+    """
+    if max_frames < 1:
+        raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+
+    @jax.custom_batching.custom_vmap
+    def bounded(variables, rgbd):
+        return _in_groups(variables, rgbd, cfg, max_frames)
+
+    @bounded.def_vmap
+    def rule(n, in_batched, variables, rgbd):
+        v_batched, x_batched = in_batched
+        if any(jax.tree.leaves(v_batched)) or not x_batched:
+            v_axes = jax.tree.map(lambda b: 0 if b else None, v_batched)
+            out = jax.vmap(functools.partial(_in_groups, cfg=cfg, max_frames=max_frames),
+                           in_axes=(v_axes, 0 if x_batched else None), axis_size=n)(
+                               variables, rgbd)
+        else:
+            frames = bounded(variables, rgbd.reshape((-1,) + rgbd.shape[2:]))
+            out = jax.tree.map(lambda o: o.reshape((n, -1) + o.shape[1:]), frames)
+        return out, (True, True)
+
+    return bounded(variables, rgbd)
+
+
 def param_count(variables) -> int:
     """Values in the tree: params plus running statistics, as torch's state dict counts them
     (without num_batches_tracked)."""

@@ -79,6 +79,9 @@ class LearnedFrontierConfig:
       cluster_radius: feature-space distance below which no further seed is placed (2.0 with
         w_pix 10 is a fifth of the crop, the geometric detector's default scale).
       min_pixels: clusters with fewer work-grid members are dropped.
+      network_frames: most frames through FrontierNet at once, vmapped episodes included
+        (``frontiernet.predict_bounded``): bounds its activations (500 frames at S = 320 in
+        float32 asked an H100 for one 29 GiB buffer); what is computed does not change.
     """
 
     sobel_size: int = 9
@@ -97,10 +100,13 @@ class LearnedFrontierConfig:
     kmeans_iters: int = 8
     cluster_radius: float = 2.0
     min_pixels: int = 5
+    network_frames: int = 128
 
     def __post_init__(self):
         if self.sobel_size < 3 or self.sobel_size % 2 == 0:
             raise ValueError(f"sobel_size must be odd and >= 3, got {self.sobel_size}")
+        if self.network_frames < 1:
+            raise ValueError(f"network_frames must be >= 1, got {self.network_frames}")
 
 
 @struct.dataclass
@@ -290,7 +296,8 @@ def detect(variables, rgb, depth, T_wc, K, net_cfg: fnet.FrontierNetConfig,
     """
     hw = depth.shape[1:3]
     rgb_crop, depth_crop = fnet.crop_frames(rgb, depth, net_cfg)
-    df, logits = fnet.predict(variables, fnet.network_input(rgb_crop, depth_crop), net_cfg)
+    df, logits = fnet.predict_bounded(variables, fnet.network_input(rgb_crop, depth_crop),
+                                      net_cfg, cfg.network_frames)
     mask, gain = fnet.decode(df, logits, net_cfg)
     K_crop = fnet.crop_intrinsics(K, hw, net_cfg)
 

@@ -1,11 +1,16 @@
-"""experiments.bench_frontiers on a tiny batch: every path runs on rendered keyframes."""
+"""experiments.bench_frontiers on a tiny batch: every path runs on rendered keyframes, the
+network in groups (3 frames, at most 2 at once), and each row prints as it is measured."""
 from experiments import bench_frontiers
-from sims.render import Camera
 
 
-def test_rows_and_table(capsys):
-    rows = bench_frontiers.bench([2], Camera(width=48, height=36), ["resnet18"], 64, repeats=1)
-    assert [r["path"] for r in rows] == ["geometric", "network resnet18", "learned resnet18"]
-    assert all(r["batch"] == 2 and r["frames_per_s"] > 0 and r["ms"] > 0 for r in rows)
-    text = bench_frontiers.table(rows)
-    assert text.count("\n") == 4 and "learned resnet18" in text
+def test_rows_print_as_measured(capsys):
+    bench_frontiers.main(["--batch-sizes", "3", "--resolution", "48x36", "--encoders",
+                          "resnet18", "--input-size", "64", "--repeats", "1",
+                          "--network-frames", "2"])
+    lines = capsys.readouterr().out.splitlines()
+    assert "at most 2 frames per network call" in lines[0]
+    assert lines[1:3] == bench_frontiers.HEADER.splitlines()
+    rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines[3:]]
+    assert [r[1] for r in rows] == ["geometric", "network resnet18", "learned resnet18"]
+    assert all(r[0] == "3" and float(r[2].replace(",", "")) > 0 and float(r[3]) > 0
+               for r in rows)

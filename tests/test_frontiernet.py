@@ -22,12 +22,14 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
 
 import torch_frontiernet as tf
+import sparse_batch
 from experiments import cli
 from ofjax import frontiernet as fn
 from ofjax import frontiernet_convert as fc
@@ -152,6 +154,47 @@ def test_config_checks():
         fn.FrontierNetConfig(input_size=100)
     with pytest.raises(ValueError, match="rgbd must be"):
         fn.predict(fn.abstract_variables(CFG64), jnp.zeros((1, 32, 32, 4)), CFG64)
+
+
+def conv_frames(jaxpr) -> list[int]:
+    """Leading (frame) extent of every convolution's input in a jaxpr, nested bodies included."""
+    sizes = [e.invars[0].aval.shape[0] for e in jaxpr.eqns
+             if e.primitive.name == "conv_general_dilated"]
+    for sub in jax.extend.core.subjaxprs(jaxpr):
+        sizes += conv_frames(sub)
+    return sizes
+
+
+def test_predict_bounded_caps_frames_and_matches_predict(r34):
+    """At most max_frames frames meet in one convolution, alone, vmapped and inside a
+    sparse_batch block of vmapped episodes, and the outputs are predict's."""
+    _, variables, _, _ = r34
+    x = np.random.default_rng(3).random((3, 2, 64, 64, 4), dtype=np.float32)
+    want = fn.predict_jit(variables, x.reshape(6, 64, 64, 4), cfg=CFG64)
+
+    def bounded(x, m):
+        return fn.predict_bounded(variables, x, CFG64, m)
+    on = jnp.ones(3, bool)
+    ways = {  # name -> (function, its arguments, max_frames)
+        "alone": (lambda x: bounded(x.reshape(6, 64, 64, 4), 4), (x,), 4),
+        "vmapped": (jax.vmap(lambda e: bounded(e, 3)), (x,), 3),
+        # blocks of 3 and 2 episodes: 6 frames = a group of 4 and the 2 left; 4 frames
+        "sparse block": (jax.vmap(lambda p, e: sparse_batch.cond(
+            p, lambda e: bounded(e, 4), e, min_batch=1, levels=2, ratio=2)), (on, x), 4),
+    }
+    for name, (f, args, m) in ways.items():
+        frames = conv_frames(jax.make_jaxpr(f)(*args).jaxpr)
+        assert frames and max(frames) <= m, (name, sorted(set(frames)))
+    # Each compile of the network costs seconds on the CPU: the values once, on the path
+    # with the most folding (vmap, a block, groups and a remainder).
+    f, args, _ = ways["sparse block"]
+    for g, w in zip(jax.jit(f)(*args), want):  # another convolution batch: rounding only
+        assert rel_err(np.asarray(g).reshape(w.shape), np.asarray(w)) < TOL
+    # The reference: plain predict under vmap puts all six frames through at once.
+    assert max(conv_frames(jax.make_jaxpr(jax.vmap(
+        lambda e: fn.predict(variables, e, CFG64)))(x).jaxpr)) == 6
+    with pytest.raises(ValueError, match="max_frames"):
+        bounded(x[0], 0)
 
 
 # --- converter -------------------------------------------------------------------------------

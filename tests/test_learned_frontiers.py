@@ -318,3 +318,10 @@ def test_detect_g_min_is_traced(tiny_net, frames):
     per_frame = valid(jnp.array([lf.G_MIN, 1e6]))  # one g_min per frame, as a manager's
     np.testing.assert_array_equal(per_frame[0], valid(lf.G_MIN)[0])
     assert not per_frame[1].any()
+
+
+def test_config_checks():
+    with pytest.raises(ValueError, match="sobel_size"):
+        lf.LearnedFrontierConfig(sobel_size=4)
+    with pytest.raises(ValueError, match="network_frames"):
+        lf.LearnedFrontierConfig(network_frames=0)
