@@ -10,9 +10,10 @@ timed as one jitted batched call each:
   learned     ofjax.learned_frontiers.detect: the network (so bounded), decoding and
               post-processing
 
-for each ``--encoders`` entry (random weights: the arithmetic does not depend on them, and the
-post-processing works on fixed-shape arrays). Each figure is the median of ``--repeats`` timed
-calls (``jax.block_until_ready``) after compilation and one warm-up call, as frames/s. Rows
+for each ``--encoders`` and ``--dtypes`` entry (random weights: the arithmetic does not depend
+on them, and the post-processing works on fixed-shape arrays). Each figure is the median of ``--repeats`` timed
+calls (``jax.block_until_ready``) after compilation and one warm-up call, as frames/s, beside
+the compiled program's temporary memory (``memory_analysis``). Rows
 print as they are measured, so a size that runs out of memory keeps the ones before it.
 
 Usage: ``python -m experiments.bench_frontiers --batch-sizes 256,1024 --resolution 160x120``.
@@ -20,6 +21,7 @@ Usage: ``python -m experiments.bench_frontiers --batch-sizes 256,1024 --resoluti
 from __future__ import annotations
 
 import argparse
+import itertools
 import time
 
 import jax
@@ -44,19 +46,24 @@ def keyframes(batch: int, cam: Camera, seed: int = 0):
     return frame.rgb, frame.depth, T_wc, jnp.asarray(intrinsics(cam))
 
 
-def _timed(fn, args, repeats: int) -> tuple[float, float]:
-    """(compile + first call s, median s of ``repeats`` later calls) of the jitted ``fn``."""
+def _timed(fn, args, repeats: int) -> tuple[float, float, float]:
+    """(compile + first call s, median s of ``repeats`` later calls, temporary memory MiB of
+    the compiled program, NaN where the backend does not tell) of the jitted ``fn``."""
     t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    return time.perf_counter() - t0, median_seconds(fn, args, repeats)
+    compiled = fn.lower(*args).compile()
+    jax.block_until_ready(compiled(*args))
+    first = time.perf_counter() - t0
+    memory = compiled.memory_analysis()
+    temp = memory.temp_size_in_bytes / 2**20 if memory is not None else float("nan")
+    return first, median_seconds(compiled, args, repeats), temp
 
 
 def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int,
-          network_frames: int, on_row=None) -> list[dict]:
-    """One row per (batch, path): {"batch", "path", "frames_per_s", "ms", "compile_s"};
+          network_frames: int, dtypes=("float32",), on_row=None) -> list[dict]:
+    """One row per (batch, path): {"batch", "path", "frames_per_s", "ms", "compile_s",
+    "temp_mib"};
     ``on_row(row)`` as each is measured (a later size that fails keeps the earlier ones)."""
     rows = []
-    post = learned_frontiers.LearnedFrontierConfig(network_frames=network_frames)
     geometric = jax.jit(jax.vmap(lambda r, d, t, k: geo.detect(r, d, t, k),
                                  in_axes=(0, 0, 0, None)))
     nets = {e: fnet.FrontierNetConfig(encoder=e, input_size=input_size) for e in encoders}
@@ -64,32 +71,36 @@ def bench(batch_sizes, cam: Camera, encoders, input_size: int, repeats: int,
     for b in batch_sizes:
         rgb, depth, T_wc, K = keyframes(b, cam)
         paths = [("geometric", geometric, (rgb, depth, T_wc, K))]
-        for e, c in nets.items():
-            def network(v, r, d, c=c):
-                return fnet.predict_bounded(v, fnet.network_input(*fnet.crop_frames(r, d, c)),
-                                            c, network_frames)
+        for (e, c), dt in itertools.product(nets.items(), dtypes):
+            post = learned_frontiers.LearnedFrontierConfig(network_frames=network_frames,
+                                                           network_dtype=dt)
 
-            def learned(v, r, d, t, k, c=c):
+            def network(v, r, d, c=c, post=post):
+                return fnet.predict_bounded(v, fnet.network_input(*fnet.crop_frames(r, d, c)),
+                                            c, post.network_frames, post.network_dtype)
+
+            def learned(v, r, d, t, k, c=c, post=post):
                 return learned_frontiers.detect(v, r, d, t, k, c, post)
 
-            paths += [(f"network {e}", jax.jit(network), (variables[e], rgb, depth)),
-                      (f"learned {e}", jax.jit(learned), (variables[e], rgb, depth, T_wc, K))]
+            paths += [(f"network {e} {dt}", jax.jit(network), (variables[e], rgb, depth)),
+                      (f"learned {e} {dt}", jax.jit(learned),
+                       (variables[e], rgb, depth, T_wc, K))]
         for name, fn, args in paths:
-            first, s = _timed(fn, args, repeats)
+            first, s, temp = _timed(fn, args, repeats)
             rows.append({"batch": b, "path": name, "frames_per_s": b / s, "ms": 1e3 * s,
-                         "compile_s": first})
+                         "compile_s": first, "temp_mib": temp})
             if on_row is not None:
                 on_row(rows[-1])
     return rows
 
 
-HEADER = ("| batch | path | frames/s | ms per batch | compile + first call (s) |\n"
-          "|---|---|---|---|---|")
+HEADER = ("| batch | path | frames/s | ms per batch | compile + first call (s) | "
+          "temp memory (MiB) |\n|---|---|---|---|---|---|")
 
 
 def table_row(r: dict) -> str:
     return (f"| {r['batch']:,} | {r['path']} | {r['frames_per_s']:,.0f} | {r['ms']:.2f} | "
-            f"{r['compile_s']:.1f} |")
+            f"{r['compile_s']:.1f} | {r['temp_mib']:,.0f} |")
 
 
 def main(argv=None) -> None:
@@ -102,6 +113,8 @@ def main(argv=None) -> None:
     p.add_argument("--network-frames", type=int,
                    default=learned_frontiers.LearnedFrontierConfig().network_frames,
                    help="most frames through FrontierNet at once (bounds its memory)")
+    p.add_argument("--dtypes", default="float32,bfloat16",
+                   help=f"FrontierNet computation dtypes, of {', '.join(fnet.DTYPES)}")
     args = p.parse_args(argv)
     width, height = (int(v) for v in args.resolution.lower().split("x"))
     print(f"device: {jax.devices()[0].device_kind}, {args.resolution}, network input "
@@ -109,7 +122,7 @@ def main(argv=None) -> None:
     print(HEADER, flush=True)
     bench([int(b) for b in args.batch_sizes.split(",")], Camera(width=width, height=height),
           args.encoders.split(","), args.input_size, args.repeats, args.network_frames,
-          on_row=lambda r: print(table_row(r), flush=True))
+          args.dtypes.split(","), on_row=lambda r: print(table_row(r), flush=True))
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 Agent-steps/s of complete episodes (render, detect, simulated VLM and segmenter, frontier
 manager, controller, physics, metrics: ``experiments.loop`` as ``ofjax run`` compiles it) over
-batch sizes, for two setups:
+batch sizes, for these setups:
 
   geometric+map       the geometric frontier detector and the map-based controller
   learned+pointnav    FrontierNet and the PointNav policy network (weights from
@@ -10,6 +10,8 @@ batch sizes, for two setups:
                       architectures: the arithmetic does not depend on the values), at
                       --learned-resolution: the policy reads 224 x 224 depth, more than
                       160 x 120 has
+  learned-bf16+pointnav  the same with FrontierNet computing in bfloat16
+                      (``run.network_dtype``)
 
 Each batch is B episodes of the split under the simulated semantic VLM, run from reset until
 every episode is done or ``--max-steps``, as ``ofjax run``'s batch loop runs them
@@ -42,7 +44,13 @@ from policies import pointnav, pointnav_convert
 SETUPS = {
     "geometric+map": dict(),
     "learned+pointnav": dict(frontiers="learned", controller="pointnav"),
+    "learned-bf16+pointnav": dict(frontiers="learned", controller="pointnav",
+                                  network_dtype="bfloat16"),
 }
+
+
+def _learned(setup: str) -> bool:
+    return SETUPS[setup].get("frontiers") == "learned"
 
 
 def random_weights(root: str) -> tuple[str, str]:
@@ -110,12 +118,12 @@ def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
     the sparse row gets ``speedup`` = the ratio of the two agent-steps/s)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        if "learned+pointnav" in setups and not (weights and frontier_weights):
+        if any(map(_learned, setups)) and not (weights and frontier_weights):
             pn, fr = random_weights(tmp)
             weights, frontier_weights = weights or pn, frontier_weights or fr
         for name in setups:
             nets = (dict(weights=weights, frontier_weights=frontier_weights)
-                    if name == "learned+pointnav" else {})
+                    if _learned(name) else {})
             width, height = resolutions[name]
             for b in batch_sizes:
                 cfg = runner.RunConfig(episodes=b, batch=b, vlm="semantic", width=width,
@@ -151,7 +159,7 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--batch-sizes", default="4,16")
     p.add_argument("--setups", default="all", help=f"all, or some of {', '.join(SETUPS)}")
     p.add_argument("--resolution", default="160x120", help="geometric+map's WxH")
-    p.add_argument("--learned-resolution", default="320x240", help="learned+pointnav's WxH")
+    p.add_argument("--learned-resolution", default="320x240", help="the learned setups' WxH")
     p.add_argument("--max-steps", type=int, default=500)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--split", default="hm3d-like")
@@ -164,8 +172,8 @@ def main(argv=None) -> list[dict]:
     unknown = set(setups) - set(SETUPS)
     if unknown:
         p.error(f"unknown setup {sorted(unknown)[0]!r}; choose from {', '.join(SETUPS)}")
-    res = {s: tuple(int(v) for v in r.split("x")) for s, r in
-           zip(SETUPS, (a.resolution, a.learned_resolution))}
+    res = {s: tuple(int(v) for v in (a.learned_resolution if _learned(s) else a.resolution)
+                    .split("x")) for s in SETUPS}
     print(f"{jax.devices()[0].device_kind}, {a.split}, max {a.max_steps} steps, median of "
           f"{a.repeats}")
     print(HEADER)

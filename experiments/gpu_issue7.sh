@@ -3,7 +3,7 @@
 # call of at most 10 minutes (repo root, mujoco wheels in .whl/; results in $OUT).
 # 1. End-to-end agent-steps/s (experiments.bench_run) over batch sizes, geometric detector +
 #    map controller (SIZES1; REF_SIZES: sparse vs dense loop side by side) and FrontierNet +
-#    PointNav network, random weights (SIZES2).
+#    PointNav network, random weights (SIZES2), FrontierNet in float32 and bfloat16.
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
 #    episode generation and compilation, in one batch; then again from the caches.
 # 3. A threshold x method sweep: side by side in one program vs one point after another.
@@ -35,8 +35,9 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     echo "-- this tree"
     timeout "${T1:-150}" $bench1
     if [ -n "${SIZES2-256,1024,4096}" ]; then  # SIZES2= (empty) skips this setup
-      echo "== end to end: learned + pointnav (random weights)"
-      timeout "${T2:-150}" python3 -m experiments.bench_run --setups learned+pointnav \
+      echo "== end to end: learned + pointnav (random weights; LEARNED_SETUPS)"
+      timeout "${T2:-150}" python3 -m experiments.bench_run \
+        --setups "${LEARNED_SETUPS:-learned+pointnav,learned-bf16+pointnav}" \
         --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
         --max-steps "${MAX_STEPS:-500}"
     fi

@@ -20,7 +20,8 @@ from experiments.batches import Batches, episode_devices, sim_batch
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
-from ofjax import frontiernet_convert
+from ofjax import frontiernet as fnet
+from ofjax import frontiernet_convert, learned_frontiers
 from ofjax.manager import ManagerParams, default_params
 from ofjax.prompts import available_prompt_sets, load_prompt_set
 from ofjax.serving.cache import AnswerCache
@@ -105,6 +106,10 @@ class RunConfig:
     pointnav_sample: bool = False  # pointnav: sampled actions instead of the argmax (VLFM's)
     frontiers: str = "geometric"  # or "learned": FrontierNet in ``frontier_weights``
     frontier_weights: str = ""  # learned: a FrontierNet weights folder (ofjax frontiernet convert)
+    # learned: most frames through FrontierNet at once, all episodes of a batch together (its
+    # activations, not the batch, set the memory: ~60 MB a frame at 320 x 320)
+    network_frames: int = learned_frontiers.LearnedFrontierConfig().network_frames
+    network_dtype: str = "float32"  # learned: FrontierNet's computation dtype, or "bfloat16"
     manager: tuple = ()  # (field, value) pairs: ManagerParams thresholds other than the paper's
     method: tuple = ("openfrontier",)  # experiments.methods; several run side by side
     # grid points, each (key, value) pairs with keys manager fields, "method" or "vlm": all of
@@ -125,6 +130,10 @@ class RunConfig:
             raise ValueError("--method needs at least one method")
         if self.chunk_steps <= 0:
             raise ValueError("run.chunk_steps must be positive")
+        if self.network_frames <= 0:
+            raise ValueError("run.network_frames must be positive")
+        if self.network_dtype not in fnet.DTYPES:
+            raise ValueError(f"run.network_dtype must be one of {', '.join(fnet.DTYPES)}")
         for v in self.variants():  # unknown methods and fields fail here
             v.params(self.manager_params())
         known = VLM_KINDS + EXTERNAL_VLMS
@@ -226,7 +235,10 @@ class RunConfig:
                                                          sample=self.pointnav_sample)
                     if self.weights else pointnav_controller.ControllerConfig())
         agent = (ofa.AgentConfig(frontiers="learned",
-                                 frontiernet=detector_weights(self.frontier_weights)[1])
+                                 frontiernet=detector_weights(self.frontier_weights)[1],
+                                 learned=learned_frontiers.LearnedFrontierConfig(
+                                     network_frames=self.network_frames,
+                                     network_dtype=self.network_dtype))
                  if self.frontier_weights else ofa.AgentConfig())
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height), agent=agent,
                                controller=self.controller, pointnav=pointnav,

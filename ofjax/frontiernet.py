@@ -400,19 +400,29 @@ def predict(variables, rgbd, cfg: FrontierNetConfig):
 predict_jit = jax.jit(predict, static_argnames="cfg")
 
 
-def _in_groups(variables, rgbd, cfg: FrontierNetConfig, max_frames: int):
+DTYPES = ("float32", "bfloat16")
+
+
+def _in_groups(variables, rgbd, cfg: FrontierNetConfig, max_frames: int, dtype: str):
+    # bfloat16: weights, running statistics and input cast, so that every convolution and
+    # normalisation runs in it (flax infers the computation dtype from inputs and params).
+    variables = jax.tree.map(lambda a: a.astype(dtype), variables)
+    rgbd = rgbd.astype(dtype)
+
+    def run(x):
+        return jax.tree.map(lambda o: o.astype(jnp.float32), predict(variables, x, cfg))
     if rgbd.shape[0] <= max_frames:
-        return predict(variables, rgbd, cfg)
+        return run(rgbd)
 
     def one(x):
-        df, logits = predict(variables, x[None], cfg)
-        return df[0], logits[0]
+        return jax.tree.map(lambda o: o[0], run(x[None]))
     return jax.lax.map(one, rgbd, batch_size=max_frames)
 
 
-def predict_bounded(variables, rgbd, cfg: FrontierNetConfig, max_frames: int):
+def predict_bounded(variables, rgbd, cfg: FrontierNetConfig, max_frames: int,
+                    dtype: str = "float32"):
     """``predict`` that puts at most ``max_frames`` frames through the network at once, also
-    when it is vmapped.
+    when it is vmapped, computing in ``dtype``.
 
     The U-Net's activations grow with the frames it sees together (at S = 320 in float32, 500
     vmapped episodes asked an H100 for one 29 GiB buffer). Past ``max_frames`` the frames go
@@ -422,24 +432,32 @@ def predict_bounded(variables, rgbd, cfg: FrontierNetConfig, max_frames: int):
     ``sparse_batch`` block of them) the vmapped axis is folded into the frames first, so the
     bound holds for the whole batch; vmapped weights are not folded (plain vmap).
 
-    Args: as ``predict``; max_frames: static, >= 1.
-    Returns: (df (..., N, S, S), logits (..., N, S, S, C)) as ``predict``.
+    ``dtype`` "bfloat16" runs the network on weights and input rounded to bfloat16 (half the
+    activation memory, and the tensor cores' fast path); the outputs come back as float32.
+    It is not the float32 network: on random ResNet-34 weights at 64 x 64 the outputs moved by
+    6 to 8% of their range and the decoded frontier mask and gain class agreed on 98% of the
+    pixels (tests/test_frontiernet.py).
+
+    Args: as ``predict``; max_frames: static, >= 1; dtype: one of ``DTYPES``.
+    Returns: (df (..., N, S, S), logits (..., N, S, S, C)) float32, as ``predict``.
     """
     if max_frames < 1:
         raise ValueError(f"max_frames must be >= 1, got {max_frames}")
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
+    group = functools.partial(_in_groups, cfg=cfg, max_frames=max_frames, dtype=dtype)
 
     @jax.custom_batching.custom_vmap
     def bounded(variables, rgbd):
-        return _in_groups(variables, rgbd, cfg, max_frames)
+        return group(variables, rgbd)
 
     @bounded.def_vmap
     def rule(n, in_batched, variables, rgbd):
         v_batched, x_batched = in_batched
         if any(jax.tree.leaves(v_batched)) or not x_batched:
             v_axes = jax.tree.map(lambda b: 0 if b else None, v_batched)
-            out = jax.vmap(functools.partial(_in_groups, cfg=cfg, max_frames=max_frames),
-                           in_axes=(v_axes, 0 if x_batched else None), axis_size=n)(
-                               variables, rgbd)
+            out = jax.vmap(group, in_axes=(v_axes, 0 if x_batched else None), axis_size=n)(
+                variables, rgbd)
         else:
             frames = bounded(variables, rgbd.reshape((-1,) + rgbd.shape[2:]))
             out = jax.tree.map(lambda o: o.reshape((n, -1) + o.shape[1:]), frames)

@@ -82,6 +82,9 @@ class LearnedFrontierConfig:
       network_frames: most frames through FrontierNet at once, vmapped episodes included
         (``frontiernet.predict_bounded``): bounds its activations (500 frames at S = 320 in
         float32 asked an H100 for one 29 GiB buffer); what is computed does not change.
+      network_dtype: FrontierNet's computation dtype, "float32" (the original's) or
+        "bfloat16" (half the activation memory, the tensor cores' fast path, not the same
+        outputs: ``frontiernet.predict_bounded``).
     """
 
     sobel_size: int = 9
@@ -101,12 +104,16 @@ class LearnedFrontierConfig:
     cluster_radius: float = 2.0
     min_pixels: int = 5
     network_frames: int = 128
+    network_dtype: str = "float32"
 
     def __post_init__(self):
         if self.sobel_size < 3 or self.sobel_size % 2 == 0:
             raise ValueError(f"sobel_size must be odd and >= 3, got {self.sobel_size}")
         if self.network_frames < 1:
             raise ValueError(f"network_frames must be >= 1, got {self.network_frames}")
+        if self.network_dtype not in fnet.DTYPES:
+            raise ValueError(f"network_dtype must be one of {', '.join(fnet.DTYPES)}, got "
+                             f"{self.network_dtype!r}")
 
 
 @struct.dataclass
@@ -297,7 +304,7 @@ def detect(variables, rgb, depth, T_wc, K, net_cfg: fnet.FrontierNetConfig,
     hw = depth.shape[1:3]
     rgb_crop, depth_crop = fnet.crop_frames(rgb, depth, net_cfg)
     df, logits = fnet.predict_bounded(variables, fnet.network_input(rgb_crop, depth_crop),
-                                      net_cfg, cfg.network_frames)
+                                      net_cfg, cfg.network_frames, cfg.network_dtype)
     mask, gain = fnet.decode(df, logits, net_cfg)
     K_crop = fnet.crop_intrinsics(K, hw, net_cfg)
 

@@ -3,7 +3,7 @@ the field they replace, and `ofjax run` layers config < given flags < --set."""
 import numpy as np
 import pytest
 
-from experiments import cli, configs
+from experiments import cli, configs, runner
 from ofjax.manager import default_params
 
 
@@ -79,3 +79,10 @@ def test_run_config_applies_manager_overrides():
     assert float(p.tau_merge) == 2.5 and float(p.r_clear) == float(default_params().r_clear)
     with pytest.raises(ValueError, match="unknown ManagerParams field 'nope'"):
         RunConfig(manager={"nope": 1})
+
+
+def test_run_config_checks_the_network_fields():
+    with pytest.raises(ValueError, match="run.network_frames"):
+        runner.RunConfig(network_frames=0)
+    with pytest.raises(ValueError, match="run.network_dtype"):
+        runner.RunConfig(network_dtype="float16")

@@ -197,6 +197,22 @@ def test_predict_bounded_caps_frames_and_matches_predict(r34):
         bounded(x[0], 0)
 
 
+def test_bfloat16_is_the_same_network_rounded(r34):
+    """bfloat16 moves the outputs (so it really computes in it) by a few percent of their range
+    (a wrong cast or layout moves them by their whole range) and keeps the decoding."""
+    _, variables, x, (df, logits) = r34
+    got = fn.predict_bounded(variables, x, CFG64, 8, "bfloat16")
+    assert all(o.dtype == jnp.float32 for o in got)
+    for g, w in zip(got, (df, logits)):
+        assert 1e-3 < rel_err(g, w) < 0.15
+    m_got, _ = fn.decode(*got, CFG64)
+    m_want, _ = fn.decode(jnp.asarray(df), jnp.asarray(logits), CFG64)
+    assert np.mean(np.asarray(m_got) == np.asarray(m_want)) > 0.95
+    assert np.mean(np.asarray(got[1]).argmax(-1) == logits.argmax(-1)) > 0.95
+    with pytest.raises(ValueError, match="dtype"):
+        fn.predict_bounded(variables, x, CFG64, 8, "float16")
+
+
 # --- converter -------------------------------------------------------------------------------
 
 

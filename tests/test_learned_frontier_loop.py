@@ -14,7 +14,6 @@ preprocessing resizes up to the network's input.
   summary.json and config.json, and its agents asked about the network's frontiers; the flag
   pair and folders that hold no FrontierNet weights are one-line errors.
 """
-import dataclasses
 import json
 
 import jax
@@ -52,17 +51,15 @@ def weights_dir(tmp_path_factory):
 
 
 def test_the_loop_hands_the_agent_the_networks_frontiers(weights_dir):
+    # One frame per network call inside the loop (its vmap and sparse blocks folded into
+    # groups), against detect on the whole batch at once.
     cfg = runner.RunConfig(episodes=2, width=RESOLUTION[0], height=RESOLUTION[1],
-                           frontiers="learned", frontier_weights=weights_dir)
+                           frontiers="learned", frontier_weights=weights_dir, network_frames=1)
     chunks, rows, _ = runner.select_episodes(cfg, ep_lib.EpisodeConfig())
     truth, start, _ = runner.episode_inputs(chunks, rows)
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     assert lcfg.agent.frontiers == "learned" and lcfg.agent.frontiernet == NET
-    # One frame per network call inside the loop (its vmap and sparse blocks folded into
-    # groups), against detect on the whole batch at once.
-    post = lcfg.agent.learned
-    lcfg = dataclasses.replace(lcfg, agent=dataclasses.replace(
-        lcfg.agent, learned=dataclasses.replace(post, network_frames=1)))
+    assert lcfg.agent.learned == lf.LearnedFrontierConfig(network_frames=1)
     variables, _ = runner.detector_weights(weights_dir)
     s = jax.vmap(lambda tr, p, k: loop.reset(tr, p, k, lcfg), in_axes=(loop.TRUTH_AXES, 0, 0))(
         truth, jnp.asarray(start), jax.random.split(jax.random.PRNGKey(0), 2))
@@ -74,7 +71,7 @@ def test_the_loop_hands_the_agent_the_networks_frontiers(weights_dir):
                                in_axes=(loop.TRUTH_AXES, 0, loop.params_axes())))
     obs = observe(truth, s, params)
     want = lf.detect(variables, obs.frame.rgb, obs.frame.depth, obs.T_wc,
-                     intrinsics(lcfg.camera), NET, post,
+                     intrinsics(lcfg.camera), NET, lf.LearnedFrontierConfig(),
                      g_min=default_params().g_min * scale)
     got = obs.frontiers
     assert np.asarray(want.valid[0]).any() and not np.asarray(want.valid[1]).any()

@@ -325,3 +325,5 @@ def test_config_checks():
         lf.LearnedFrontierConfig(sobel_size=4)
     with pytest.raises(ValueError, match="network_frames"):
         lf.LearnedFrontierConfig(network_frames=0)
+    with pytest.raises(ValueError, match="network_dtype"):
+        lf.LearnedFrontierConfig(network_dtype="float16")

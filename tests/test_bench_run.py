@@ -1,0 +1,23 @@
+"""experiments.bench_run on a tiny batch: a whole-method row per (setup, batch), agent-steps
+counted from the episodes' own steps, and the setup names checked."""
+import pytest
+
+from experiments import bench_run
+
+
+def test_one_tiny_row(capsys):
+    rows = bench_run.main(["--batch-sizes", "2", "--setups", "geometric+map", "--max-steps",
+                           "6", "--repeats", "1", "--resolution", "48x36"])
+    assert [(r["setup"], r["batch"], r["resolution"]) for r in rows] == [
+        ("geometric+map", 2, "48x36")]
+    r = rows[0]
+    assert 0 < r["agent_steps"] <= 2 * 6 and r["agent_steps_per_s"] > 0
+    assert r["steps_per_episode"] == r["agent_steps"] / 2
+    assert bench_run.format_row(r) in capsys.readouterr().out
+
+
+def test_unknown_setup_is_refused():
+    with pytest.raises(SystemExit):
+        bench_run.main(["--setups", "learned+map"])
+    assert {s for s in bench_run.SETUPS if bench_run._learned(s)} == {
+        "learned+pointnav", "learned-bf16+pointnav"}
