@@ -11,10 +11,11 @@ folder holding run folders at any depth. Two kinds of folder are recognised on t
   optionally "paired_differences": {set: {"success"|"spl": stats.paired_difference dict}}}
   (each set against the first), whose run folders below it are one per prompt set.
 
-REPORT_DIR/report.md then holds: (1) SR and SPL per method and split with 95% intervals and a
-detailed table with SoftSPL and DTG; (2) the failure decomposition (report.FAILURE_MODES) as a
-table and failure_modes.png; (3) SR/SPL per object category; (4) sweep charts, metric against
-each grid field; (5) prompt-study charts and paired differences against the first set; (6) a few
+REPORT_DIR/report.md then holds: (1) SR and SPL per method and split with 95% intervals, a
+detailed table with SoftSPL and DTG, and paired differences between variants on the same
+episodes (a variant: method, agent setup such as ``frontiers=learned``, prompt set, point);
+(2) the failure decomposition (report.FAILURE_MODES) as a table and failure_modes.png; (3)
+SR/SPL per object category; (4) sweep charts, metric against each grid field; (5) prompt-study charts and paired differences against the first set; (6) a few
 copied top-down trajectory pictures per run. Intervals come from experiments/stats.py: Wilson
 for SR, a percentile bootstrap over episodes (fixed seed) for the means, so the report is the
 same every time for the same folders.
@@ -29,7 +30,7 @@ import shutil
 import cv2
 import numpy as np
 
-from experiments import plots, report, stats
+from experiments import plots, report, runner, stats
 
 # Metrics of a results row: (row key, column name, unit). SR is a proportion (Wilson interval);
 # the rest are per-episode means (bootstrap).
@@ -151,14 +152,28 @@ def point_text(point: dict) -> str:
     return ", ".join(f"{k}={point[k]}" for k in sorted(point))
 
 
+# Run fields that change the agent itself without showing in its rows: a run that sets one
+# away from its default is another variant (never pooled with the default's rows).
+SETUP_FIELDS = ("frontiers", "controller", "network_dtype", "pointnav_sample")
+
+
+def setup_text(run_cfg: dict) -> str:
+    """The run config's SETUP_FIELDS that differ from RunConfig's defaults, as
+    "frontiers=learned, controller=pointnav" ("" for the default agent)."""
+    default = runner.RunConfig()
+    return ", ".join(f"{k}={run_cfg[k]}" for k in SETUP_FIELDS
+                     if k in run_cfg and run_cfg[k] != getattr(default, k))
+
+
 def normalize_row(row: dict, config: dict, run: str) -> dict:
-    """The row with split, method and point filled in from their fallbacks, a "variant" label
-    (method, prompt set, grid point: what tells apart rows that must not be pooled) and "run"
-    (the run folder's label)."""
+    """The row with split, method and point filled in from their fallbacks, its run's agent
+    "setup" (``setup_text``), a "variant" label (method, setup, prompt set, grid point: what
+    tells apart rows that must not be pooled) and "run" (the run folder's label)."""
     run_cfg = config.get("run", {}) if isinstance(config, dict) else {}
     out = dict(row)
     out["split"] = str(row.get("split") or run_cfg.get("split") or "unknown")
     out["method"] = method_of(row)
+    out["setup"] = setup_text(run_cfg)
     out["point"] = dict(row.get("point") or {})
     out["variant"] = variant_label(out, out["point"])
     out["run"] = run
@@ -166,8 +181,10 @@ def normalize_row(row: dict, config: dict, run: str) -> dict:
 
 
 def variant_label(row: dict, point: dict) -> str:
-    """What tells apart rows that must not be pooled: method, prompt set, grid point."""
+    """What tells apart rows that must not be pooled: method, setup, prompt set, grid point."""
     label = row["method"]
+    if row.get("setup"):
+        label += f" [{row['setup']}]"
     if row.get("prompt_set"):
         label += f" [prompts {row['prompt_set']}]"
     return label + (f" [{point_text(point)}]" if point else "")
@@ -430,18 +447,47 @@ def _episode_key(r: dict) -> tuple:
     return (str(r["episode_id"]), str(r["scene_id"]), r["vlm"], r["method"])
 
 
+def against_first(groups: dict[str, list[dict]], key: str, episode_key) -> dict[str, dict]:
+    """{name: stats.paired_difference(first group, group)} of metric ``key`` for every group
+    after the first (in ``groups``' order), on the episodes both ran, matched by
+    ``episode_key(row)``; groups that share none are left out."""
+    values = {n: {episode_key(r): float(r[key]) for r in g} for n, g in groups.items()}
+    first, *rest = values
+    out = {}
+    for name in rest:
+        shared = sorted(set(values[first]) & set(values[name]))
+        if shared:
+            out[name] = stats.paired_difference([values[first][k] for k in shared],
+                                                [values[name][k] for k in shared])
+    return out
+
+
 def paired_differences(rows: list[dict], names: list[str], key: str) -> dict[str, dict]:
     """{set: stats.paired_difference(first set, set)} of metric ``key`` for every set after the
     first, on the episodes both ran (matched by episode_id, scene_id, vlm, method)."""
-    base = {_episode_key(r): float(r[key]) for r in _set_rows(rows, names[0])}
-    out = {}
-    for name in names[1:]:
-        other = {_episode_key(r): float(r[key]) for r in _set_rows(rows, name)}
-        shared = sorted(set(base) & set(other))
-        if shared:
-            out[name] = stats.paired_difference([base[k] for k in shared],
-                                                [other[k] for k in shared])
-    return out
+    return against_first({n: _set_rows(rows, n) for n in names}, key, _episode_key)
+
+
+def variant_differences(rows: list[dict]) -> str:
+    """Per split, every variant minus the split's first (run folders in path order), SR
+    and SPL paired over the episodes both ran (matched by episode_id and scene_id): what a
+    detector, controller or method changes on the same episodes. Sweep points and prompt sets
+    are left to their own sections."""
+    body = []
+    plain = [r for r in rows if not r["point"] and not r.get("prompt_set")]
+    for (split,), g in group_rows(plain, "split").items():
+        variants = list(dict.fromkeys(r["variant"] for r in g))
+        groups = {v: [r for r in g if r["variant"] == v] for v in variants}
+        for key, label, _ in METRICS[:2]:
+            for name, d in against_first(groups, key, lambda r: (str(r["episode_id"]),
+                                                                  str(r["scene_id"]))).items():
+                body.append([split, f"{name} - {variants[0]}", label, str(d["n"]),
+                             format_ci((d["mean"], d["low"], d["high"])), str(d["wins"]),
+                             str(d["losses"])])
+    if not body:
+        return "_No two variants of a split share episodes._"
+    return markdown_table(["split", "difference", "metric", "paired episodes", "mean [95% CI]",
+                           "wins", "losses"], body)
 
 
 def given_differences(study: dict, names: list[str], key: str) -> dict[str, dict]:
@@ -547,14 +593,16 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
           f"{len(rows)} episodes from {len(runs)} run folders. Intervals are 95%: Wilson's "
           f"score interval for SR, a percentile bootstrap over episodes "
           f"({stats.RESAMPLES:,} resamples, seed 0) for SPL, SoftSPL and DTG. A method label "
-          "carries its prompt set and sweep point where the rows have them.", "",
+          "carries its agent setup (detector, controller, ... where not the default), prompt "
+          "set and sweep point where the runs have them.", "",
           markdown_table(["run folder", "episodes", "methods", "splits"],
                          [[run["label"], str(len(run["rows"])),
                            ", ".join(sorted({r["method"] for r in run["rows"]})),
                            ", ".join(sorted({r["split"] for r in run["rows"]}))]
                           for run in runs]), "",
           "## 1. Success rate and SPL", "", paper_table(rows), "",
-          "### Detailed", "", detailed_table(rows), ""]
+          "### Detailed", "", detailed_table(rows), "",
+          "### Paired, on the same episodes", "", variant_differences(rows), ""]
     counts = failure_counts(rows)
     md += ["## 2. Failure modes", "",
            "success: habitat success; max_steps: the step limit came; false_positive: STOP at "

@@ -36,11 +36,12 @@ def make_rows(successes, vlm="semantic", modes=None, **extra) -> list[dict]:
     return rows
 
 
-def write_run(path, rows, split="hm3d-like", sweep=None, pictures=2, torn=False):
-    """A run folder as runner.run leaves it (config, results, summary, trajectory PNGs)."""
+def write_run(path, rows, split="hm3d-like", sweep=None, pictures=2, torn=False, **run):
+    """A run folder as runner.run leaves it (config, results, summary, trajectory PNGs);
+    ``run``: more fields of config.json's run section."""
     os.makedirs(os.path.join(path, "trajectories"), exist_ok=True)
     with open(os.path.join(path, "config.json"), "w") as f:
-        json.dump({"run": {"split": split, "vlm": [rows[0]["vlm"]]}, "loop": {},
+        json.dump({"run": {"split": split, "vlm": [rows[0]["vlm"]], **run}, "loop": {},
                    "manager_params": {}}, f)
     report.append_jsonl(os.path.join(path, "results.jsonl"), rows)
     if torn:  # a write cut by a kill: no newline
@@ -186,6 +187,30 @@ def test_prompt_study_paired_differences_equal_stats(runs):
     # prompts.json's order, not alphabetical
     assert md.index("| paper@v1 | vlm:openai |") < md.index("| rephrased@v1 | vlm:openai |") \
         < md.index("| no_reasons@v1 | vlm:openai |")
+
+
+def test_detectors_are_variants_with_paired_differences(tmp_path):
+    """Runs that differ only in config.json's detector are two variants (never pooled), and
+    the second minus the first on their shared episodes equals stats.paired_difference."""
+    geo, learned = make_rows(HM3D), make_rows([1, 1, 0, 1, 0, 0, 1, 1, 1, 0, 1])
+    write_run(tmp_path / "geometric", geo, frontiers="geometric", controller="map")
+    write_run(tmp_path / "learned", learned, frontiers="learned", controller="map")
+    out = tmp_path / "report"
+    assert cli.main(["report", str(tmp_path / "geometric"), str(tmp_path / "learned"),
+                     "--out", str(out)]) == 0
+    md = (out / "report.md").read_text()
+    sr = stats.proportion_ci([r["success"] for r in learned])
+    assert rounded(parse_ci(table_cells(md, "openfrontier [frontiers=learned]")[1])) == \
+        rounded(sr)
+    assert parse_ci(table_cells(md, "openfrontier")[1])[0] == 0.6
+    for key, label in (("success", "SR"), ("spl", "SPL")):
+        d = stats.paired_difference([r[key] for r in geo], [r[key] for r in learned[:10]])
+        row = [ln for ln in md.splitlines() if ln.startswith(
+            f"| hm3d-like | openfrontier [frontiers=learned] - openfrontier | {label} |")]
+        cells = [c.strip() for c in row[0].strip("|").split("|")]
+        assert cells[3] == str(d["n"]) == "10"
+        assert parse_ci(cells[4]) == rounded((d["mean"], d["low"], d["high"]))
+        assert cells[5:] == [str(d["wins"]), str(d["losses"])]
 
 
 def test_prompt_differences_recorded_in_prompts_json_are_used(tmp_path):
