@@ -11,10 +11,10 @@ timed as one jitted batched call each:
               post-processing
 
 for each ``--encoders`` and ``--dtypes`` entry (random weights: the arithmetic does not depend
-on them, and the post-processing works on fixed-shape arrays). Each figure is the median of ``--repeats`` timed
-calls (``jax.block_until_ready``) after compilation and one warm-up call, as frames/s, beside
-the compiled program's temporary memory (``memory_analysis``). Rows
-print as they are measured, so a size that runs out of memory keeps the ones before it.
+on them, and the post-processing works on fixed-shape arrays). Each figure is the median of
+``--repeats`` timed calls (``jax.block_until_ready``) after compilation and one warm-up call, as
+frames/s, beside the compiled program's temporary memory (``memory_analysis``). Rows print as
+they are measured, so a size that runs out of memory keeps the ones before it.
 
 Usage: ``python -m experiments.bench_frontiers --batch-sizes 256,1024 --resolution 160x120``.
 """

@@ -15,9 +15,10 @@ REPORT_DIR/report.md then holds: (1) SR and SPL per method and split with 95% in
 detailed table with SoftSPL and DTG, and paired differences between variants on the same
 episodes (a variant: method, agent setup such as ``frontiers=learned``, prompt set, point);
 (2) the failure decomposition (report.FAILURE_MODES) as a table and failure_modes.png; (3)
-SR/SPL per object category; (4) sweep charts, metric against each grid field; (5) prompt-study charts and paired differences against the first set; (6) a few
-copied top-down trajectory pictures per run. Intervals come from experiments/stats.py: Wilson
-for SR, a percentile bootstrap over episodes (fixed seed) for the means, so the report is the
+SR/SPL per object category; (4) sweep charts, metric against each grid field; (5)
+prompt-study charts and paired differences against the first set; (6) a few copied top-down
+trajectory pictures per run. Intervals come from experiments/stats.py: Wilson for SR, a
+percentile bootstrap over episodes (fixed seed) for the means, so the report is the
 same every time for the same folders.
 """
 from __future__ import annotations
