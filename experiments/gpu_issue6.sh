@@ -6,7 +6,8 @@
 # Stages, each optional:
 #   T > 0 (default 540 s): train (resume) for MINUTES towards ITERATIONS optimiser steps in
 #     total, BATCH keyframes each, from HOUSES training houses; ENCODER resnet34 | resnet18,
-#     INPUT the network's input side (a multiple of 32), RESOLUTION the sensor (WxH).
+#     INPUT the network's input side (a multiple of 32), RESOLUTION the sensor (WxH), DTYPE
+#     float32 or bfloat16 (mixed precision; checkpoints hold float32 weights either way).
 #   WEIGHTS=1: return pieces of the weights folder as a tarball cut in 15 MB pieces (cat
 #     weights.tgz.* | tar xz), right after training so that a call cut short still brings them.
 #     A call returns 64 MiB at most, so four pieces: PIECES names them (default "aa ab ac ad");
@@ -18,7 +19,8 @@
 #     learned frontier detector (RUN's weights), semantic simulated VLM; both summaries and
 #     per-episode rows land in $OUT.
 #   DETECT=1: detection frames/s (experiments.bench_frontiers) at batch 256 and 1,024,
-#     geometric vs FrontierNet (ENCODER, INPUT) on the sensor's keyframes.
+#     geometric vs FrontierNet (DETECT_ENCODERS, INPUT; float32 and bfloat16) on the sensor's
+#     keyframes, each row printed as it is measured.
 # LOCAL=1 skips installing the wheels (already in /tmp/site).
 # Returned in $OUT: log.jsonl, curves.png, summary.json (the last stage's). At most 8 files
 # come back from a call: with COMPARE and DETECT, ask for no PIECES.
@@ -36,7 +38,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 if [ "${T:-540}" -gt 0 ]; then
   rm -f "$run"/weights.tgz.*
   timeout "${T:-540}" $ofjax frontiernet train --out "$run" --no-progress $net $data \
-    --iterations "${ITERATIONS:-20000}" --minutes "${MINUTES:-8.5}" \
+    --iterations "${ITERATIONS:-20000}" --minutes "${MINUTES:-8.5}" --dtype "${DTYPE:-float32}" \
     --eval-houses "${EVAL_HOUSES:-64}" --eval-keyframes "${EVAL_KEYFRAMES:-2048}" 2>&1 | quiet | tail -24
   tail -2 "$run/log.jsonl"
 fi
@@ -57,8 +59,8 @@ fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
 if [ -n "$DETECT" ]; then
   echo "== detection frames/s"
-  timeout "${TD:-240}" python3 -m experiments.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
-    --resolution "${RESOLUTION:-160x120}" --encoders "${ENCODER:-resnet34}" \
+  timeout "${TD:-300}" python3 -m experiments.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
+    --resolution "${RESOLUTION:-160x120}" --encoders "${DETECT_ENCODERS:-resnet34,resnet18}" \
     --input-size "${INPUT:-320}" 2>&1 | quiet | tee "$out/detect.txt"
 fi
 if [ -n "$COMPARE" ]; then

@@ -59,6 +59,9 @@ class OptimConfig:
       lr: peak learning rate.  warmup: iterations of the linear warm-up from 0.
       final_fraction: the cosine decay ends at lr x this, at the last iteration.
       weight_decay: AdamW's decoupled weight decay.  clip_norm: global gradient-norm clip.
+      compute_dtype: "float32", or "bfloat16": mixed precision, the forward and backward
+        pass on bfloat16 copies of the weights and input, while the weights AdamW updates,
+        its state, the BatchNorm running statistics and the loss stay float32.
     """
 
     lr: float = 1e-3
@@ -66,6 +69,12 @@ class OptimConfig:
     final_fraction: float = 0.05
     weight_decay: float = 1e-4
     clip_norm: float = 1.0
+    compute_dtype: str = "float32"
+
+    def __post_init__(self):
+        if self.compute_dtype not in fnet.DTYPES:
+            raise ValueError(f"compute_dtype must be one of {', '.join(fnet.DTYPES)}, got "
+                             f"{self.compute_dtype!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,10 +185,15 @@ def scores(c: dict) -> dict:
 def update(params, batch_stats, opt_state, batch: fd.Batch, cfg: Programs):
     """One optimiser step on a batch: (params, batch_stats, opt_state, stats)."""
     model = fnet.FrontierNet(cfg.net)
+    dtype = cfg.optim.compute_dtype
 
     def loss_fn(params):
-        (df, logits), new = model.apply({"params": params, "batch_stats": batch_stats},
-                                        batch.rgbd, train=True, mutable=["batch_stats"])
+        # The cast is inside the differentiated function: gradients arrive in float32.
+        low = jax.tree.map(lambda a: a.astype(dtype), params)
+        (df, logits), new = model.apply({"params": low, "batch_stats": batch_stats},
+                                        batch.rgbd.astype(dtype), train=True,
+                                        mutable=["batch_stats"])
+        df, logits = df.astype(jnp.float32), logits.astype(jnp.float32)
         terms = losses(df, logits, batch, cfg.loss)
         return terms["loss"], (terms, new["batch_stats"], df, logits)
 
@@ -297,6 +311,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="side of the network's square input (a multiple of 32)")
     p.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
     p.add_argument("--lr", type=float, default=d.optim.lr, help="peak AdamW learning rate")
+    p.add_argument("--dtype", default=d.optim.compute_dtype,
+                   help=f"computation dtype, one of {', '.join(fnet.DTYPES)} (bfloat16: mixed "
+                        "precision, float32 weights)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -322,12 +339,16 @@ def config_from_args(args) -> TrainConfig:
     except ValueError as e:
         raise ValueError(f"--encoder / --input-size: {e}") from None
     d = TrainConfig()
+    try:
+        optim = dataclasses.replace(d.optim, lr=args.lr, compute_dtype=args.dtype)
+    except ValueError as e:
+        raise ValueError(f"--dtype: {e}") from None
     return TrainConfig(
         houses=args.houses, first_house=args.first_house, batch=args.batch,
         iterations=args.iterations, minutes=args.minutes, checkpoint_every=args.checkpoint_every,
         eval_houses=args.eval_houses, eval_keyframes=args.eval_keyframes, net=net,
         data=dataclasses.replace(d.data, camera=Camera(width=width, height=height)),
-        optim=dataclasses.replace(d.optim, lr=args.lr))
+        optim=optim)
 
 
 if __name__ == "__main__":

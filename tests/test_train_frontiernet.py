@@ -55,9 +55,13 @@ def test_batches_have_fixed_shapes_and_repeat_with_the_seed(houses):
     assert any((b.gain > 0).any() for b in first + other)
 
 
-def test_loss_falls_on_a_fixed_batch(houses):
+FIRST_LOSS = {}  # dtype -> the first step's loss
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_loss_falls_on_a_fixed_batch(houses, dtype):
     batch = batches(houses, 0, n=1)[0]
-    cfg = dataclasses.replace(TINY, optim=tf.OptimConfig(lr=3e-3, warmup=0),
+    cfg = dataclasses.replace(TINY, optim=tf.OptimConfig(lr=3e-3, warmup=0, compute_dtype=dtype),
                               iterations=100).programs
     v = fnet.init_variables(jax.random.PRNGKey(0), NET)
     params, stats, opt = v["params"], v["batch_stats"], tf.optimizer(cfg).init(v["params"])
@@ -70,6 +74,13 @@ def test_loss_falls_on_a_fixed_batch(houses):
     # BatchNorm ran in training mode: the running statistics moved
     assert any(not np.allclose(a, b) for a, b in
                zip(jax.tree.leaves(stats), jax.tree.leaves(v["batch_stats"])))
+    # mixed precision keeps float32 weights, optimiser state and statistics
+    assert {a.dtype for a in jax.tree.leaves((params, stats, opt))
+            if jnp.issubdtype(a.dtype, jnp.floating)} == {jnp.dtype("float32")}
+    FIRST_LOSS[dtype] = losses[0]
+    if len(FIRST_LOSS) == 2:  # the same first step, rounded: close, not equal
+        a, b = FIRST_LOSS["float32"], FIRST_LOSS["bfloat16"]
+        assert a != b and abs(a - b) < 0.05 * a, FIRST_LOSS
 
 
 def test_train_resume_log_weights_and_eval(tmp_path):
@@ -102,6 +113,7 @@ def test_train_resume_log_weights_and_eval(tmp_path):
     (["--encoder", "vgg"], "unknown encoder"),
     (["--resolution", "abc"], "bad resolution"),
     (["--batch", "0"], "--batch must be positive"),
+    (["--dtype", "float16"], "--dtype: compute_dtype must be one of"),
     (["--first-house", "99990", "--houses", "20"], "held out")])
 def test_bad_training_flags(tmp_path, capsys, flags, match):
     assert cli.main(["frontiernet", "train", "--out", str(tmp_path)] + flags) == 2
