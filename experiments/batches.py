@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import loop
+from experiments import loop, program_cache
 from experiments.backends import EpisodeTruth
 from sims.world import World
 
@@ -144,11 +144,15 @@ class Batches:
         return hi, model, tr, s, params
 
     def compile(self, model, tr, s, params):
-        """(chunk program, its memory plan per device) for inputs shaped like ``inputs``'."""
+        """(chunk program, its memory plan per device) for inputs shaped like ``inputs``'.
+        On one device its trace comes from ``program_cache`` (the chunk returns (state, poses);
+        the key holds the loop config and the model's axes, what the program closes over)."""
+        if self._put is None:
+            static = (self.lcfg, jax.tree.flatten(self.axes, is_leaf=lambda x: x is None))
+            program = program_cache.compile(self._chunk, (model, tr, s, params), (s, 0), static)
+            return program, program_memory(program, self.slots)
         program = self._chunk.lower(model, tr, s, params).compile()
         memory = program_memory(program, self.slots // len(self.devices))
-        if self._put is None:
-            return program, memory
         put = self._put
 
         def call(model, tr, s, params):  # a call's output state may come back laid out otherwise
