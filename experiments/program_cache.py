@@ -1,12 +1,12 @@
 """Compiled programs whose tracing is kept on disk (``jax.export``), so that a process running
 a program an earlier process ran skips tracing and lowering it.
 
-Tracing and lowering the episode loop's chunk program takes seconds in every process (8.9 s at
-64 episodes on the 2-core CPU, against 0.3 s to read and lower its export; BENCHMARKS.md), and
-XLA's persistent cache (``cli.compile_cache_dir``) only skips the compile after it. Here the
-StableHLO of a first trace is written to $XDG_CACHE_HOME/ofjax/programs
-(~/.cache/ofjax/programs; ``OFJAX_PROGRAM_CACHE=0`` turns this off) and later processes lower
-that instead.
+Tracing and lowering the episode loop's chunk program takes seconds in every process (the
+compile call of the default 16-episode job: 4.5-4.7 s with XLA's cache warm, 0.8 s reading the
+export instead, on the 2-core CPU; BENCHMARKS.md), and XLA's persistent cache
+(``cli.compile_cache_dir``) only skips the compile after it. Here the StableHLO of a first
+trace is written to $XDG_CACHE_HOME/ofjax/programs (~/.cache/ofjax/programs;
+``OFJAX_PROGRAM_CACHE=0`` turns this off) and later processes lower that instead.
 
 An entry's key is a SHA-256 over everything a trace can depend on: the source and data files of
 the packages the programs are built from (``SOURCES``), the versions of the libraries they
