@@ -139,12 +139,17 @@ def _write(path: str, blob: bytes) -> None:
     with os.fdopen(fd, "wb") as f:
         f.write(blob)
     os.replace(tmp, path)
-    entries = sorted((os.path.join(directory, n) for n in os.listdir(directory)
-                      if n.endswith(".jaxexport")), key=os.path.getmtime)
-    for old in entries[:-MAX_ENTRIES]:
+    entries = []
+    for name in os.listdir(directory):
+        if name.endswith(".jaxexport"):
+            try:
+                entries.append((os.path.getmtime(os.path.join(directory, name)), name))
+            except FileNotFoundError:  # another process removed it meanwhile
+                pass
+    for _, name in sorted(entries)[:-MAX_ENTRIES]:
         try:
-            os.remove(old)
-        except FileNotFoundError:  # another process removed it first
+            os.remove(os.path.join(directory, name))
+        except FileNotFoundError:
             pass
 
 
