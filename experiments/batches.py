@@ -7,20 +7,23 @@ replayed is what a run executes.
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from experiments import loop, program_cache
 from experiments.backends import EpisodeTruth
-from sims.world import World
+from sims.world import HOUSE_FIELDS, World
 
 
-def take_rows(tree, lo, hi, pad_to):
-    """Rows lo:hi of every leaf, padded with copies of the last row up to ``pad_to`` rows (so
-    the last batch reuses the compiled program). An EpisodeTruth's shared mesh is kept whole."""
+def take_rows(tree, rows, pad_to):
+    """Rows ``rows`` (an index array, or a slice) of every leaf, padded with copies of the last
+    row up to ``pad_to`` rows (so a short batch reuses the compiled program). An EpisodeTruth's
+    shared mesh is kept whole."""
     def one(v):
-        part = v[lo:hi]
+        part = v[rows]
         pad = pad_to - part.shape[0]
         return np.concatenate([part, np.repeat(part[-1:], pad, 0)]) if pad else part
     if isinstance(tree, EpisodeTruth):
@@ -46,6 +49,26 @@ def program_memory(compiled, slots: int) -> dict | None:
     return plan
 
 
+def _house_axes(axes) -> dict:
+    """{model field: vmap axis} of the fields a house sets (``World.house_fields``)."""
+    return {f: getattr(axes, f) for f in HOUSE_FIELDS}
+
+
+def _admit(world: World, lcfg: loop.LoopConfig, fields, tr, s, manager, at, new_tr, start,
+           keys, new_manager):
+    """The batch's per-episode arrays with rows ``at`` (R,) (indices past the batch are
+    dropped) replaced by episodes (R leading) reset from ``new_tr``, ``start``, ``keys`` and
+    ``new_manager``: (house fields, truth, state, manager)."""
+    def put(old, new):
+        return old.at[at].set(new, mode="drop")
+    new_s = jax.vmap(lambda t, p, k: loop.reset(t, p, k, lcfg))(new_tr, jnp.asarray(start),
+                                                                 keys)
+    new_fields = world.house_fields(new_tr.house)
+    return (jax.tree.map(put, fields, {f: new_fields[f] for f in fields}),
+            jax.tree.map(put, tr, new_tr), jax.tree.map(put, s, new_s),
+            jax.tree.map(put, manager, new_manager))
+
+
 def sim_batch(programs, model, tr, s, params, lcfg, on_chunk=None):
     """Runs one batch in compiled chunks of steps; returns (state, poses (B, T + 1, 3)).
     ``on_chunk(state, poses)`` after each chunk: ``poses`` the list of host (B, k, 3) pieces so
@@ -59,6 +82,66 @@ def sim_batch(programs, model, tr, s, params, lcfg, on_chunk=None):
         if bool(np.asarray(s.done).all()):
             break
     return s, np.concatenate(poses, 1)
+
+
+def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None) -> dict:
+    """Runs episodes ``eps`` (run order) through the batch's slots, a slot taking the next
+    episode when the chunk its last one ended in comes back: the batch stays full until the
+    episodes run out, instead of every batch running until its longest episode ends (a few
+    percent of episodes run to the step limit, BENCHMARKS.md 2026-12-22).
+
+    An episode's row does not depend on the slot it runs in nor on its neighbours (each is
+    vmapped on its own; the sparse steps compute the same rows in any block), so the rows are
+    a batch-by-batch run's (tests/test_refill.py).
+
+    Args:
+      program: the compiled chunk program (``Batches.compile``).
+      inputs: (model, truth, state, params) of ``batches.inputs_of(eps[:batches.slots])``.
+      on_ended: ``on_ended(eps, slots, state, poses)`` for the episodes (k,) that ended in a
+        chunk, with their slots (k,), the batch state before those slots are refilled and their
+        poses (k, T' + 1, 3) from the start to the chunk's end (a shorter one padded with its
+        last pose).
+      on_chunk: ``on_chunk(state, active)`` after each chunk, ``active`` (slots,) bool the
+        slots whose episodes run on.
+    Returns:
+      {"chunks": chunks run, "admitted": episodes reset into freed slots}.
+    """
+    model, tr, s, params = inputs
+    eps = np.asarray(eps)
+    held = np.full(batches.slots, -1)  # the slot's episode, -1 when it holds none
+    held[: min(eps.size, batches.slots)] = eps[: batches.slots]
+    queued = list(eps[batches.slots:])
+    origin = np.array(s.pose)  # (slots, 3) each slot's episode's start pose
+    first = np.zeros(batches.slots, int)  # each slot's episode's first chunk
+    pieces, base = [], 0  # the chunks' poses (slots, chunk_steps, 3) from chunk `base` on
+    chunks = admitted = 0
+    while (held >= 0).any():
+        s, p = program(model, tr, s, params)
+        pieces.append(np.asarray(p))
+        chunks += 1
+        ended = np.flatnonzero((held >= 0) & np.asarray(s.done))
+        if ended.size:
+            paths = [np.concatenate([origin[i][None]] + [q[i] for q in pieces[first[i] - base:]])
+                     for i in ended]
+            longest = max(len(q) for q in paths)
+            paths = np.stack([np.concatenate([q, np.repeat(q[-1:], longest - len(q), 0)])
+                              for q in paths])
+            on_ended(held[ended], ended, s, paths)
+            held[ended] = -1
+        if on_chunk is not None:
+            on_chunk(s, held >= 0)
+        free = np.flatnonzero(held < 0)[: len(queued)]
+        if free.size:
+            new, queued = np.asarray(queued[: free.size]), queued[free.size:]
+            model, tr, s, params = batches.admit(model, tr, s, params, free, new)
+            held[free] = new
+            origin[free] = np.asarray(batches.start)[new]
+            first[free] = chunks
+            admitted += free.size
+        if (held >= 0).any():  # poses no running episode needs any more go
+            keep = first[held >= 0].min()
+            pieces, base = pieces[keep - base:], keep
+    return dict(chunks=chunks, admitted=admitted)
 
 
 def _sharder(devices):
@@ -113,16 +196,26 @@ class Batches:
         self.slots = -(-size // len(self.devices)) * len(self.devices)  # == size on one device
         self._put = _sharder(self.devices) if len(self.devices) > 1 else None
         self._world = World.for_houses(truth.house)
-        self.axes = self._reset = self._chunk = None
+        # refills come in blocks of a quarter of the batch: a chunk of 50 steps ends about a
+        # third of a full batch's episodes early on, a few late
+        self.refill_rows = -(-self.slots // 4)
+        self.axes = self._reset = self._chunk = self._admit = None
 
     def inputs(self, lo: int):
         """(hi, model, truth, state, params) of the batch of episodes lo:hi, reset and placed
         as the chunk program takes them (sharded before the first compile: shardings are part
-        of the programs' keys; an external-VLM batch committed to its device)."""
+        of the programs' keys; an external-VLM batch committed to its device). A short last
+        batch's spare slots hold copies of its last episode, marked done (they cost no steps)."""
         hi = min(lo + self.size, self.n)
+        return (hi,) + self.inputs_of(np.arange(lo, hi))
+
+    def inputs_of(self, eps):
+        """(model, truth, state, params) of a batch whose first slots hold episodes ``eps``
+        (k <= slots indices), its spare slots done."""
+        eps = np.asarray(eps)
 
         def part(tree):
-            return take_rows(tree, lo, hi, self.slots)
+            return take_rows(tree, eps, self.slots)
         tr = part(self.truth)
         model, axes = self._world.batched_model(tr.house)
         if self._reset is None:  # every batch has the same shapes: one program for all
@@ -132,16 +225,62 @@ class Batches:
                 self._chunk = _sharded_chunk(axes, self.lcfg, self.devices)
         params = loop.LoopParams(part(self.manager), *self.nets)
         start, keys = part(self.start), part(self.keys)
+        spare = jnp.arange(self.slots) >= eps.size
         if self._put is None:
             s = self._reset(tr, jnp.asarray(start), keys)
+            s = s.replace(done=s.done | spare)
         else:
             put = self._put
             model, tr = put(model, axes), put(tr, loop.TRUTH_AXES)
             params = put(params, loop.params_axes(0))
-            s = put(self._reset(tr, put(start, 0), put(keys, 0)), 0)
+            s = self._reset(tr, put(start, 0), put(keys, 0))
+            s = put(s.replace(done=s.done | put(spare, 0)), 0)
         if self.external:
             model, tr, s, params = jax.device_put((model, tr, s, params), self.devices[0])
-        return hi, model, tr, s, params
+        return model, tr, s, params
+
+    def admit(self, model, tr, s, params, slots, eps):
+        """The batch with episodes ``eps`` (k,) reset into its slots ``slots`` (k,), the other
+        slots as they were: (model, truth, state, params). On the device, in blocks of
+        ``refill_rows`` slots (one compiled program)."""
+        for i in range(0, len(eps), self.refill_rows):
+            args = self._admit_args(model, tr, s, params, slots[i:i + self.refill_rows],
+                                    eps[i:i + self.refill_rows])
+            fields, trs, state, manager = self.compile_admit(*args)(*args)
+            if self._put is not None:
+                put = self._put
+                fields, trs = put(fields, 0), put(trs, loop.TRUTH_AXES.replace(mesh=None))
+                state, manager = put(state, 0), put(manager, 0)
+            model = model.tree_replace(fields)
+            tr, s = trs.replace(mesh=tr.mesh), state
+            params = params.replace(manager=manager)
+        return model, tr, s, params
+
+    def _admit_args(self, model, tr, s, params, slots, eps) -> tuple:
+        """``_admit``'s inputs for up to ``refill_rows`` (slot, episode) pairs."""
+        eps = np.asarray(eps, int)
+        at = np.full(self.refill_rows, self.slots, np.int32)  # beyond the batch: dropped
+        at[:eps.size] = slots
+
+        def part(tree):
+            return take_rows(tree, eps, self.refill_rows)
+        return ({f: getattr(model, f) for f, ax in _house_axes(self.axes).items() if ax == 0},
+                tr.replace(mesh=None), s, params.manager, jnp.asarray(at),
+                part(self.truth).replace(mesh=None), part(self.start), part(self.keys),
+                part(self.manager))
+
+    def compile_admit(self, *args):
+        """``admit``'s program, compiled on its first call for ``_admit_args``' shapes (or those
+        of ``inputs_of``'s (model, truth, state, params): a run compiles it with the chunk
+        program's)."""
+        if self._admit is None:
+            if len(args) == 4:
+                args = self._admit_args(*args, slots=[self.slots], eps=[0])
+            static = ("admit", self.lcfg, jax.tree.flatten(self.axes, is_leaf=lambda x: x is None))
+            self._admit = program_cache.compile(
+                functools.partial(_admit, self._world, self.lcfg), args, args[:4], static,
+                enabled=None if self._put is None else False)
+        return self._admit
 
     def compile(self, model, tr, s, params):
         """(chunk program, its memory plan per device) for inputs shaped like ``inputs``'.

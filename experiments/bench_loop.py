@@ -217,7 +217,7 @@ def bench_loop(batch_sizes=(4,), width: int = 160, height: int = 120, repeats: i
     world = World.for_houses(truth_all.house)
     rows = []
     for b in batch_sizes:
-        truth = take_rows(truth_all, 0, b, b)
+        truth = take_rows(truth_all, slice(0, b), b)
         t0 = time.perf_counter()
         model, axes = world.batched_model(truth.house)
         reset_fn, chunk_fn = loop.batched(axes, lcfg)

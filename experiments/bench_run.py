@@ -20,6 +20,12 @@ local devices). The program is compiled once per (setup, B), run once to warm up
 ``--repeats`` times (``jax.block_until_ready``); the figure is the median. agent-steps counts
 the steps episodes actually took (a finished episode stops counting).
 
+With ``--stream-episodes N`` each (setup, B) instead runs N episodes through B slots two
+ways, alternately, with the same compiled program: streamed (``batches.sim_stream``: a slot
+takes the next episode when its own ends, ``ofjax run``'s default) and batch after batch
+(``run.refill=false``: each batch until its longest episode ends); the row gives both rates
+and their ratio.
+
 Usage: ``python -m experiments.bench_run --batch-sizes 256,1024,4096 --setups all``.
 """
 from __future__ import annotations
@@ -36,7 +42,7 @@ import jax
 import numpy as np
 
 from experiments import loop, runner
-from experiments.batches import Batches, sim_batch
+from experiments.batches import Batches, sim_batch, sim_stream
 from ofjax import frontiernet as fnet
 from ofjax import frontiernet_convert
 from policies import pointnav, pointnav_convert
@@ -110,12 +116,62 @@ def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) ->
                 steps_per_episode=steps / cfg.episodes)
 
 
+def bench_stream(cfg: runner.RunConfig, repeats: int) -> dict:
+    """Times ``cfg.episodes`` episodes through ``cfg.batch`` slots streamed and batch after
+    batch, alternately (medians of ``repeats`` each, after one warm-up chunk); one table row.
+    Each way's time includes making its batches' inputs (resets, transfers)."""
+    inp = runner.prepare(cfg)
+    lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
+    b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
+                runner.network_weights(cfg))
+    n = cfg.episodes
+    first = b.inputs_of(np.arange(min(n, b.slots)))
+    t0 = time.perf_counter()
+    program, _ = b.compile(*first)
+    b.compile_admit(*first)
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(program(*first))
+
+    def streamed() -> int:
+        steps = [0]
+
+        def on_ended(eps, slots, state, poses):
+            steps[0] += int(np.asarray(state.t)[slots].sum())
+        sim_stream(b, program, b.inputs_of(np.arange(min(n, b.slots))), np.arange(n), on_ended)
+        return steps[0]
+
+    def batch_by_batch() -> int:
+        steps = 0
+        for lo in range(0, n, b.size):
+            hi, model, tr, s, params = b.inputs(lo)
+            s, _ = sim_batch(program, model, tr, s, params, lcfg)
+            steps += int(np.asarray(s.t)[: hi - lo].sum())
+        return steps
+
+    times = {streamed: [], batch_by_batch: []}
+    steps = {}
+    for _ in range(repeats):
+        for way in times:
+            t0 = time.perf_counter()
+            steps[way] = way()
+            times[way].append(time.perf_counter() - t0)
+    if steps[streamed] != steps[batch_by_batch]:
+        raise AssertionError(f"the two ways took {steps[streamed]} and {steps[batch_by_batch]} "
+                             "agent-steps: the same episodes must take the same steps")
+    sec, ref = statistics.median(times[streamed]), statistics.median(times[batch_by_batch])
+    total = steps[streamed]
+    return dict(episodes=n, agent_steps=total, seconds=sec, agent_steps_per_s=total / sec,
+                compile_s=compile_s, steps_per_episode=total / n, batches_seconds=ref,
+                batches_agent_steps_per_s=total / ref, speedup=ref / sec)
+
+
 def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
           weights: str = "", frontier_weights: str = "", split: str = "hm3d-like",
-          reference: bool = False) -> list[dict]:
+          reference: bool = False, stream_episodes: int = 0) -> list[dict]:
     """One row per (setup, batch); ``resolutions``: setup -> (width, height). ``reference``:
     also the dense loop, right after each sparse row (its row's setup ends in "/dense", and
-    the sparse row gets ``speedup`` = the ratio of the two agent-steps/s)."""
+    the sparse row gets ``speedup`` = the ratio of the two agent-steps/s).
+    ``stream_episodes``: rows of ``bench_stream`` with that many episodes instead."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         if any(map(_learned, setups)) and not (weights and frontier_weights):
@@ -126,11 +182,13 @@ def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
                     if _learned(name) else {})
             width, height = resolutions[name]
             for b in batch_sizes:
-                cfg = runner.RunConfig(episodes=b, batch=b, vlm="semantic", width=width,
-                                       height=height, split=split, max_steps=max_steps,
-                                       progress=False, plots=0, **SETUPS[name], **nets)
+                cfg = runner.RunConfig(episodes=stream_episodes or b, batch=b, vlm="semantic",
+                                       width=width, height=height, split=split,
+                                       max_steps=max_steps, progress=False, plots=0,
+                                       **SETUPS[name], **nets)
+                timed = bench_stream if stream_episodes else bench_batch
                 row = dict(setup=name, batch=b, resolution=f"{width}x{height}",
-                           **bench_batch(cfg, repeats))
+                           **timed(cfg, repeats))
                 rows.append(row)
                 if reference:
                     ref = dict(row, setup=name + "/dense", **bench_batch(cfg, repeats, True))
@@ -148,7 +206,13 @@ HEADER = (f"{'setup':24s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/b
 
 
 def format_row(r: dict) -> str:
-    speedup = f"  {r['speedup']:.2f}x vs dense" if "speedup" in r else ""
+    if "batches_seconds" in r:
+        speedup = (f"  {r['episodes']} episodes; batch by batch {r['batches_seconds']:.2f} s "
+                   f"({r['batches_agent_steps_per_s']:,.0f}/s): {r['speedup']:.2f}x")
+    elif "speedup" in r:
+        speedup = f"  {r['speedup']:.2f}x vs dense"
+    else:
+        speedup = ""
     return (f"{r['setup']:24s} {r['resolution']:>7s} {r['batch']:6d} "
             f"{r['agent_steps_per_s']:14,.0f} "
             f"{r['seconds']:8.2f} {r['steps_per_episode']:8.1f} {r['compile_s']:9.1f}{speedup}")
@@ -167,6 +231,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--frontier-weights", default="", help="FrontierNet weights (default: random)")
     p.add_argument("--reference", action="store_true",
                    help="also time the dense loop (no sparse steps) after each row: the ratio")
+    p.add_argument("--stream-episodes", type=int, default=0,
+                   help="N: time N episodes through each batch size streamed vs batch by batch")
     a = p.parse_args(argv)
     setups = list(SETUPS) if a.setups == "all" else a.setups.split(",")
     unknown = set(setups) - set(SETUPS)
@@ -178,7 +244,8 @@ def main(argv=None) -> list[dict]:
           f"{a.repeats}")
     print(HEADER)
     return bench([int(b) for b in a.batch_sizes.split(",")], setups, res, a.max_steps,
-                 a.repeats, a.weights, a.frontier_weights, a.split, a.reference)
+                 a.repeats, a.weights, a.frontier_weights, a.split, a.reference,
+                 a.stream_episodes)
 
 
 if __name__ == "__main__":

@@ -8,10 +8,11 @@ process 0's HOST:PORT. The scheme is the simplest that gives the single-process 
 2. Every process draws all of the run's episodes (they are a function of the flags) and checks
    ``--out`` (read only); then all meet at a barrier, and only process 0 writes config.json.
 3. The run's device batches (of ``--batch`` episodes, as in a single-process run) are dealt
-   round-robin: batch b goes to process b % N, which runs it on its own local devices (sharded
-   over them when it has several: ``runner.run_batches``) and appends its rows to its own part
-   file ``results.p<I>.jsonl`` and its batch timings to ``timing.p<I>.json``. Each process
-   writes the trajectory pictures of its own batches (distinct files).
+   round-robin: batch b goes to process b % N, which runs the episodes of its batches on its
+   own local devices (streamed through one batch's slots, or batch by batch; sharded over the
+   devices when it has several: ``runner.run_batches``) and appends its rows to its own part
+   file ``results.p<I>.jsonl`` and its timings to ``timing.p<I>.json``. Each process writes
+   the trajectory pictures of its own episodes (distinct files).
 4. All meet at a second barrier; process 0 merges the part files into results.jsonl in episode
    order (each row names its episode ``index``), deletes them and writes
    summary.json from the whole results.jsonl, as a single-process run does. results.jsonl is
@@ -24,9 +25,9 @@ CPU, jax 0.10.2 does cross-process collectives through gloo by default (set here
 ``--resume`` continues a killed multi-process run when started with the same N (config.json
 records N; another N is refused as another config). If results.jsonl is there, the merge was
 done and nothing is rerun. Otherwise each process cuts a torn last line off its part file and
-runs the rest of its share: a batch with rows still missing runs whole again (the same seed
-gives the same rows) and only the missing rows are appended; the merge then gives the
-uninterrupted run's results.jsonl.
+runs the rest of its share: the episodes whose rows are missing (batch by batch: a batch with
+rows still missing runs whole again, the same seed giving the same rows, and only the missing
+rows are appended); the merge then gives the uninterrupted run's results.jsonl.
 It runs the simulated VLMs inside the compiled loop only (an external VLM is refused).
 """
 from __future__ import annotations
@@ -102,13 +103,12 @@ def part_path(out: str, index: int) -> str:
 
 
 def write_timing(out: str, index: int, timing: list, compile_s: float, memory,
-                 skipped: int = 0, resumed: int = 0) -> None:
-    """This process's batch timings (``skipped``: its first batches, done by an earlier run
-    that was killed, which have no timing row here; ``resumed``: the rows that run wrote)."""
+                 resumed: int = 0) -> None:
+    """This process's timing rows (``resumed``: the rows an earlier, killed run wrote)."""
     path = os.path.join(out, TIMING_NAME.format(index))
     with open(path + ".tmp", "w") as f:
         json.dump(dict(timing=timing, compile_seconds=compile_s, memory=memory,
-                       skipped=skipped, resumed=resumed), f)
+                       resumed=resumed), f)
     os.replace(path + ".tmp", path)
 
 
@@ -119,10 +119,10 @@ def remove_parts(out: str, count: int) -> None:
                 os.remove(path)
 
 
-def merge(out: str, total: int, bsz: int, count: int):
+def merge(out: str, total: int, count: int):
     """Process 0, after the last barrier: the part files -> results.jsonl (episode order,
-    ``report.write_in_order``); the parts' timings -> (this invocation's batch timing rows in
-    run order, compile seconds (the slowest process's), memory plan, episodes whose rows an
+    ``report.write_in_order``); the parts' timings -> (this invocation's timing rows, process
+    by process, compile seconds (the slowest process's), memory plan, episodes whose rows an
     earlier invocation wrote). Deletes the part files once results.jsonl is whole."""
     lines, timings = [], []
     for i in range(count):
@@ -130,12 +130,7 @@ def merge(out: str, total: int, bsz: int, count: int):
             lines += f.read().split(b"\n")[:-1]
         with open(os.path.join(out, TIMING_NAME.format(i))) as f:
             timings.append(json.load(f))
-    batches = []
-    for b in range(-(-total // bsz)):
-        p = b % count
-        own = b // count - timings[p]["skipped"]
-        if own >= 0:
-            batches.append(timings[p]["timing"][own])
+    batches = [row for t in timings for row in t["timing"]]
     report.write_in_order(os.path.join(out, "results.jsonl"), lines, total)
     remove_parts(out, count)
     compile_s = max(t["compile_seconds"] for t in timings)

@@ -168,8 +168,9 @@ def replay_single(cfg: runner.RunConfig, row: int, steps: int):
 
 
 def replay_batch(cfg: runner.RunConfig, row: int, steps: int):
-    """Episode ``row`` stepped inside its own device batch, vmapped as ``runner.run_batches``
-    ran it (rows lo:lo + bsz, the last batch padded with copies of its last row), one jitted
+    """Episode ``row`` stepped inside a device batch of the run's size, vmapped as
+    ``runner.run_batches`` runs one (rows lo:lo + bsz, the last batch padded; an episode's row
+    does not depend on its neighbours, so a streamed run's row comes out too), one jitted
     vmapped ``loop.step`` per step (the run scanned chunks of them); the row is taken from it.
     Returns what ``replay_single`` does."""
     inp, lcfg, nets = _inputs(cfg, row)

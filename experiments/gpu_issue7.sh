@@ -4,15 +4,19 @@
 # 1. End-to-end agent-steps/s (experiments.bench_run) over batch sizes, geometric detector +
 #    map controller (SIZES1; REF_SIZES: sparse vs dense loop side by side) and FrontierNet +
 #    PointNav network, random weights (SIZES2), FrontierNet in float32 and bfloat16.
+#    STREAM_EPISODES (default 16384) episodes through STREAM_SIZES (default 4096) slots,
+#    streamed (a slot takes the next episode as its own ends) vs batch by batch (part stream).
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
-#    episode generation and compilation, in one batch; then again from the caches.
+#    episode generation and compilation, in one batch; then again from the caches; then from
+#    the caches through each of EVAL_SLOTS' slot counts (default 1024).
 # 3. A threshold x method sweep: side by side in one program vs one point after another.
 # 4. Where a step's time goes (experiments.profile_loop, PROFILE_BATCH episodes, command
 #    buffers off so that every kernel keeps its HLO name): the first 50 steps, then a whole
 #    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
 # BASELINE=DIR (an export of an earlier commit's packages) times section 1's geometric + map
 # batches with that tree too, side by side in the same call.
-# LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile);
+# LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile;
+# also stream);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
 set -o pipefail
 [ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
@@ -42,6 +46,12 @@ parts=${PARTS:-e2e,eval,sweep,profile}
         --max-steps "${MAX_STEPS:-500}"
     fi
   fi
+  if [[ $parts == *stream* ]]; then
+    echo "== ${STREAM_EPISODES:-16384} episodes streamed through the slots vs batch by batch"
+    timeout "${T7:-400}" python3 -m experiments.bench_run --setups geometric+map \
+      --batch-sizes "${STREAM_SIZES:-4096}" --stream-episodes "${STREAM_EPISODES:-16384}" \
+      --repeats 1 --max-steps "${MAX_STEPS:-500}"
+  fi
   if [[ $parts == *eval* ]]; then
     # twice: the first run generates the episodes and compiles; the second reads both from the
     # caches (~/.cache/ofjax/episodes, ~/.cache/ofjax/xla), as a rerun or a sweep's next point
@@ -61,6 +71,15 @@ a, b = ([json.loads(l) for l in open(f"/tmp/eval2000_{p}.jsonl")] for p in ("fir
 d = [x["episode_id"] for x, y in zip(a, b) if x != y]
 print(f"rows that differ between the two runs: {len(d)} of {len(a)}", d[:5])
 PY
+    for slots in ${EVAL_SLOTS-1024}; do
+      echo "== the same 2,000 episodes streamed through $slots slots, from the caches"
+      rm -rf /tmp/eval2000
+      time timeout "${T3:-120}" $ofjax run --episodes benchmark --batch "$slots" \
+        --vlm semantic --no-progress --plots 0 --out /tmp/eval2000 | tail -3
+      cp /tmp/eval2000/summary.json "$out/eval2000_slots${slots}_summary.json"
+      cmp -s /tmp/eval2000/results.jsonl /tmp/eval2000_second.jsonl &&
+        echo "rows identical to the one-batch run's" || echo "ROWS DIFFER from the one-batch run's"
+    done
   fi
   if [[ $parts == *sweep* ]]; then
     echo "== sweep: 3 tau_merge x 3 T_stall x 2 methods, ${SWEEP_EPISODES:-256} episodes"

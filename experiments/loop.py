@@ -13,7 +13,8 @@ Under vmap a plain per-episode `cond` becomes a `select` that computes both bran
 episode. The loop's sparse steps use ``sparse_batch.cond`` instead, whose batching rule runs the
 branch on the episodes that take it only: detection on this step's keyframe episodes (FrontierNet
 is the costliest part of a learned-detector step), and everything on the unfinished episodes (a
-batch runs until its longest episode ends, most of its episodes finished long before).
+batch runs until its longest episode ends, most of its episodes finished long before; a run
+streaming episodes through the slots has such a tail once, at its end).
 """
 from __future__ import annotations
 
@@ -74,7 +75,8 @@ class LoopConfig:
       max_steps: habitat's episode step limit (500).
       success_distance: habitat ObjectNav success distance (0.1 m).
       grid_res: m per cell of the DistanceToGoal field.
-      chunk_steps: steps per compiled chunk (the host's progress granularity).
+      chunk_steps: steps per compiled chunk (the host's progress granularity, and when a
+        finished episode's slot takes the next episode: ``batches.sim_stream``).
       sparse_min_batch: under vmap over at least this many episodes, detect on the keyframe
         episodes only and skip finished episodes (``sparse_batch.cond``); smaller batches
         compute every step of every episode and keep what is needed (the same results from a

@@ -16,7 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from experiments import distributed, loop, methods, plots, report, vlm_loop
-from experiments.batches import Batches, episode_devices, sim_batch
+from experiments.batches import Batches, episode_devices, sim_batch, sim_stream
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
@@ -87,6 +87,9 @@ class RunConfig:
     max_steps: int = 500
     # steps per compiled chunk: how often the host sees the batch (progress, finished rows)
     chunk_steps: int = 50
+    # a batch's slot takes the run's next episode when its own ends (batches.sim_stream);
+    # False: batch after batch, each until its longest episode ends (an external VLM's runs)
+    refill: bool = True
     plots: int = 4
     progress: bool = True
     scene: str = ""  # mesh file: run the habitat episodes of episodes_file on it
@@ -384,83 +387,108 @@ def network_weights(cfg: RunConfig) -> tuple:
 
 
 def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, progress: bool,
-                on_rows, targets=None, queue=None, starts=None):
-    """Runs the batches of episodes that begin at ``starts`` (default: all; a multiple of the
-    batch size each) on the device (``experiments.batches``: sharded over the local devices,
-    one program for all) and hands every episode over as it ends, at the end of the chunk of
-    ``cfg.chunk_steps`` steps it ends in: ``on_rows(lo, idx, fin, poses, state)`` with lo the
-    batch's first episode, idx (k,) the finished episodes' places in the batch (those of one
-    chunk, in order), fin their final metrics (dict of (k,) arrays), poses (k, T' + 1, 3) up
-    to the chunk's end and ``state`` the whole batch's device state. ``manager``: each
-    episode's thresholds (leading axis n, ``with_variants``). Returns (per-batch timing rows,
-    compile seconds, the compiled program's memory plan per device, the external VLM's stats
-    or None).
+                on_rows, targets=None, queue=None, todo=None):
+    """Runs episodes ``todo`` (indices in run order; default all) on the device
+    (``experiments.batches``: sharded over the local devices, one program for all) and hands
+    every episode over as it ends, at the end of the chunk of ``cfg.chunk_steps`` steps it ends
+    in: ``on_rows(eps, slots, fin, poses, state)`` with eps (k,) the episodes, slots (k,) their
+    rows in ``state`` (the whole batch's device state), fin their final metrics (dict of (k,)
+    arrays) and poses (k, T' + 1, 3) up to the chunk's end. ``manager``: each episode's
+    thresholds (leading axis n, ``with_variants``). Returns (timing rows, compile seconds, the
+    compiled program's memory plan per device, the external VLM's stats or None).
 
-    With ``queue`` (an external-VLM run) every step asks it the loop's questions
-    (``experiments.vlm_loop``) about ``targets`` (goal text per episode) and an episode is
-    handed over at the end of the step it ends in."""
+    With ``cfg.refill`` the episodes stream through one batch's slots (``batches.sim_stream``),
+    one timing row for all; otherwise batch after batch of ``--batch`` consecutive episodes
+    (a batch holding any of ``todo`` runs whole; ``on_rows`` may see episodes not in it), a
+    timing row each. With ``queue`` (an external-VLM run) every step asks it the loop's
+    questions (``experiments.vlm_loop``) about ``targets`` (goal text per episode), batch after
+    batch, and an episode is handed over at the end of the step it ends in."""
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
     batches = Batches(truth, start, keys, manager, lcfg, batch_size(cfg, start.shape[0]),
                       network_weights(cfg), external=queue is not None)
     n, bsz = batches.n, batches.size
-    starts = list(range(0, n, bsz) if starts is None else starts)
+    todo = np.arange(n) if todo is None else np.asarray(todo, int)
+    refill = cfg.refill and queue is None
+    groups = ([todo] if refill else
+              [np.arange(lo, min(lo + bsz, n)) for lo in sorted(set(todo // bsz * bsz))])
+    groups = [g for g in groups if g.size]
     timing, compile_s, stats = [], 0.0, []
-    bar = tqdm(total=sum(min(lo + bsz, n) - lo for lo in starts) * cfg.max_steps, unit="step",
+    bar = tqdm(total=sum(g.size for g in groups) * cfg.max_steps, unit="step",
                disable=not progress, desc="episodes", smoothing=0.0)
     programs = memory = sim_fn = None
     final = jax.jit(jax.vmap(lambda x: loop.finalize(x, lcfg)))
     ended_count = [0]  # episodes ended in this invocation (the bar's postfix)
-    for lo in starts:
-        hi, model, tr, s, params = batches.inputs(lo)
+    for eps in groups:
+        model, tr, s, params = batches.inputs_of(eps[: batches.slots])
         if programs is None:
             t0 = time.perf_counter()
             if queue is None:
                 programs, memory = batches.compile(model, tr, s, params)
+                if refill:
+                    batches.compile_admit(model, tr, s, params)
             else:
                 programs = vlm_loop.batched_halves(batches.axes, lcfg)
                 vlm_loop.compile_halves(programs, model, tr, s, params)
             compile_s = time.perf_counter() - t0
-        handed = np.zeros(hi - lo, bool)
-        done_steps, hand_s, agent_steps = [0], [0.0], [0]
+        ended_steps, hand_s, agent_steps = [0], [0.0], [0]
 
-        def hand_over(state, poses, ended, lo=lo, handed=handed):
-            idx = np.flatnonzero(ended & ~handed)
-            if idx.size:
-                t0 = time.perf_counter()
-                handed[idx] = True
-                ended_count[0] += idx.size
-                bar.set_postfix(ended=ended_count[0], refresh=False)
-                fin = jax.tree.map(lambda v: np.asarray(v)[idx], final(state))
-                agent_steps[0] += int(fin["num_steps"].sum())  # every episode comes here once
-                on_rows(lo, idx, fin, np.concatenate([p[idx] for p in poses], 1), state)
-                hand_s[0] += time.perf_counter() - t0
+        def hand_over(held, slots, state, poses):
+            t0 = time.perf_counter()
+            ended_count[0] += slots.size
+            bar.set_postfix(ended=ended_count[0], refresh=False)
+            fin = jax.tree.map(lambda v: np.asarray(v)[slots], final(state))
+            agent_steps[0] += int(fin["num_steps"].sum())  # every episode comes here once
+            ended_steps[0] += slots.size * cfg.max_steps
+            on_rows(held, slots, fin, poses, state)
+            hand_s[0] += time.perf_counter() - t0
 
-        def on_step(state, poses, lo=lo, hi=hi):
-            t = np.minimum(np.asarray(state.t)[: hi - lo], cfg.max_steps)
-            bar.update(int(t.sum()) - done_steps[0])
-            done_steps[0] = int(t.sum())
-            hand_over(state, poses, np.asarray(state.done)[: hi - lo])
+        shown = [0]  # this group's steps on the bar
+
+        def on_chunk(state, active):
+            t = np.minimum(np.asarray(state.t), cfg.max_steps)
+            now = ended_steps[0] + int(t[active].sum())
+            bar.update(now - shown[0])
+            shown[0] = now
 
         t0 = time.perf_counter()
-        if queue is None:
-            s, path = sim_batch(programs, model, tr, s, params, lcfg, on_step)
+        row = dict(episodes=int(eps.size), slots=batches.slots)
+        if refill:
+            row.update(sim_stream(batches, programs, (model, tr, s, params), eps, hand_over,
+                                  on_chunk))
         else:
-            names = list(targets[lo:hi]) + [targets[hi - 1]] * (batches.slots - (hi - lo))
-            simulated = queue.backend if isinstance(queue.backend, SimulatedBackend) else None
-            service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
-                                           cfg.vlm_mode, cfg.vlm_history, simulated)
-            if simulated is not None and sim_fn is None:
-                sim_fn = batched_sim_answers(lcfg)
-            s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
-                                            cfg.max_steps, on_step, sim_fn)[:2]
-            stats.append(service.stats)
-        hand_over(s, [path], np.ones(hi - lo, bool))  # those the step limit ended
-        jax.block_until_ready(s)
+            handed = np.zeros(eps.size, bool)
+
+            def on_step(state, poses, handed=handed, eps=eps):
+                ended = np.flatnonzero(np.asarray(state.done)[: eps.size] & ~handed)
+                if ended.size:
+                    handed[ended] = True
+                    hand_over(eps[ended], ended, state,
+                              np.concatenate([p[ended] for p in poses], 1))
+                spare = np.zeros(batches.slots - eps.size, bool)
+                on_chunk(state, np.concatenate([~handed, spare]))
+
+            if queue is None:
+                s, path = sim_batch(programs, model, tr, s, params, lcfg, on_step)
+            else:
+                names = [targets[i] for i in eps] + [targets[eps[-1]]] * (batches.slots - eps.size)
+                simulated = queue.backend if isinstance(queue.backend, SimulatedBackend) else None
+                service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
+                                               cfg.vlm_mode, cfg.vlm_history, simulated)
+                if simulated is not None and sim_fn is None:
+                    sim_fn = batched_sim_answers(lcfg)
+                s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
+                                                cfg.max_steps, on_step, sim_fn)[:2]
+                stats.append(service.stats)
+            rest = np.flatnonzero(~handed)  # those the step limit ended
+            if rest.size:
+                handed[rest] = True
+                hand_over(eps[rest], rest, s, path[rest])
+            jax.block_until_ready(s)
         loop_s = time.perf_counter() - t0
-        bar.update((hi - lo) * cfg.max_steps - done_steps[0])
+        bar.update(eps.size * cfg.max_steps - shown[0])
         # loop_seconds includes handing the rows over (the writes): the run's own time
-        timing.append(dict(episodes=hi - lo, slots=batches.slots, loop_seconds=loop_s,
-                           write_seconds=hand_s[0], agent_steps=agent_steps[0]))
+        timing.append(dict(row, loop_seconds=loop_s, write_seconds=hand_s[0],
+                           agent_steps=agent_steps[0]))
     bar.close()
     merged = vlm_loop.ServiceStats.merge(stats) if queue is not None else None
     return timing, compile_s, memory, merged
@@ -693,25 +721,25 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         os.makedirs(cfg.out, exist_ok=True)
         results = distributed.part_path(cfg.out, me)
         open(results, "a" if resume else "w").close()  # merge reads every part
-    # episodes whose rows an earlier invocation wrote: a batch missing any runs whole again
-    # (the same seed gives the same rows) and appends only those it misses
+    # episodes whose rows an earlier invocation wrote are not run again (a batch-by-batch run
+    # runs a batch missing any whole again: the same seed gives the same rows, and appends
+    # only those it misses)
     written = set(report.row_indices(report.cut_torn(results))) if resume else set()
-    todo = [lo for lo in starts if not written.issuperset(range(lo, min(lo + bsz, len(meta))))]
-    skipped = len(starts) - len(todo)  # batches run in order: the whole ones are the first
+    todo = [i for lo in starts for i in range(lo, min(lo + bsz, len(meta))) if i not in written]
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
     queue = make_queue(cfg) if cfg.external else None
     prompt_set = load_prompt_set(cfg.prompt_set).id
 
-    def on_rows(lo, idx, fin, poses, state):
-        new = np.array([lo + i not in written for i in idx], bool)
-        idx, poses, fin = idx[new], poses[new], jax.tree.map(lambda v: v[new], fin)
-        rows = records(fin, poses, [meta[lo + i] for i in idx])
+    def on_rows(eps, slots, fin, poses, state):
+        new = np.array([i not in written for i in eps], bool)
+        eps, slots, poses = eps[new], slots[new], poses[new]
+        rows = records(jax.tree.map(lambda v: v[new], fin), poses, [meta[i] for i in eps])
         if queue is not None:
             rows = [dict(r, prompt_set=prompt_set, vlm_model=cfg.vlm_model) for r in rows]
-        drawn = np.flatnonzero(lo + idx < cfg.plots)
+        drawn = np.flatnonzero(eps < cfg.plots)
         if drawn.size:  # pictures first: once an episode's row is on disk, so is its picture
-            mgrs = jax.tree.map(lambda v: np.asarray(v)[idx[drawn]], state.agent.manager)
-            write_plots(cfg.out, truth, lo + idx[drawn], poses[drawn], mgrs,
+            mgrs = jax.tree.map(lambda v: np.asarray(v)[slots[drawn]], state.agent.manager)
+            write_plots(cfg.out, truth, eps[drawn], poses[drawn], mgrs,
                         [rows[j] for j in drawn])
         report.append_jsonl(results, rows)
 
@@ -726,17 +754,17 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     done = len(written)
     if nproc > 1:
         if not merged:
-            distributed.write_timing(cfg.out, me, timing, compile_s, memory, skipped, done)
+            distributed.write_timing(cfg.out, me, timing, compile_s, memory, done)
         distributed.barrier("ofjax-run-done")
         if me != 0:
-            print(f"process {me}: {len(todo)} batches into {cfg.out}")
+            print(f"process {me}: {len(todo)} episodes into {cfg.out}")
             return None
         results = os.path.join(cfg.out, "results.jsonl")
         if merged:  # what is left of the part files goes
             distributed.remove_parts(cfg.out, nproc)
             done = len(meta)
         else:
-            timing, compile_s, memory, done = distributed.merge(cfg.out, len(meta), bsz, nproc)
+            timing, compile_s, memory, done = distributed.merge(cfg.out, len(meta), nproc)
     else:  # rows land as episodes end; the finished file is in episode order
         with open(results, "rb") as f:
             report.write_in_order(results, f.read().split(b"\n")[:-1], len(meta))

@@ -104,8 +104,8 @@ def one_by_one(cfg: runner.RunConfig) -> dict:
                                   grid=(v.point,) if v.point else (), plots=0)
         inp = runner.prepare(one)
 
-        def on_rows(lo, idx, fin, poses, _state, inp=inp):
-            rows.extend(runner.records(fin, poses, [inp.meta[lo + i] for i in idx]))
+        def on_rows(eps, _slots, fin, poses, _state, inp=inp):
+            rows.extend(runner.records(fin, poses, [inp.meta[i] for i in eps]))
 
         timing, c, _, _ = runner.run_batches(inp.truth, inp.start, inp.keys, inp.manager, one,
                                              False, on_rows)

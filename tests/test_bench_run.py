@@ -1,5 +1,6 @@
 """experiments.bench_run on a tiny batch: a whole-method row per (setup, batch), agent-steps
-counted from the episodes' own steps, and the setup names checked."""
+counted from the episodes' own steps, the streamed-vs-batch-by-batch row, and the setup names
+checked."""
 import pytest
 
 from experiments import bench_run
@@ -13,6 +14,19 @@ def test_one_tiny_row(capsys):
     r = rows[0]
     assert 0 < r["agent_steps"] <= 2 * 6 and r["agent_steps_per_s"] > 0
     assert r["steps_per_episode"] == r["agent_steps"] / 2
+    assert bench_run.format_row(r) in capsys.readouterr().out
+
+
+def test_streamed_vs_batch_by_batch_row(capsys):
+    rows = bench_run.main(["--batch-sizes", "2", "--setups", "geometric+map", "--max-steps",
+                           "6", "--repeats", "1", "--resolution", "48x36",
+                           "--stream-episodes", "5"])
+    (r,) = rows
+    assert (r["batch"], r["episodes"]) == (2, 5)
+    # both ways took the same agent-steps (bench_stream raises otherwise)
+    assert 0 < r["agent_steps"] <= 5 * 6 and r["steps_per_episode"] == r["agent_steps"] / 5
+    assert r["speedup"] == r["batches_seconds"] / r["seconds"] > 0
+    assert "batch by batch" in bench_run.format_row(r)
     assert bench_run.format_row(r) in capsys.readouterr().out
 
 

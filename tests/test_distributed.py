@@ -3,13 +3,13 @@
 Every run is a fresh `python -m experiments.cli run` process on CPU (JAX reads the device count
 and the process group when it starts). One single-process, one-device run is the reference:
 
-* (a) with two forced host devices the episodes of each batch are sharded over both (a batch of
-  3 is padded to 4 slots); results.jsonl equals the reference's byte for byte and the summary
-  says 2 devices;
+* (a) with two forced host devices the batch's slots are sharded over both (3 slots padded to
+  4, the 7 episodes streamed through them); results.jsonl equals the reference's byte for byte
+  and the summary says 2 devices;
 * (b) two processes of one device each, started at once and meeting at a coordinator on a free
-  port, form one run (batches 0 and 2 on process 0, batch 1 on process 1); process 0's merged
-  results.jsonl equals the reference's byte for byte, no part file is left, and summary.json
-  equals the reference's but for timings and the environment;
+  port, form one run (the episodes of batches 0 and 2 on process 0, of batch 1 on process 1);
+  process 0's merged results.jsonl equals the reference's byte for byte, no part file is left,
+  and summary.json equals the reference's but for timings and the environment;
 * (c) a second two-process run is killed (SIGKILL, both processes) as soon as process 0's first
   batch is in its part file, a torn half line is appended to that file, and the two processes
   are started again with --resume: the merged results.jsonl equals the reference's byte for
@@ -152,7 +152,7 @@ def test_episodes_sharded_over_two_devices_give_the_same_rows(runs):
     one, two = _summary(base / "ref"), _summary(base / "two_devices")
     assert one["environment"]["devices_used"] == 1
     assert two["environment"]["devices_used"] == 2 and two["environment"]["processes"] == 1
-    assert [b["slots"] for b in two["batches"]] == [4, 4, 4]  # 3, 3 and 1 episodes, padded
+    assert [(b["episodes"], b["slots"]) for b in two["batches"]] == [(7, 4)]  # 3 slots, padded
     assert {k: v for k, v in two.items() if k not in TIMING} == {
         k: v for k, v in one.items() if k not in TIMING}
 
@@ -166,7 +166,7 @@ def test_two_processes_form_one_run_with_the_same_rows(runs):
     _same_run(base, out)
     two = _summary(out)
     assert two["environment"]["processes"] == 2 and two["environment"]["devices_used"] == 2
-    assert [b["episodes"] for b in two["batches"]] == [3, 3, 1]
+    assert [b["episodes"] for b in two["batches"]] == [4, 3]  # episodes 0-2 and 6, then 3-5
 
 
 def _same_run(base: Path, out: Path, resumed: bool = False) -> None:

@@ -494,7 +494,7 @@ def test_scene_episodes_share_one_mesh(scene_files, exported):
     assert truth.mesh.tri.ndim == 3 and truth.house.box_pos.shape[0] == len(meta) == 2
     both, _, meta2, _ = runner.with_variants(truth, start, meta, cfg.variants(),
                                              cfg.manager_params())
-    batch = batches.take_rows(both, 0, 4, 5)
+    batch = batches.take_rows(both, slice(0, 4), 5)
     assert batch.mesh is truth.mesh and batch.goal.shape == (5,) and len(meta2) == 4
 
 

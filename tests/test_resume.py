@@ -5,7 +5,8 @@ results.jsonl and ends byte-identical to an uninterrupted run, and the run folde
   disk run side by side. Rows land as episodes end (chunks of 8 steps here), so the kill finds
   part of the first batch written, in the order its episodes ended. A torn half line is then
   appended to the killed run's results.jsonl (what a kill inside the write leaves), and
-  `--resume` continues it: the unfinished batch runs again and adds only its missing rows.
+  `--resume` continues it: the episodes without a row run (streamed through the batch's
+  slots) and add their rows.
   Its results.jsonl (put in episode order when the run ends) equals `ref`'s byte for byte; its
   summary.json is that of all rows and says what it took over; both record the environment
   (device, versions, commit).
@@ -97,7 +98,8 @@ def test_summary_is_of_all_rows_and_records_the_environment(runs):
     for key in ("episodes", "success_rate", "spl", "soft_spl", "failure_modes",
                 "per_category", "vlm_queries"):
         assert resumed[key] == ref[key], key
-    assert sum(b["episodes"] for b in resumed["batches"]) == EPISODES  # the first one again
+    # only the episodes without a row ran again
+    assert sum(b["episodes"] for b in resumed["batches"]) == EPISODES - runs["rows_at_kill"]
     for s in (ref, resumed):
         env = s["environment"]
         assert env["device"] == s["device"] and env["device_count"] >= 1

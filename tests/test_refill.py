@@ -1,0 +1,91 @@
+"""Continuous batching (``batches.sim_stream``): episodes streamed through a batch's slots, each
+slot taking the next episode when its own ends, give the rows and trajectories of the same
+episodes run all at once in one dense batch, in any order and with spare slots."""
+import dataclasses
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import loop, runner
+from experiments.batches import Batches, sim_batch, sim_stream
+
+EPISODES, SLOTS = 10, 4
+
+
+def small(lcfg: loop.LoopConfig, min_batch: int) -> loop.LoopConfig:
+    """Chunks of 16 steps; sparse steps from batches of ``min_batch`` on."""
+    return dataclasses.replace(lcfg, sparse_min_batch=min_batch, chunk_steps=16,
+                               planner=dataclasses.replace(lcfg.planner,
+                                                           sparse_min_batch=min_batch))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = runner.RunConfig(episodes=EPISODES, vlm="semantic", width=64, height=48,
+                           max_steps=48, progress=False, plots=0)
+    inp = runner.prepare(cfg)
+    lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
+    final = jax.jit(jax.vmap(lambda st: loop.finalize(st, lcfg)))
+    # the reference: every episode in one batch, dense (every step of every episode computed)
+    dense = small(lcfg, sys.maxsize)
+    ref = Batches(inp.truth, inp.start, inp.keys, inp.manager, dense, EPISODES)
+    _, model, tr, s0, params = ref.inputs(0)
+    program, _ = ref.compile(model, tr, s0, params)
+    s, poses = sim_batch(program, model, tr, s0, params, dense)
+    fin = jax.tree.map(np.asarray, final(s))
+    # the stream: SLOTS slots with every sparse step on (blocks down to one episode)
+    stream = Batches(inp.truth, inp.start, inp.keys, inp.manager, small(lcfg, 1), SLOTS)
+    first = stream.inputs_of(np.arange(SLOTS))
+    stream_program, _ = stream.compile(*first)
+    return dict(fin=fin, poses=poses, stream=stream, program=stream_program, final=final)
+
+
+def stream_rows(setup, eps):
+    """{episode: (final metrics, trajectory to its last step)} of ``eps`` streamed, and
+    sim_stream's counts, and the chunks' active-slot counts."""
+    b, final = setup["stream"], setup["final"]
+    rows, active = {}, []
+
+    def on_ended(ended, slots, state, poses):
+        assert not (set(ended.tolist()) & set(rows)), "an episode ended twice"
+        fin = jax.tree.map(lambda v: np.asarray(v)[slots], final(state))
+        for j, e in enumerate(ended):
+            steps = int(fin["num_steps"][j])
+            rows[int(e)] = ({k: v[j] for k, v in fin.items()}, poses[j][: steps + 1])
+
+    inputs = b.inputs_of(np.asarray(eps)[:SLOTS])
+    counts = sim_stream(b, setup["program"], inputs, eps,
+                        on_ended, lambda s, a: active.append(int(a.sum())))
+    return rows, counts, active
+
+
+def assert_same(setup, rows, eps):
+    assert sorted(rows) == sorted(eps)
+    for e in eps:
+        fin, path = rows[e]
+        steps = int(setup["fin"]["num_steps"][e])
+        np.testing.assert_array_equal(path, setup["poses"][e][: steps + 1], err_msg=str(e))
+        for k, v in setup["fin"].items():
+            np.testing.assert_array_equal(fin[k], v[e], err_msg=f"episode {e}: {k}")
+
+
+def test_stream_gives_the_rows_of_one_dense_batch(setup):
+    assert len(set(setup["fin"]["num_steps"].tolist())) > 1, "want episodes of different lengths"
+    rows, counts, active = stream_rows(setup, np.arange(EPISODES))
+    assert_same(setup, rows, range(EPISODES))
+    assert counts["admitted"] == EPISODES - SLOTS
+    # slots freed and refilled at different chunks: the batch stayed full while episodes waited
+    assert active[0] <= SLOTS and max(active) == SLOTS and active[-1] == 0
+    steps = setup["fin"]["num_steps"]
+    batch_by_batch = sum(-(-int(steps[lo:lo + SLOTS].max()) // 16)
+                         for lo in range(0, EPISODES, SLOTS))
+    assert counts["chunks"] < batch_by_batch
+
+
+def test_stream_of_a_subset_in_any_order_with_spare_slots(setup):
+    eps = [7, 2, 9]  # a resumed run's missing episodes: fewer than the slots
+    rows, counts, _ = stream_rows(setup, np.asarray(eps))
+    assert_same(setup, rows, eps)
+    assert counts["admitted"] == 0
