@@ -162,7 +162,8 @@ def bench_stream(cfg: runner.RunConfig, repeats: int) -> dict:
     total = steps[streamed]
     return dict(episodes=n, agent_steps=total, seconds=sec, agent_steps_per_s=total / sec,
                 compile_s=compile_s, steps_per_episode=total / n, batches_seconds=ref,
-                batches_agent_steps_per_s=total / ref, speedup=ref / sec)
+                batches_agent_steps_per_s=total / ref, speedup=ref / sec,
+                times=times[streamed], batches_times=times[batch_by_batch])
 
 
 def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
@@ -207,8 +208,11 @@ HEADER = (f"{'setup':24s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/b
 
 def format_row(r: dict) -> str:
     if "batches_seconds" in r:
-        speedup = (f"  {r['episodes']} episodes; batch by batch {r['batches_seconds']:.2f} s "
-                   f"({r['batches_agent_steps_per_s']:,.0f}/s): {r['speedup']:.2f}x")
+        each = "/".join(f"{a:.1f}" for a in r["times"])
+        each_ref = "/".join(f"{a:.1f}" for a in r["batches_times"])
+        speedup = (f"  {r['episodes']} episodes ({each} s); batch by batch "
+                   f"{r['batches_seconds']:.2f} s ({each_ref} s, "
+                   f"{r['batches_agent_steps_per_s']:,.0f}/s): {r['speedup']:.2f}x")
     elif "speedup" in r:
         speedup = f"  {r['speedup']:.2f}x vs dense"
     else:
