@@ -796,7 +796,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     summary["controller"] = cfg.controller
     summary["frontiers"] = cfg.frontiers
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
-    # A full batch's own rate is the throughput figure; a padded last batch dilutes the total.
+    # each timing row's own rate: the stream's, or each batch's (a short last batch's is lower)
     summary["batches"] = [dict(b, agent_steps_per_second=b["agent_steps"] / b["loop_seconds"])
                           for b in timing]
     with open(os.path.join(cfg.out, "summary.json"), "w") as f:
