@@ -1,5 +1,6 @@
 """A run's episodes as device batches: sliced, placed on the local devices, one compiled chunk
-program for all of them, and a batch stepped to its end.
+program for all of them, and either a batch stepped to its end or the episodes streamed through
+a batch's slots (``sim_stream``).
 
 ``ofjax run`` (``runner.run_batches``), the end-to-end benchmark (``bench_run``) and the
 episode videos (``episode_video``) build their batches here, so that what is timed and what is

@@ -163,7 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="share of goals with a relation: 'plant in the bathroom', 'chair near "
                           "a tv monitor', 'the red sofa' (success counts only those instances)")
     run.add_argument("--batch", type=_positive, default=None,
-                     help="episodes per device batch (default: all at once, at most 1024)")
+                     help="episodes in the device batch at once (default: all, at most 1024); "
+                     "more stream through its slots")
     run.add_argument("--max-steps", type=_positive, default=500)
     run.add_argument("--plots", type=int, default=4, help="trajectory pictures to write")
     run.add_argument("--no-progress", action="store_true")

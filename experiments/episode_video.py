@@ -7,8 +7,8 @@ row's slice of them is stepped on the host one step at a time (``loop.step``, ji
 episode) and every step's frame, frontier proposals and manager state are kept for drawing.
 The replay is checked against the row of results.jsonl (``matches_results``). Where the single
 episode does not reproduce the row (XLA may compile a vmapped batch to other float rounding
-than one episode), the row's whole device batch is stepped vmapped, as the run did, and the
-row is taken from it.
+than one episode), a device batch of the run's size holding it is stepped vmapped, as the run
+stepped one, and the row is taken from it.
 
 External-VLM runs (answers from a server through ``ofjax.serving``) cannot be replayed without
 asking the server again: they are refused (ValueError).

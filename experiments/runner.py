@@ -683,8 +683,8 @@ def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
 
 def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
-    folder: each device batch's trajectory pictures and then its results.jsonl rows as it
-    finishes, summary.json from the whole results.jsonl at the end. ``resume``: continue the
+    folder: each episode's trajectory picture and then its results.jsonl row as it ends,
+    summary.json from the whole results.jsonl at the end. ``resume``: continue the
     run in ``cfg.out`` (RunFolderError where there is none or its config differs); without it
     a folder holding a run is refused. ``inputs``: ``scene_inputs(cfg)`` when already loaded.
     Returns the summary.
