@@ -50,11 +50,6 @@ def program_memory(compiled, slots: int) -> dict | None:
     return plan
 
 
-def _house_axes(axes) -> dict:
-    """{model field: vmap axis} of the fields a house sets (``World.house_fields``)."""
-    return {f: getattr(axes, f) for f in HOUSE_FIELDS}
-
-
 def _admit(world: World, lcfg: loop.LoopConfig, fields, tr, s, manager, at, new_tr, start,
            keys, new_manager):
     """The batch's per-episode arrays with rows ``at`` (R,) (indices past the batch are
@@ -113,6 +108,7 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
     held[: min(eps.size, batches.slots)] = eps[: batches.slots]
     queued = list(eps[batches.slots:])
     origin = np.array(s.pose)  # (slots, 3) each slot's episode's start pose
+    start = np.asarray(batches.start)
     first = np.zeros(batches.slots, int)  # each slot's episode's first chunk
     pieces, base = [], 0  # the chunks' poses (slots, chunk_steps, 3) from chunk `base` on
     chunks = admitted = 0
@@ -122,11 +118,16 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
         chunks += 1
         ended = np.flatnonzero((held >= 0) & np.asarray(s.done))
         if ended.size:
-            paths = [np.concatenate([origin[i][None]] + [q[i] for q in pieces[first[i] - base:]])
-                     for i in ended]
-            longest = max(len(q) for q in paths)
-            paths = np.stack([np.concatenate([q, np.repeat(q[-1:], longest - len(q), 0)])
-                              for q in paths])
+            # episodes that started at the same chunk have paths of one length: one gather each
+            longest = 1 + (chunks - first[ended].min()) * pieces[-1].shape[1]
+            paths = np.empty((ended.size, longest, 3), np.float32)
+            for f in np.unique(first[ended]):
+                at = np.flatnonzero(first[ended] == f)
+                rows = ended[at]
+                path = np.concatenate([origin[rows][:, None]] + [q[rows] for q in
+                                                                 pieces[f - base:]], 1)
+                paths[at] = np.concatenate(
+                    [path, np.repeat(path[:, -1:], longest - path.shape[1], 1)], 1)
             on_ended(held[ended], ended, s, paths)
             held[ended] = -1
         if on_chunk is not None:
@@ -136,7 +137,7 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
             new, queued = np.asarray(queued[: free.size]), queued[free.size:]
             model, tr, s, params = batches.admit(model, tr, s, params, free, new)
             held[free] = new
-            origin[free] = np.asarray(batches.start)[new]
+            origin[free] = start[new]
             first[free] = chunks
             admitted += free.size
         if (held >= 0).any():  # poses no running episode needs any more go
@@ -244,10 +245,10 @@ class Batches:
         """The batch with episodes ``eps`` (k,) reset into its slots ``slots`` (k,), the other
         slots as they were: (model, truth, state, params). On the device, in blocks of
         ``refill_rows`` slots (one compiled program)."""
+        program = self.compile_admit(model, tr, s, params)
         for i in range(0, len(eps), self.refill_rows):
-            args = self._admit_args(model, tr, s, params, slots[i:i + self.refill_rows],
-                                    eps[i:i + self.refill_rows])
-            fields, trs, state, manager = self.compile_admit(*args)(*args)
+            fields, trs, state, manager = program(*self._admit_args(
+                model, tr, s, params, slots[i:i + self.refill_rows], eps[i:i + self.refill_rows]))
             if self._put is not None:
                 put = self._put
                 fields, trs = put(fields, 0), put(trs, loop.TRUTH_AXES.replace(mesh=None))
@@ -265,18 +266,16 @@ class Batches:
 
         def part(tree):
             return take_rows(tree, eps, self.refill_rows)
-        return ({f: getattr(model, f) for f, ax in _house_axes(self.axes).items() if ax == 0},
+        return ({f: getattr(model, f) for f in HOUSE_FIELDS},
                 tr.replace(mesh=None), s, params.manager, jnp.asarray(at),
                 part(self.truth).replace(mesh=None), part(self.start), part(self.keys),
                 part(self.manager))
 
-    def compile_admit(self, *args):
-        """``admit``'s program, compiled on its first call for ``_admit_args``' shapes (or those
-        of ``inputs_of``'s (model, truth, state, params): a run compiles it with the chunk
-        program's)."""
+    def compile_admit(self, model, tr, s, params):
+        """``admit``'s program for inputs shaped like ``inputs_of``'s, compiled once (a run
+        compiles it beside the chunk program; otherwise ``admit``'s first call does)."""
         if self._admit is None:
-            if len(args) == 4:
-                args = self._admit_args(*args, slots=[self.slots], eps=[0])
+            args = self._admit_args(model, tr, s, params, slots=[self.slots], eps=[0])
             static = ("admit", self.lcfg, jax.tree.flatten(self.axes, is_leaf=lambda x: x is None))
             self._admit = program_cache.compile(
                 functools.partial(_admit, self._world, self.lcfg), args, args[:4], static,

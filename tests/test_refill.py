@@ -77,7 +77,7 @@ def test_stream_gives_the_rows_of_one_dense_batch(setup):
     assert_same(setup, rows, range(EPISODES))
     assert counts["admitted"] == EPISODES - SLOTS
     # slots freed and refilled at different chunks: the batch stayed full while episodes waited
-    assert active[0] <= SLOTS and max(active) == SLOTS and active[-1] == 0
+    assert len(active) == counts["chunks"] and max(active) == SLOTS and active[-1] == 0
     steps = setup["fin"]["num_steps"]
     batch_by_batch = sum(-(-int(steps[lo:lo + SLOTS].max()) // 16)
                          for lo in range(0, EPISODES, SLOTS))
