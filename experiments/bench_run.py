@@ -24,7 +24,9 @@ With ``--stream-episodes N`` each (setup, B) instead runs N episodes through B s
 ways, alternately, with the same compiled program: streamed (``batches.sim_stream``: a slot
 takes the next episode when its own ends, ``ofjax run``'s default) and batch after batch
 (``run.refill=false``: each batch until its longest episode ends); the row gives both rates
-and their ratio.
+and their ratio (``--streamed-only``: the streamed way alone). ``--chunk-steps`` sets the steps
+per compiled chunk, which is also how long a streamed slot whose episode ended waits for the
+next one.
 
 Usage: ``python -m experiments.bench_run --batch-sizes 256,1024,4096 --setups all``.
 """
@@ -116,10 +118,10 @@ def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) ->
                 steps_per_episode=steps / cfg.episodes)
 
 
-def bench_stream(cfg: runner.RunConfig, repeats: int) -> dict:
-    """Times ``cfg.episodes`` episodes through ``cfg.batch`` slots streamed and batch after
-    batch, alternately (medians of ``repeats`` each, after one warm-up chunk); one table row.
-    Each way's time includes making its batches' inputs (resets, transfers)."""
+def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> dict:
+    """Times ``cfg.episodes`` episodes through ``cfg.batch`` slots streamed and (``batches``)
+    batch after batch, alternately (medians of ``repeats`` each, after one warm-up chunk); one
+    table row. Each way's time includes making its batches' inputs (resets, transfers)."""
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
@@ -148,31 +150,37 @@ def bench_stream(cfg: runner.RunConfig, repeats: int) -> dict:
             steps += int(np.asarray(s.t)[: hi - lo].sum())
         return steps
 
-    times = {streamed: [], batch_by_batch: []}
+    times = {streamed: [], batch_by_batch: []} if batches else {streamed: []}
     steps = {}
     for _ in range(repeats):
         for way in times:
             t0 = time.perf_counter()
             steps[way] = way()
             times[way].append(time.perf_counter() - t0)
-    if steps[streamed] != steps[batch_by_batch]:
-        raise AssertionError(f"the two ways took {steps[streamed]} and {steps[batch_by_batch]} "
-                             "agent-steps: the same episodes must take the same steps")
-    sec, ref = statistics.median(times[streamed]), statistics.median(times[batch_by_batch])
     total = steps[streamed]
-    return dict(episodes=n, agent_steps=total, seconds=sec, agent_steps_per_s=total / sec,
-                compile_s=compile_s, steps_per_episode=total / n, batches_seconds=ref,
-                batches_agent_steps_per_s=total / ref, speedup=ref / sec,
-                times=times[streamed], batches_times=times[batch_by_batch])
+    if batches and total != steps[batch_by_batch]:
+        raise AssertionError(f"the two ways took {total} and {steps[batch_by_batch]} "
+                             "agent-steps: the same episodes must take the same steps")
+    sec = statistics.median(times[streamed])
+    row = dict(episodes=n, agent_steps=total, seconds=sec, agent_steps_per_s=total / sec,
+               compile_s=compile_s, steps_per_episode=total / n, chunk_steps=cfg.chunk_steps,
+               times=times[streamed])
+    if batches:
+        ref = statistics.median(times[batch_by_batch])
+        row.update(batches_seconds=ref, batches_agent_steps_per_s=total / ref,
+                   speedup=ref / sec, batches_times=times[batch_by_batch])
+    return row
 
 
 def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
           weights: str = "", frontier_weights: str = "", split: str = "hm3d-like",
-          reference: bool = False, stream_episodes: int = 0) -> list[dict]:
+          reference: bool = False, stream_episodes: int = 0, chunk_steps: int = 50,
+          streamed_only: bool = False) -> list[dict]:
     """One row per (setup, batch); ``resolutions``: setup -> (width, height). ``reference``:
     also the dense loop, right after each sparse row (its row's setup ends in "/dense", and
     the sparse row gets ``speedup`` = the ratio of the two agent-steps/s).
-    ``stream_episodes``: rows of ``bench_stream`` with that many episodes instead."""
+    ``stream_episodes``: rows of ``bench_stream`` with that many episodes instead (the
+    streamed way alone if ``streamed_only``). ``chunk_steps``: steps per compiled chunk."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         if any(map(_learned, setups)) and not (weights and frontier_weights):
@@ -186,10 +194,10 @@ def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
                 cfg = runner.RunConfig(episodes=stream_episodes or b, batch=b, vlm="semantic",
                                        width=width, height=height, split=split,
                                        max_steps=max_steps, progress=False, plots=0,
-                                       **SETUPS[name], **nets)
-                timed = bench_stream if stream_episodes else bench_batch
-                row = dict(setup=name, batch=b, resolution=f"{width}x{height}",
-                           **timed(cfg, repeats))
+                                       chunk_steps=chunk_steps, **SETUPS[name], **nets)
+                timed = (bench_stream(cfg, repeats, not streamed_only) if stream_episodes
+                         else bench_batch(cfg, repeats))
+                row = dict(setup=name, batch=b, resolution=f"{width}x{height}", **timed)
                 rows.append(row)
                 if reference:
                     ref = dict(row, setup=name + "/dense", **bench_batch(cfg, repeats, True))
@@ -213,6 +221,9 @@ def format_row(r: dict) -> str:
         speedup = (f"  {r['episodes']} episodes ({each} s); batch by batch "
                    f"{r['batches_seconds']:.2f} s ({each_ref} s, "
                    f"{r['batches_agent_steps_per_s']:,.0f}/s): {r['speedup']:.2f}x")
+    elif "times" in r:
+        each = "/".join(f"{a:.1f}" for a in r["times"])
+        speedup = f"  {r['episodes']} episodes streamed ({each} s), {r['chunk_steps']}-step chunks"
     elif "speedup" in r:
         speedup = f"  {r['speedup']:.2f}x vs dense"
     else:
@@ -237,6 +248,10 @@ def main(argv=None) -> list[dict]:
                    help="also time the dense loop (no sparse steps) after each row: the ratio")
     p.add_argument("--stream-episodes", type=int, default=0,
                    help="N: time N episodes through each batch size streamed vs batch by batch")
+    p.add_argument("--streamed-only", action="store_true",
+                   help="with --stream-episodes: the streamed way alone")
+    p.add_argument("--chunk-steps", type=int, default=runner.RunConfig().chunk_steps,
+                   help="steps per compiled chunk (also a freed slot's wait when streaming)")
     a = p.parse_args(argv)
     setups = list(SETUPS) if a.setups == "all" else a.setups.split(",")
     unknown = set(setups) - set(SETUPS)
@@ -249,7 +264,7 @@ def main(argv=None) -> list[dict]:
     print(HEADER)
     return bench([int(b) for b in a.batch_sizes.split(",")], setups, res, a.max_steps,
                  a.repeats, a.weights, a.frontier_weights, a.split, a.reference,
-                 a.stream_episodes)
+                 a.stream_episodes, a.chunk_steps, a.streamed_only)
 
 
 if __name__ == "__main__":

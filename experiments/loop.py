@@ -209,11 +209,16 @@ def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     def detect(rgb, depth, T_wc, K, agent, mp, net):
         return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
     # About 1/keyframe_interval (1/6) of the running episodes are on a keyframe: blocks of 1/4
-    # of the batch hold them, and two sizes keep FrontierNet's copies in the program few.
+    # of the batch hold them. But episodes that start together keyframe together, every sixth
+    # step all of them, and the steps between hold only the few that face an emergency
+    # rotation: FrontierNet, whose cost is all per frame, runs on the keyframes in groups of
+    # the frames it sees at once instead (one copy of it in the program; at most a group's
+    # frames wasted a step, not a quarter of the batch).
+    group = cfg.agent.learned.network_frames if cfg.agent.frontiers == "learned" else 0
     with jax.named_scope("detect"):
         fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
                                params.frontiers, min_batch=cfg.sparse_min_batch, levels=2,
-                               ratio=4)
+                               ratio=4, group=group)
     wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)

@@ -64,7 +64,7 @@ def _broadcast(tree, batched, n):
 
 
 def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, levels: int = 2,
-         ratio: int = 8):
+         ratio: int = 8, group: int = 0):
     """``fn(*operands)`` where ``pred``, else ``otherwise``.
 
     ``otherwise``: a pytree of ``fn``'s output structure, shapes and dtypes (an example's old
@@ -72,9 +72,12 @@ def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, leve
     otherwise, *operands)``. Under vmap, ``fn`` runs on the examples whose ``pred`` is set only
     (none: it does not run at all), in the smallest block of ``tiers(n, levels, ratio)`` rows that
     holds them, whose results are scattered into ``otherwise`` (no second pass to keep the
-    other examples' values). A batch of fewer than ``min_batch`` is the plain ``lax.cond``
-    under vmap (``fn`` on every example): a smaller program to compile where little is saved,
-    and the reference path of benchmarks (``min_batch`` beyond any batch).
+    other examples' values). ``group`` > 0 instead runs them ``group`` at a time, in a loop of
+    ceil(count / group) blocks: one copy of ``fn`` in the program, and work that follows the
+    count to within one block, for an ``fn`` whose cost per row is large against the cost of
+    a loop iteration (a network). A batch of fewer than ``min_batch`` is the plain
+    ``lax.cond`` under vmap (``fn`` on every example): a smaller program to compile where
+    little is saved, and the reference path of benchmarks (``min_batch`` beyond any batch).
     """
     fn = jax.jit(fn)  # traced once per example shape; each block size batches that jaxpr
     if otherwise is None:
@@ -96,6 +99,9 @@ def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, leve
             return out, jax.tree.map(lambda _: True, out)
         pred = pred if in_batched[0] else jnp.broadcast_to(pred, (n,))
         other = _broadcast(other, in_batched[1], n)
+        if group > 0:
+            out = _in_groups(pred, fn, other, ops, batched, axes, min(group, n))
+            return out, jax.tree.map(lambda _: True, out)
         sizes = tiers(n, levels, ratio)
 
         def block(size):
@@ -120,6 +126,18 @@ def cond(pred, fn: Callable, *operands, otherwise=None, min_batch: int = 1, leve
         return out, jax.tree.map(lambda _: True, out)
 
     return f(pred, otherwise, *operands)
+
+
+def _in_groups(pred, fn, other, ops, batched, axes, size):
+    """``cond``'s batching by consecutive blocks of ``size`` rows that need work."""
+    n = pred.shape[0]
+    idx, _ = _block_rows(pred, -(-n // size) * size)
+
+    def block(i, out):
+        ix = jax.lax.dynamic_slice(idx, (i * size,), (size,))
+        sub = _gather(ops, batched, jnp.minimum(ix, n - 1))
+        return _scatter(out, ix, jax.vmap(fn, in_axes=tuple(axes), axis_size=size)(*sub))
+    return jax.lax.fori_loop(0, -(-pred.sum() // size), block, other)
 
 
 def _zeros_of(fn, *ops):

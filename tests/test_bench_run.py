@@ -28,6 +28,13 @@ def test_streamed_vs_batch_by_batch_row(capsys):
     assert r["speedup"] == r["batches_seconds"] / r["seconds"] > 0
     assert "batch by batch" in bench_run.format_row(r)
     assert bench_run.format_row(r) in capsys.readouterr().out
+    # the streamed way alone, in 4-step chunks: the same episodes take the same steps
+    (one,) = bench_run.main(["--batch-sizes", "2", "--setups", "geometric+map", "--max-steps",
+                             "6", "--repeats", "1", "--resolution", "48x36",
+                             "--stream-episodes", "5", "--streamed-only", "--chunk-steps", "4"])
+    assert one["agent_steps"] == r["agent_steps"] and one["chunk_steps"] == 4
+    assert "batches_seconds" not in one and len(one["times"]) == 1
+    assert "4-step chunks" in bench_run.format_row(one)
 
 
 def test_unknown_setup_is_refused():

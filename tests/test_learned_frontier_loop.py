@@ -14,6 +14,7 @@ preprocessing resizes up to the network's input.
   summary.json and config.json, and its agents asked about the network's frontiers; the flag
   pair and folders that hold no FrontierNet weights are one-line errors.
 """
+import dataclasses
 import json
 
 import jax
@@ -50,14 +51,17 @@ def weights_dir(tmp_path_factory):
     return out
 
 
-def test_the_loop_hands_the_agent_the_networks_frontiers(weights_dir):
+@pytest.mark.parametrize("sparse_min_batch", [32, 1])
+def test_the_loop_hands_the_agent_the_networks_frontiers(weights_dir, sparse_min_batch):
     # One frame per network call inside the loop (its vmap and sparse blocks folded into
-    # groups), against detect on the whole batch at once.
+    # groups), against detect on the whole batch at once; with min batch 1 the keyframes go
+    # through the network one group of network_frames at a time (sparse_batch.cond's groups).
     cfg = runner.RunConfig(episodes=2, width=RESOLUTION[0], height=RESOLUTION[1],
                            frontiers="learned", frontier_weights=weights_dir, network_frames=1)
     chunks, rows, _ = runner.select_episodes(cfg, ep_lib.EpisodeConfig())
     truth, start, _ = runner.episode_inputs(chunks, rows)
-    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
+    lcfg = dataclasses.replace(cfg.loop_config(truth.goal_field.shape[-2:]),
+                               sparse_min_batch=sparse_min_batch)
     assert lcfg.agent.frontiers == "learned" and lcfg.agent.frontiernet == NET
     assert lcfg.agent.learned == lf.LearnedFrontierConfig(network_frames=1)
     variables, _ = runner.detector_weights(weights_dir)

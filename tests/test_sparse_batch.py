@@ -86,6 +86,40 @@ def test_cond_runs_branch_only_on_selected_rows():
     assert not seen  # no row selected: the branch does not run
 
 
+@pytest.mark.parametrize("n, count", [(50, 0), (50, 1), (50, 16), (50, 17), (50, 50), (3, 2)])
+@pytest.mark.parametrize("group", [16, 7, 64])
+def test_cond_in_groups_matches_lax(n, count, group):
+    """Groups that divide the count, leave a part-filled last block, or exceed the batch; with
+    each row's old value where pred is False."""
+    rng = np.random.default_rng(200 + n + count + group)
+    x = jnp.asarray(rng.normal(size=(n, 6)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(6, 3)), jnp.float32)
+    old = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape), a.dtype),
+                       jax.vmap(lambda x: branch(x, w))(x))
+    pred = jnp.asarray(rng.permutation(np.arange(n) < count))
+    ours = jax.jit(jax.vmap(lambda p, x, o: sb.cond(p, branch, x, w, otherwise=o,
+                                                    group=group)))(pred, x, old)
+    ref = jax.vmap(lambda p, x, o: jax.lax.cond(p, branch, lambda x, w: o, x, w))(pred, x, old)
+    assert_same(ours, ref)
+
+
+def test_cond_in_groups_work_follows_the_count():
+    """ceil(count / group) blocks of ``group`` rows, whatever the batch."""
+    seen = []
+
+    def spy(x):
+        return jax.pure_callback(lambda a: (seen.append(a.shape), a)[1], x, x,
+                                 vmap_method="broadcast_all")
+
+    x = jnp.arange(64.0)
+    for count, blocks in [(0, 0), (1, 1), (8, 1), (9, 2), (64, 8)]:
+        seen.clear()
+        pred = jnp.asarray(np.random.default_rng(count).permutation(np.arange(64) < count))
+        out = jax.vmap(lambda p, x: sb.cond(p, lambda x: spy(x) * 2.0, x, group=8))(pred, x)
+        np.testing.assert_array_equal(out, jnp.where(pred, 2 * x, 0.0))
+        assert seen == [(8,)] * blocks, (count, seen)
+
+
 def test_cond_nested_vmap():
     rng = np.random.default_rng(3)
     x = jnp.asarray(rng.normal(size=(4, 9, 6)), jnp.float32)
