@@ -5,7 +5,9 @@
 #    map controller (SIZES1; REF_SIZES: sparse vs dense loop side by side) and FrontierNet +
 #    PointNav network, random weights (SIZES2), FrontierNet in float32 and bfloat16.
 #    STREAM_EPISODES (default 16384) episodes through STREAM_SIZES (default 4096) slots,
-#    streamed (a slot takes the next episode as its own ends) vs batch by batch (part stream).
+#    streamed (a slot takes the next episode as its own ends) vs batch by batch (part stream),
+#    at each of STREAM_CHUNKS' chunk lengths (default "50 10"; batch by batch with the first
+#    only; the episodes are generated once, then read from the cache).
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
 #    episode generation and compilation, in one batch; then again from the caches; then from
 #    the caches through each of EVAL_SLOTS' slot counts (default 1024).
@@ -41,16 +43,21 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     if [ -n "${SIZES2-256,1024,4096}" ]; then  # SIZES2= (empty) skips this setup
       echo "== end to end: learned + pointnav (random weights; LEARNED_SETUPS)"
       timeout "${T2:-150}" python3 -m experiments.bench_run \
-        --setups "${LEARNED_SETUPS:-learned+pointnav,learned-bf16+pointnav}" \
+        --setups "${LEARNED_SETUPS:-learned-bf16+pointnav,learned+pointnav}" \
         --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
         --max-steps "${MAX_STEPS:-500}"
     fi
   fi
   if [[ $parts == *stream* ]]; then
-    echo "== ${STREAM_EPISODES:-16384} episodes streamed through the slots vs batch by batch"
-    timeout "${T7:-400}" python3 -m experiments.bench_run --setups geometric+map \
-      --batch-sizes "${STREAM_SIZES:-4096}" --stream-episodes "${STREAM_EPISODES:-16384}" \
-      --repeats 1 --max-steps "${MAX_STEPS:-500}"
+    ways=
+    for c in ${STREAM_CHUNKS:-50 10}; do
+      echo "== ${STREAM_EPISODES:-16384} episodes streamed through the slots ($c-step chunks)" \
+        "$([ -n "$ways" ] && echo alone || echo vs batch by batch); $(date -u +%T)"
+      timeout "${T7:-300}" python3 -m experiments.bench_run --setups geometric+map \
+        --batch-sizes "${STREAM_SIZES:-4096}" --stream-episodes "${STREAM_EPISODES:-16384}" \
+        --repeats 1 --max-steps "${MAX_STEPS:-500}" --chunk-steps "$c" $ways
+      ways=--streamed-only
+    done
   fi
   if [[ $parts == *eval* ]]; then
     # twice: the first run generates the episodes and compiles; the second reads both from the
