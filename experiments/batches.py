@@ -100,7 +100,8 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
       on_chunk: ``on_chunk(state, active)`` after each chunk, ``active`` (slots,) bool the
         slots whose episodes run on.
     Returns:
-      {"chunks": chunks run, "admitted": episodes reset into freed slots}.
+      {"chunks": chunks run, "admitted": episodes reset into freed slots, "prefetched": those
+      of them whose inputs were on the device before their chunk ended (``Batches.prefetch``)}.
     """
     model, tr, s, params = inputs
     eps = np.asarray(eps)
@@ -112,8 +113,10 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
     first = np.zeros(batches.slots, int)  # each slot's episode's first chunk
     pieces, base = [], 0  # the chunks' poses (slots, chunk_steps, 3) from chunk `base` on
     chunks = admitted = 0
+    prefetched = batches.prefetched
     while (held >= 0).any():
         s, p = program(model, tr, s, params)
+        batches.prefetch(queued)  # while the chunk runs
         pieces.append(np.asarray(p))
         chunks += 1
         ended = np.flatnonzero((held >= 0) & np.asarray(s.done))
@@ -143,7 +146,7 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
         if (held >= 0).any():  # poses no running episode needs any more go
             keep = first[held >= 0].min()
             pieces, base = pieces[keep - base:], keep
-    return dict(chunks=chunks, admitted=admitted)
+    return dict(chunks=chunks, admitted=admitted, prefetched=batches.prefetched - prefetched)
 
 
 def _sharder(devices):
@@ -198,10 +201,12 @@ class Batches:
         self.slots = -(-size // len(self.devices)) * len(self.devices)  # == size on one device
         self._put = _sharder(self.devices) if len(self.devices) > 1 else None
         self._world = World.for_houses(truth.house)
-        # refills come in blocks of a quarter of the batch: a chunk of 50 steps ends about a
-        # third of a full batch's episodes early on, a few late
+        # refills come in blocks of a quarter of the batch: one block holds what a chunk of 10
+        # steps ends (~6% of a full batch's episodes, with lengths of ~165 steps); one of 50
+        # steps ends about a third early on, in two blocks
         self.refill_rows = -(-self.slots // 4)
         self.axes = self._reset = self._chunk = self._admit = None
+        self._ahead, self.prefetched = None, 0
 
     def inputs(self, lo: int):
         """(hi, model, truth, state, params) of the batch of episodes lo:hi, reset and placed
@@ -258,18 +263,37 @@ class Batches:
             params = params.replace(manager=manager)
         return model, tr, s, params
 
+    def prefetch(self, queue):
+        """Gathers the next admission block's inputs (the first ``refill_rows`` episodes of
+        ``queue``, the run order's next) and starts their transfer, so that both overlap the
+        chunk the device is running instead of following it: a block's truth is ~150 KB an
+        episode (a quarter of 4,096 slots: 150 MB). The block that admits a prefix of them
+        uses them (``_admit_args``). On one device only: a sharded admit places its own."""
+        self._ahead = None
+        if self._put is None and not self.external and len(queue):
+            eps = np.asarray(queue[: self.refill_rows], int)
+            self._ahead = eps, jax.device_put(self._new_rows(eps))
+
+    def _new_rows(self, eps) -> tuple:
+        """(truth, start, keys, manager) of episodes ``eps``, padded to ``refill_rows``."""
+        def part(tree):
+            return take_rows(tree, eps, self.refill_rows)
+        return (part(self.truth).replace(mesh=None), part(self.start), part(self.keys),
+                part(self.manager))
+
     def _admit_args(self, model, tr, s, params, slots, eps) -> tuple:
         """``_admit``'s inputs for up to ``refill_rows`` (slot, episode) pairs."""
         eps = np.asarray(eps, int)
         at = np.full(self.refill_rows, self.slots, np.int32)  # beyond the batch: dropped
         at[:eps.size] = slots
-
-        def part(tree):
-            return take_rows(tree, eps, self.refill_rows)
+        ahead = self._ahead
+        if ahead is not None and eps.size <= ahead[0].size and (ahead[0][:eps.size] == eps).all():
+            new, self._ahead = ahead[1], None  # its rows past eps are dropped with theirs
+            self.prefetched += eps.size
+        else:
+            new = self._new_rows(eps)
         return ({f: getattr(model, f) for f in HOUSE_FIELDS},
-                tr.replace(mesh=None), s, params.manager, jnp.asarray(at),
-                part(self.truth).replace(mesh=None), part(self.start), part(self.keys),
-                part(self.manager))
+                tr.replace(mesh=None), s, params.manager, jnp.asarray(at)) + new
 
     def compile_admit(self, model, tr, s, params):
         """``admit``'s program for inputs shaped like ``inputs_of``'s, compiled once (a run

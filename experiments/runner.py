@@ -85,8 +85,12 @@ class RunConfig:
     goal_context: float = 0.0  # share of goals with a relation ("plant in the bathroom")
     batch: int | None = None
     max_steps: int = 500
-    # steps per compiled chunk: how often the host sees the batch (progress, finished rows)
-    chunk_steps: int = 50
+    # steps per compiled chunk: how often the host sees the batch (progress, finished rows),
+    # and so how long a streamed slot whose episode ended waits for the next one. 10, not 50:
+    # a 50-step chunk left slots idle ~25 of an episode's ~165 steps; on the CPU 10-step
+    # chunks were 2-4% faster (64 episodes / 16 slots), the step model predicts 8% at 4,096
+    # slots on an H100 (BENCHMARKS.md, 2026-12-22, twentieth session)
+    chunk_steps: int = 10
     # a batch's slot takes the run's next episode when its own ends (batches.sim_stream);
     # False: batch after batch, each until its longest episode ends (an external VLM's runs)
     refill: bool = True

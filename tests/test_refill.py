@@ -76,6 +76,8 @@ def test_stream_gives_the_rows_of_one_dense_batch(setup):
     rows, counts, active = stream_rows(setup, np.arange(EPISODES))
     assert_same(setup, rows, range(EPISODES))
     assert counts["admitted"] == EPISODES - SLOTS
+    # some blocks came from the inputs moved to the device while their chunk ran
+    assert 0 < counts["prefetched"] <= counts["admitted"]
     # slots freed and refilled at different chunks: the batch stayed full while episodes waited
     assert len(active) == counts["chunks"] and max(active) == SLOTS and active[-1] == 0
     steps = setup["fin"]["num_steps"]
