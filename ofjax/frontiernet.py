@@ -271,9 +271,32 @@ def _conv(features: int, kernel: int, stride: int, name: str, bias: bool = False
                    use_bias=bias, name=name)
 
 
+BN_EPS = 1e-5  # torch's
+
+
 def _bn(train: bool, name: str) -> nn.BatchNorm:
     # torch's eps and momentum (flax counts momentum the other way round).
-    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-5, name=name)
+    return nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=BN_EPS, name=name)
+
+
+def _conv_bn(module: nn.Module, x, features: int, kernel: int, stride: int, conv: str, bn: str,
+             train: bool):
+    """``bn(conv(x))`` for a bias-free conv named ``conv`` and a BatchNorm named ``bn`` of
+    ``module``. In inference the BatchNorm's affine map on its running statistics is folded
+    into the conv's kernel (scaled per output channel) and a bias: one pass over the
+    activations instead of two (the conv + bias + ReLU fusion), the same function up to float
+    rounding. The fold is computed in float32 from the (possibly rounded) variables."""
+    if train or module.is_initializing():
+        return _bn(train, bn)(_conv(features, kernel, stride, conv)(x))
+    params, stats = module.variables["params"], module.variables["batch_stats"][bn]
+    f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+    scale = f32(params[bn]["scale"]) * jax.lax.rsqrt(f32(stats["var"]) + BN_EPS)
+    bias = f32(params[bn]["bias"]) - f32(stats["mean"]) * scale
+    p = kernel // 2
+    y = jax.lax.conv_general_dilated(
+        x, (f32(params[conv]["kernel"]) * scale).astype(x.dtype), (stride, stride),
+        ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    return y + bias.astype(x.dtype)
 
 
 class BasicBlock(nn.Module):
@@ -289,11 +312,11 @@ class BasicBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
-        y = nn.relu(_bn(train, "bn1")(_conv(self.planes, 3, self.stride, "conv1")(x)))
-        y = _bn(train, "bn2")(_conv(self.planes, 3, 1, "conv2")(y))
+        y = nn.relu(_conv_bn(self, x, self.planes, 3, self.stride, "conv1", "bn1", train))
+        y = _conv_bn(self, y, self.planes, 3, 1, "conv2", "bn2", train)
         if self.stride != 1 or x.shape[-1] != self.planes:
-            x = _bn(train, "downsample_bn")(_conv(self.planes, 1, self.stride,
-                                                  "downsample_conv")(x))
+            x = _conv_bn(self, x, self.planes, 1, self.stride, "downsample_conv",
+                         "downsample_bn", train)
         return nn.relu(y + x)
 
 
@@ -308,7 +331,7 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, x, train: bool):
-        x = nn.relu(_bn(train, "bn1")(_conv(STEM_CHANNELS, 7, 2, "conv1")(x)))
+        x = nn.relu(_conv_bn(self, x, STEM_CHANNELS, 7, 2, "conv1", "bn1", train))
         features = [x]
         x = nn.max_pool(x, (3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         for stage, n in enumerate(ENCODERS[self.cfg.encoder]):
@@ -330,8 +353,8 @@ class DecoderBlock(nn.Module):
         x = jnp.repeat(jnp.repeat(x, 2, axis=1), 2, axis=2)
         if skip is not None:
             x = jnp.concatenate([x, skip], axis=-1)  # torch's cat order: upsampled, then skip
-        x = nn.relu(_bn(train, "bn1")(_conv(self.features, 3, 1, "conv1")(x)))
-        return nn.relu(_bn(train, "bn2")(_conv(self.features, 3, 1, "conv2")(x)))
+        x = nn.relu(_conv_bn(self, x, self.features, 3, 1, "conv1", "bn1", train))
+        return nn.relu(_conv_bn(self, x, self.features, 3, 1, "conv2", "bn2", train))
 
 
 class Head(nn.Module):
