@@ -8,7 +8,8 @@ twentieth session): 10 ms + 12.3 us per row. Driven by episode lengths (a result
 a slot whose episode ended takes the next one at the end of its chunk), and what changes to the
 chunk length, the block sizes or the admission order would do. A prediction, not a timing.
 
-Usage: ``python -m experiments.step_model docs/runs/2026-12-22-h100/objnav_geometric/results.jsonl``.
+Usage: ``python -m experiments.step_model RESULTS.jsonl --chunks 50,10 --levels 3,4`` (the
+eighteenth session's: ``docs/runs/2026-12-22-h100/objnav_geometric/results.jsonl``).
 """
 from __future__ import annotations
 
