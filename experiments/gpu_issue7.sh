@@ -36,16 +36,20 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       --max-steps "${MAX_STEPS:-500}" --reference
     bench1="python3 -m experiments.bench_run --setups geometric+map --batch-sizes
       ${SIZES1-256,1024,4096} --repeats ${REPEATS:-3} --max-steps ${MAX_STEPS:-500}"
-    [ -n "$BASELINE" ] && echo "-- $BASELINE" && (cd "$BASELINE" &&
-      PYTHONPATH=/tmp/site:$PWD timeout "${T1:-150}" $bench1)
-    echo "-- this tree"
-    timeout "${T1:-150}" $bench1
+    if [ -n "${SIZES1-256,1024,4096}" ]; then  # SIZES1= (empty) skips this setup
+      [ -n "$BASELINE" ] && echo "-- $BASELINE" && (cd "$BASELINE" &&
+        PYTHONPATH=/tmp/site:$PWD timeout "${T1:-150}" $bench1)
+      echo "-- this tree"
+      timeout "${T1:-150}" $bench1
+    fi
     if [ -n "${SIZES2-256,1024,4096}" ]; then  # SIZES2= (empty) skips this setup
-      echo "== end to end: learned + pointnav (random weights; LEARNED_SETUPS)"
+      # LEARNED_STREAM=N: N episodes streamed through each batch size instead of whole batches
+      echo "== end to end: learned + pointnav (random weights; LEARNED_SETUPS); $(date -u +%T)"
       timeout "${T2:-150}" python3 -m experiments.bench_run \
         --setups "${LEARNED_SETUPS:-learned-bf16+pointnav,learned+pointnav}" \
         --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
-        --max-steps "${MAX_STEPS:-500}"
+        --max-steps "${MAX_STEPS:-500}" \
+        ${LEARNED_STREAM:+--stream-episodes "$LEARNED_STREAM" --streamed-only}
     fi
   fi
   if [[ $parts == *stream* ]]; then
