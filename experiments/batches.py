@@ -268,10 +268,13 @@ class Batches:
         ``queue``, the run order's next) and starts their transfer, so that both overlap the
         chunk the device is running instead of following it: a block's truth is ~150 KB an
         episode (a quarter of 4,096 slots: 150 MB). The block that admits a prefix of them
-        uses them (``_admit_args``). On one device only: a sharded admit places its own."""
+        uses them (``_admit_args``); a chunk that admitted none keeps them for the next. On one
+        device only: a sharded admit places its own."""
+        eps = np.asarray(queue[: self.refill_rows], int)
+        if self._ahead is not None and np.array_equal(self._ahead[0], eps):
+            return
         self._ahead = None
-        if self._put is None and not self.external and len(queue):
-            eps = np.asarray(queue[: self.refill_rows], int)
+        if self._put is None and not self.external and eps.size:
             self._ahead = eps, jax.device_put(self._new_rows(eps))
 
     def _new_rows(self, eps) -> tuple:

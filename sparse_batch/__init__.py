@@ -9,10 +9,11 @@ only in the few episodes that just got a new goal. ``cond`` and ``while_loop`` h
 still need work into a smaller block (the smallest of ``tiers(n)`` rows that holds them all, or
 the whole batch in place; ``cond`` can instead take them a fixed ``group`` of rows at a time,
 for a per-example function as costly as a network), run the per-example function vmapped over
-that block, and scatter the results back. Every example is computed by the per-example function on its own operands, so
-what else is in the batch changes nothing but float rounding: XLA may sum a block's rows in
-another order than the whole batch's (1 ulp seen in tests/test_sparse_batch.py; the episode
-loop's results were identical to the dense loop's, tests/test_sparse_loop.py).
+that block, and scatter the results back. Every example is computed by the per-example
+function on its own operands, so what else is in the batch changes nothing but float
+rounding: XLA may sum a block's rows in another order than the whole batch's (1 ulp seen in
+tests/test_sparse_batch.py; the episode loop's results were identical to the dense loop's,
+tests/test_sparse_loop.py).
 
 Operands must be passed explicitly (the functions may close over constants, not over traced
 values): the batching rule needs to know which inputs are per example.
