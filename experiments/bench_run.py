@@ -174,7 +174,8 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
 
 def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
           weights: str = "", frontier_weights: str = "", split: str = "hm3d-like",
-          reference: bool = False, stream_episodes: int = 0, chunk_steps: int = 50,
+          reference: bool = False, stream_episodes: int = 0,
+          chunk_steps: int = runner.RunConfig().chunk_steps,
           streamed_only: bool = False) -> list[dict]:
     """One row per (setup, batch); ``resolutions``: setup -> (width, height). ``reference``:
     also the dense loop, right after each sparse row (its row's setup ends in "/dense", and

@@ -22,6 +22,17 @@ def assert_same(ours, ref):
             np.testing.assert_array_equal(a, b)
 
 
+def block_spy():
+    """(spy, seen): ``spy(x)`` is x, and appends to ``seen`` the shape of each block the
+    vmapped branch that calls it runs on."""
+    seen = []
+
+    def spy(x):
+        return jax.pure_callback(lambda a: (seen.append(a.shape), a)[1], x, x,
+                                 vmap_method="broadcast_all")
+    return spy, seen
+
+
 def lax_cond(pred, x, w):
     zeros = jax.tree.map(jnp.zeros_like, branch(x, w))
     return jax.lax.cond(pred, branch, lambda x, w: zeros, x, w)
@@ -70,11 +81,7 @@ def test_cond_otherwise_matches_lax(n, count):
 
 def test_cond_runs_branch_only_on_selected_rows():
     """The branch sees a block of the selected rows (1/8 of the batch here), not the batch."""
-    seen = []
-
-    def spy(x):  # records the shape of the block the vmapped branch runs on
-        return jax.pure_callback(lambda a: (seen.append(a.shape), a)[1], x, x,
-                                 vmap_method="broadcast_all")
+    spy, seen = block_spy()
 
     x = jnp.arange(64.0)
     pred = jnp.arange(64) % 16 == 0  # 4 of 64 rows: the 8-row block
@@ -105,11 +112,7 @@ def test_cond_in_groups_matches_lax(n, count, group):
 
 def test_cond_in_groups_work_follows_the_count():
     """ceil(count / group) blocks of ``group`` rows, whatever the batch."""
-    seen = []
-
-    def spy(x):
-        return jax.pure_callback(lambda a: (seen.append(a.shape), a)[1], x, x,
-                                 vmap_method="broadcast_all")
+    spy, seen = block_spy()
 
     x = jnp.arange(64.0)
     for count, blocks in [(0, 0), (1, 1), (8, 1), (9, 2), (64, 8)]:
@@ -200,11 +203,7 @@ def test_tiers():
 
 def test_min_batch_reference_path():
     """Below min_batch the plain lax path: the same results, the branch on the whole batch."""
-    seen = []
-
-    def spy(x):
-        return jax.pure_callback(lambda a: (seen.append(a.shape), a)[1], x, x,
-                                 vmap_method="broadcast_all")
+    spy, seen = block_spy()
 
     x = jnp.arange(64.0)
     pred = jnp.arange(64) % 16 == 0
