@@ -175,7 +175,7 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
 def bench(batch_sizes, setups, resolutions: dict, max_steps: int, repeats: int,
           weights: str = "", frontier_weights: str = "", split: str = "hm3d-like",
           reference: bool = False, stream_episodes: int = 0,
-          chunk_steps: int = runner.RunConfig().chunk_steps,
+          chunk_steps: int = runner.RunConfig.chunk_steps,
           streamed_only: bool = False) -> list[dict]:
     """One row per (setup, batch); ``resolutions``: setup -> (width, height). ``reference``:
     also the dense loop, right after each sparse row (its row's setup ends in "/dense", and
@@ -251,7 +251,7 @@ def main(argv=None) -> list[dict]:
                    help="N: time N episodes through each batch size streamed vs batch by batch")
     p.add_argument("--streamed-only", action="store_true",
                    help="with --stream-episodes: the streamed way alone")
-    p.add_argument("--chunk-steps", type=int, default=runner.RunConfig().chunk_steps,
+    p.add_argument("--chunk-steps", type=int, default=runner.RunConfig.chunk_steps,
                    help="steps per compiled chunk (also a freed slot's wait when streaming)")
     a = p.parse_args(argv)
     setups = list(SETUPS) if a.setups == "all" else a.setups.split(",")

@@ -115,3 +115,18 @@ def test_method_modules_load_no_world_or_policy_at_runtime():
     assert proc.returncode == 0, proc.stderr
     loaded = json.loads(proc.stdout.strip().splitlines()[-1])
     assert loaded == [], f"importing the method modules loaded {loaded}"
+
+
+def test_importing_any_module_starts_no_jax_backend():
+    # Spawned worker processes (house generation) re-import the parent's __main__; a module
+    # that computes a JAX array at import makes each worker claim its own share of a GPU.
+    code = ("import importlib, pkgutil\n"
+            "from jax._src import xla_bridge\n"
+            f"for pkg in {sorted(FORBIDDEN)!r} + ['experiments']:\n"
+            "    for m in pkgutil.walk_packages(importlib.import_module(pkg).__path__, pkg + '.'):\n"
+            "        importlib.import_module(m.name)\n"
+            "        assert not xla_bridge.backends_are_initialized(), m.name\n")
+    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
