@@ -86,11 +86,11 @@ class RunConfig:
     batch: int | None = None
     max_steps: int = 500
     # steps per compiled chunk: how often the host sees the batch (progress, finished rows),
-    # and so how long a streamed slot whose episode ended waits for the next one. 10, not 50:
-    # a 50-step chunk left slots idle ~25 of an episode's ~165 steps; on the CPU 10-step
-    # chunks were 2-4% faster (64 episodes / 16 slots), the step model predicts 8% at 4,096
-    # slots on an H100 (BENCHMARKS.md, 2026-12-22, twentieth session)
-    chunk_steps: int = 10
+    # and so how long a streamed slot whose episode ended waits for the next one. On an H100,
+    # 8,192 episodes through 4,096 slots ran at 40,904 agent-steps/s in 50-step chunks and
+    # 39,876 in 10-step ones (the step model had predicted 10 faster; each chunk end costs a
+    # host round trip and an admission): BENCHMARKS.md, twenty-first session.
+    chunk_steps: int = 50
     # a batch's slot takes the run's next episode when its own ends (batches.sim_stream);
     # False: batch after batch, each until its longest episode ends (an external VLM's runs)
     refill: bool = True
