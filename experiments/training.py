@@ -117,7 +117,11 @@ def run(out: str, state: dict, step: Callable[[dict, int], tuple[dict, dict]], *
                 f"({'none' if last is None else f'iteration {last}'}) is kept")
         bar.update(1)
         bar.set_postfix(postfix(stats))
-        out_of_time = time.perf_counter() - t_start + 2 * max(times or [dt]) > budget
+        # Room for two more iterations of the slowest so far; the run's first one includes the
+        # compile, so until a second has run only the budget itself stops the run (a short
+        # budget would otherwise end it after the compile).
+        margin = 2 * max(times) if times else 0.0
+        out_of_time = time.perf_counter() - t_start + margin > budget
         if it % checkpoint_every == 0 or it == iterations or out_of_time:
             mgr.save(it, args=ocp.args.StandardSave(state))
         if out_of_time:

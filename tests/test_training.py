@@ -10,9 +10,9 @@ import pytest
 from experiments import training
 
 
-def _run(out, step, iterations=6, checkpoint_every=2):
+def _run(out, step, iterations=6, checkpoint_every=2, minutes=5.0):
     state = {"w": jnp.zeros(3), "iteration": jnp.int32(0)}
-    return training.run(str(out), state, step, iterations=iterations, minutes=5.0,
+    return training.run(str(out), state, step, iterations=iterations, minutes=minutes,
                         checkpoint_every=checkpoint_every, t_start=time.perf_counter(),
                         count=("samples", 8, "samples_per_s"), postfix=lambda s: {},
                         progress=False)
@@ -31,6 +31,28 @@ def test_resumes_from_the_last_checkpoint(tmp_path):
     again = _run(tmp_path, step, iterations=6)
     assert again.start_iteration == 4 and float(again.state["w"][0]) == 6.0
     assert [r["iteration"] for r in _rows(tmp_path)] == [1, 2, 3, 4, 5, 6]
+
+
+def test_a_slow_first_iteration_does_not_end_a_short_budget(tmp_path):
+    # the first iteration stands for a compile: far longer than the budget's margin allows
+    # twice over, yet the later (fast) iterations fit
+    def step(state, it):
+        time.sleep(0.6 if it == 0 else 0.01)
+        return {**state, "w": state["w"] + 1.0}, {"grad_norm": 1.0}
+
+    done = _run(tmp_path, step, iterations=5, minutes=1.0 / 60)
+    assert done.iterations == 5 and done.times and max(done.times) < 0.3
+
+
+def test_the_budget_stops_the_run_with_a_checkpoint(tmp_path):
+    def step(state, it):
+        time.sleep(0.2)
+        return {**state, "w": state["w"] + 1.0}, {"grad_norm": 1.0}
+
+    done = _run(tmp_path, step, iterations=50, checkpoint_every=100, minutes=1.0 / 60)
+    assert 2 <= done.iterations < 6
+    again = _run(tmp_path, step, iterations=done.iterations)
+    assert again.start_iteration == done.iterations
 
 
 @pytest.mark.parametrize("bad", [np.nan, np.inf])
