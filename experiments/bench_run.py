@@ -121,7 +121,10 @@ def bench_batch(cfg: runner.RunConfig, repeats: int, reference: bool = False) ->
 def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> dict:
     """Times ``cfg.episodes`` episodes through ``cfg.batch`` slots streamed and (``batches``)
     batch after batch, alternately (medians of ``repeats`` each, after one warm-up chunk); one
-    table row. Each way's time includes making its batches' inputs (resets, transfers)."""
+    table row. Each way's time includes making its batches' inputs (resets, transfers).
+    ``full_*``: the streamed run up to the first chunk end that leaves a slot empty (every slot
+    held an episode until then; the drain follows), from its start: seconds, agent-steps (the
+    same in every run) and their rate."""
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
@@ -134,12 +137,25 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(program(*first))
 
+    full = []  # per streamed run: (seconds, agent-steps) while every slot held an episode
+
     def streamed() -> int:
-        steps = [0]
+        t0, steps, started, at = time.perf_counter(), [0], [min(n, b.slots)], []
 
         def on_ended(eps, slots, state, poses):
             steps[0] += int(np.asarray(state.t)[slots].sum())
-        sim_stream(b, program, b.inputs_of(np.arange(min(n, b.slots))), np.arange(n), on_ended)
+
+        def on_chunk(state, active):
+            # the first chunk end whose freed slots the queue cannot all refill: the drain
+            # (the batch emptying, with no episode left to admit) starts here
+            free = int((~active).sum())
+            if not at and free > n - started[0]:
+                at.append((time.perf_counter() - t0,
+                           steps[0] + int(np.asarray(state.t)[active].sum())))
+            started[0] += min(free, n - started[0])
+        sim_stream(b, program, b.inputs_of(np.arange(min(n, b.slots))), np.arange(n), on_ended,
+                   on_chunk)
+        full.append(at[0])
         return steps[0]
 
     def batch_by_batch() -> int:
@@ -164,7 +180,9 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
     sec = statistics.median(times[streamed])
     row = dict(episodes=n, agent_steps=total, seconds=sec, agent_steps_per_s=total / sec,
                compile_s=compile_s, steps_per_episode=total / n, chunk_steps=cfg.chunk_steps,
-               times=times[streamed])
+               times=times[streamed], full_seconds=statistics.median(f[0] for f in full),
+               full_agent_steps_per_s=statistics.median(f[1] / f[0] for f in full),
+               full_agent_steps=full[0][1])
     if batches:
         ref = statistics.median(times[batch_by_batch])
         row.update(batches_seconds=ref, batches_agent_steps_per_s=total / ref,
@@ -215,16 +233,22 @@ HEADER = (f"{'setup':24s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/b
           f"{'steps/ep':>8s} {'compile s':>9s}")
 
 
+def _full(r: dict) -> str:
+    return (f"all slots full for {r['full_seconds']:.1f} s: {r['full_agent_steps_per_s']:,.0f}"
+            " agent-steps/s")
+
+
 def format_row(r: dict) -> str:
     if "batches_seconds" in r:
         each = "/".join(f"{a:.1f}" for a in r["times"])
         each_ref = "/".join(f"{a:.1f}" for a in r["batches_times"])
-        speedup = (f"  {r['episodes']} episodes ({each} s); batch by batch "
+        speedup = (f"  {r['episodes']} episodes ({each} s; {_full(r)}); batch by batch "
                    f"{r['batches_seconds']:.2f} s ({each_ref} s, "
                    f"{r['batches_agent_steps_per_s']:,.0f}/s): {r['speedup']:.2f}x")
     elif "times" in r:
         each = "/".join(f"{a:.1f}" for a in r["times"])
-        speedup = f"  {r['episodes']} episodes streamed ({each} s), {r['chunk_steps']}-step chunks"
+        speedup = (f"  {r['episodes']} episodes streamed ({each} s; {_full(r)}), "
+                   f"{r['chunk_steps']}-step chunks")
     elif "speedup" in r:
         speedup = f"  {r['speedup']:.2f}x vs dense"
     else:

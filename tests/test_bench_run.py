@@ -27,6 +27,11 @@ def test_streamed_vs_batch_by_batch_row(capsys):
     assert 0 < r["agent_steps"] <= 5 * 6 and r["steps_per_episode"] == r["agent_steps"] / 5
     assert r["speedup"] == r["batches_seconds"] / r["seconds"] > 0
     assert "batch by batch" in bench_run.format_row(r)
+    # 2 slots, 5 episodes: the drain starts at the first chunk end whose freed slots outnumber
+    # the episodes left, after some steps and before the run ends
+    assert 0 < r["full_agent_steps"] < r["agent_steps"]
+    assert 0 < r["full_seconds"] < r["seconds"]
+    assert r["full_agent_steps_per_s"] == pytest.approx(r["full_agent_steps"] / r["full_seconds"])
     assert bench_run.format_row(r) in capsys.readouterr().out
     # the streamed way alone, in 4-step chunks: the same episodes take the same steps
     (one,) = bench_run.main(["--batch-sizes", "2", "--setups", "geometric+map", "--max-steps",
