@@ -17,8 +17,10 @@
 #    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
 # BASELINE=DIR (an export of an earlier commit's packages) times section 1's geometric + map
 # batches with that tree too, side by side in the same call.
+# 5. learned_trained: FrontierNet trained for TRAIN_ITERATIONS steps (gpu_issue6.sh, bfloat16,
+#    into RUN), then learned + PointNav (bfloat16) at SIZES2 with it and weights/pointnav_mjx.
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile;
-# also stream);
+# also stream, learned_trained);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
 set -o pipefail
 [ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
@@ -51,6 +53,17 @@ parts=${PARTS:-e2e,eval,sweep,profile}
         --max-steps "${MAX_STEPS:-500}" \
         ${LEARNED_STREAM:+--stream-episodes "$LEARNED_STREAM" --streamed-only}
     fi
+  fi
+  if [[ $parts == *learned_trained* ]]; then
+    # keyframe detection runs on the keyframes only, so its cost follows their count, which the
+    # weights drive: train FrontierNet first (gpu_issue6.sh, bfloat16), then time with it
+    echo "== FrontierNet training, ${TRAIN_ITERATIONS:-1500} steps; $(date -u +%T)"
+    LOCAL=1 T=${TT:-300} MINUTES=${TRAIN_MINUTES:-4.6} ITERATIONS=${TRAIN_ITERATIONS:-1500} \
+      DTYPE=bfloat16 EVAL_HOUSES=16 EVAL_KEYFRAMES=256 bash experiments/gpu_issue6.sh
+    echo "== learned + pointnav with the trained weights; $(date -u +%T)"
+    timeout "${T2:-280}" python3 -m experiments.bench_run --setups learned-bf16+pointnav \
+      --batch-sizes "${SIZES2:-4096}" --repeats 1 --max-steps "${MAX_STEPS:-500}" \
+      --weights weights/pointnav_mjx --frontier-weights "${RUN:-/tmp/frontiernet}/weights"
   fi
   if [[ $parts == *stream* ]]; then
     ways=
