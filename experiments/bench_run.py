@@ -7,9 +7,12 @@ batch sizes, for these setups:
   geometric+map       the geometric frontier detector and the map-based controller
   learned+pointnav    FrontierNet and the PointNav policy network (weights from
                       --frontier-weights / --weights, else random ones of the default
-                      architectures: the arithmetic does not depend on the values), at
-                      --learned-resolution: the policy reads 224 x 224 depth, more than
-                      160 x 120 has
+                      architectures), at --learned-resolution: the policy reads 224 x 224
+                      depth, more than 160 x 120 has. A step's arithmetic does not depend
+                      on the weights, but the run's does: detection runs on the keyframes
+                      only, and the weights steer the episodes (random ones take ~50 steps
+                      and many rotation keyframes; gpu_issue7.sh PARTS=learned_trained
+                      times trained ones)
   learned-bf16+pointnav  the same with FrontierNet computing in bfloat16
                       (``run.network_dtype``)
 
