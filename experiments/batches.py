@@ -9,6 +9,7 @@ replayed is what a run executes.
 from __future__ import annotations
 
 import functools
+import time
 
 import jax
 import jax.numpy as jnp
@@ -101,7 +102,9 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
         slots whose episodes run on.
     Returns:
       {"chunks": chunks run, "admitted": episodes reset into freed slots, "prefetched": those
-      of them whose inputs were on the device before their chunk ended (``Batches.prefetch``)}.
+      of them whose inputs were on the device before their chunk ended (``Batches.prefetch``),
+      "host_s": seconds from each chunk's results reaching the host to the next chunk's
+      launch, summed (paths, callbacks, admission: the device waits for the host then)}.
     """
     model, tr, s, params = inputs
     eps = np.asarray(eps)
@@ -113,11 +116,14 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
     first = np.zeros(batches.slots, int)  # each slot's episode's first chunk
     pieces, base = [], 0  # the chunks' poses (slots, chunk_steps, 3) from chunk `base` on
     chunks = admitted = 0
-    prefetched = batches.prefetched
+    prefetched, host_s, ready = batches.prefetched, 0.0, None
     while (held >= 0).any():
         s, p = program(model, tr, s, params)
+        if ready is not None:
+            host_s += time.perf_counter() - ready
         batches.prefetch(queued)  # while the chunk runs
         pieces.append(np.asarray(p))
+        ready = time.perf_counter()
         chunks += 1
         ended = np.flatnonzero((held >= 0) & np.asarray(s.done))
         if ended.size:
@@ -146,7 +152,8 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
         if (held >= 0).any():  # poses no running episode needs any more go
             keep = first[held >= 0].min()
             pieces, base = pieces[keep - base:], keep
-    return dict(chunks=chunks, admitted=admitted, prefetched=batches.prefetched - prefetched)
+    return dict(chunks=chunks, admitted=admitted, prefetched=batches.prefetched - prefetched,
+                host_s=host_s)
 
 
 def _sharder(devices):

@@ -127,7 +127,8 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
     table row. Each way's time includes making its batches' inputs (resets, transfers).
     ``full_*``: the streamed run up to the first chunk end that leaves a slot empty (every slot
     held an episode until then; the drain follows), from its start: seconds, agent-steps (the
-    same in every run) and their rate."""
+    same in every run) and their rate. ``host_s``: seconds from a chunk's results reaching the
+    host to the next chunk's launch, summed over the ``chunks`` chunks (``sim_stream``)."""
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
@@ -141,6 +142,7 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
     jax.block_until_ready(program(*first))
 
     full = []  # per streamed run: (seconds, agent-steps) while every slot held an episode
+    host = []  # ... (seconds the device waited on the host at chunk ends, chunks)
 
     def streamed() -> int:
         t0, steps, started, at = time.perf_counter(), [0], [min(n, b.slots)], []
@@ -156,9 +158,10 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
                 at.append((time.perf_counter() - t0,
                            steps[0] + int(np.asarray(state.t)[active].sum())))
             started[0] += min(free, n - started[0])
-        sim_stream(b, program, b.inputs_of(np.arange(min(n, b.slots))), np.arange(n), on_ended,
-                   on_chunk)
+        counts = sim_stream(b, program, b.inputs_of(np.arange(min(n, b.slots))), np.arange(n),
+                            on_ended, on_chunk)
         full.append(at[0])
+        host.append((counts["host_s"], counts["chunks"]))
         return steps[0]
 
     def batch_by_batch() -> int:
@@ -185,7 +188,8 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
                compile_s=compile_s, steps_per_episode=total / n, chunk_steps=cfg.chunk_steps,
                times=times[streamed], full_seconds=statistics.median(f[0] for f in full),
                full_agent_steps_per_s=statistics.median(f[1] / f[0] for f in full),
-               full_agent_steps=full[0][1])
+               full_agent_steps=full[0][1], chunks=host[0][1],
+               host_s=statistics.median(h[0] for h in host))
     if batches:
         ref = statistics.median(times[batch_by_batch])
         row.update(batches_seconds=ref, batches_agent_steps_per_s=total / ref,
@@ -238,7 +242,7 @@ HEADER = (f"{'setup':24s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/b
 
 def _full(r: dict) -> str:
     return (f"all slots full for {r['full_seconds']:.1f} s: {r['full_agent_steps_per_s']:,.0f}"
-            " agent-steps/s")
+            f" agent-steps/s; host {r['host_s']:.2f} s at {r['chunks']} chunk ends")
 
 
 def format_row(r: dict) -> str:

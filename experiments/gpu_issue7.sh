@@ -67,7 +67,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
   fi
   if [[ $parts == *stream* ]]; then
     ways=
-    for c in ${STREAM_CHUNKS:-50 10}; do
+    for c in ${STREAM_CHUNKS:-50 25 10}; do
       echo "== ${STREAM_EPISODES:-16384} episodes streamed through the slots ($c-step chunks)" \
         "$([ -n "$ways" ] && echo alone || echo vs batch by batch); $(date -u +%T)"
       timeout "${T7:-300}" python3 -m experiments.bench_run --setups geometric+map \
