@@ -6,7 +6,7 @@
 #    PointNav network, random weights (SIZES2), FrontierNet in float32 and bfloat16.
 #    STREAM_EPISODES (default 16384) episodes through STREAM_SIZES (default 4096) slots,
 #    streamed (a slot takes the next episode as its own ends) vs batch by batch (part stream),
-#    at each of STREAM_CHUNKS' chunk lengths (default "50 10"; batch by batch with the first
+#    at each of STREAM_CHUNKS' chunk lengths (default "50 25 10"; batch by batch with the first
 #    only; the episodes are generated once, then read from the cache).
 # 2. The 2,000-episode hm3d-like evaluation (`ofjax run --episodes benchmark`), wall time with
 #    episode generation and compilation, in one batch; then again from the caches; then from
