@@ -15,8 +15,8 @@
 # 4. Where a step's time goes (experiments.profile_loop, PROFILE_BATCH episodes, command
 #    buffers off so that every kernel keeps its HLO name): the first 50 steps, then a whole
 #    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
-# BASELINE=DIR (an export of an earlier commit's packages) times section 1's geometric + map
-# batches with that tree too, side by side in the same call.
+# BASELINE=DIR (an export of another commit's packages) times section 1's geometric + map
+# batches, and the stream part's first chunk length, with that tree too, in the same call.
 # 5. learned_trained: FrontierNet trained for TRAIN_ITERATIONS steps (gpu_issue6.sh, bfloat16,
 #    into RUN), then learned + PointNav (bfloat16) at SIZES2 with it and weights/pointnav_mjx.
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile;
@@ -75,6 +75,14 @@ parts=${PARTS:-e2e,eval,sweep,profile}
         --repeats 1 --max-steps "${MAX_STEPS:-500}" --chunk-steps "$c" $ways
       ways=--streamed-only
     done
+    if [ -n "$BASELINE" ]; then  # the first chunk length in the BASELINE tree, streamed only
+      c=$(set -- ${STREAM_CHUNKS:-50 25 10}; echo "$1")
+      echo "-- $BASELINE, $c-step chunks, streamed only; $(date -u +%T)"
+      (cd "$BASELINE" && PYTHONPATH=/tmp/site:$PWD timeout "${T7:-300}" python3 -m \
+        experiments.bench_run --setups geometric+map --batch-sizes "${STREAM_SIZES:-4096}" \
+        --stream-episodes "${STREAM_EPISODES:-16384}" --repeats 1 --max-steps \
+        "${MAX_STEPS:-500}" --chunk-steps "$c" --streamed-only)
+    fi
   fi
   if [[ $parts == *eval* ]]; then
     # twice: the first run generates the episodes and compiles; the second reads both from the
