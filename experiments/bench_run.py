@@ -128,7 +128,9 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
     ``full_*``: the streamed run up to the first chunk end that leaves a slot empty (every slot
     held an episode until then; the drain follows), from its start: seconds, agent-steps (the
     same in every run) and their rate. ``host_s``: seconds from a chunk's results reaching the
-    host to the next chunk's launch, summed over the ``chunks`` chunks (``sim_stream``)."""
+    host to the next chunk's launch, summed over the ``chunks`` chunks (``sim_stream``).
+    ``admit_s``: one admission block of ``admit_rows`` episodes gathered on the host, moved
+    and reset into the batch, to its end on the device (median of 3 after one)."""
     inp = runner.prepare(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, cfg.batch,
@@ -140,6 +142,14 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
     b.compile_admit(*first)
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(program(*first))
+    # one admission block, from the host's gather to the device's reset (no prefetch): what
+    # a chunk end pays per block beyond the first
+    rows = np.arange(min(b.refill_rows, n, b.slots))
+    admit_s = []
+    for _ in range(4):
+        t0 = time.perf_counter()
+        jax.block_until_ready(b.admit(*first, rows, rows))
+        admit_s.append(time.perf_counter() - t0)
 
     full = []  # per streamed run: (seconds, agent-steps) while every slot held an episode
     host = []  # ... (seconds the device waited on the host at chunk ends, chunks)
@@ -189,7 +199,8 @@ def bench_stream(cfg: runner.RunConfig, repeats: int, batches: bool = True) -> d
                times=times[streamed], full_seconds=statistics.median(f[0] for f in full),
                full_agent_steps_per_s=statistics.median(f[1] / f[0] for f in full),
                full_agent_steps=full[0][1], chunks=host[0][1],
-               host_s=statistics.median(h[0] for h in host))
+               host_s=statistics.median(h[0] for h in host), admit_rows=int(rows.size),
+               admit_s=statistics.median(admit_s[1:]))
     if batches:
         ref = statistics.median(times[batch_by_batch])
         row.update(batches_seconds=ref, batches_agent_steps_per_s=total / ref,
@@ -242,7 +253,8 @@ HEADER = (f"{'setup':24s} {'res':>7s} {'batch':>6s} {'agent-steps/s':>14s} {'s/b
 
 def _full(r: dict) -> str:
     return (f"all slots full for {r['full_seconds']:.1f} s: {r['full_agent_steps_per_s']:,.0f}"
-            f" agent-steps/s; host {r['host_s']:.2f} s at {r['chunks']} chunk ends")
+            f" agent-steps/s; host {r['host_s']:.2f} s at {r['chunks']} chunk ends; admitting"
+            f" {r['admit_rows']} episodes {1e3 * r['admit_s']:.1f} ms")
 
 
 def format_row(r: dict) -> str:

@@ -33,6 +33,7 @@ def test_streamed_vs_batch_by_batch_row(capsys):
     assert 0 < r["full_seconds"] < r["seconds"]
     assert r["full_agent_steps_per_s"] == pytest.approx(r["full_agent_steps"] / r["full_seconds"])
     assert r["chunks"] >= 3 and 0 < r["host_s"] < r["seconds"]
+    assert r["admit_rows"] == 1 and r["admit_s"] > 0  # a block is a quarter of the 2 slots
     assert bench_run.format_row(r) in capsys.readouterr().out
     # the streamed way alone, in 4-step chunks: the same episodes take the same steps
     (one,) = bench_run.main(["--batch-sizes", "2", "--setups", "geometric+map", "--max-steps",
