@@ -123,7 +123,8 @@ def test_importing_any_module_starts_no_jax_backend():
     code = ("import importlib, pkgutil\n"
             "from jax._src import xla_bridge\n"
             f"for pkg in {sorted(FORBIDDEN)!r} + ['experiments']:\n"
-            "    for m in pkgutil.walk_packages(importlib.import_module(pkg).__path__, pkg + '.'):\n"
+            "    path = importlib.import_module(pkg).__path__\n"
+            "    for m in pkgutil.walk_packages(path, pkg + '.'):\n"
             "        importlib.import_module(m.name)\n"
             "        assert not xla_bridge.backends_are_initialized(), m.name\n")
     env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
