@@ -18,7 +18,8 @@
 # BASELINE=DIR (an export of another commit's packages) times section 1's geometric + map
 # batches, and the stream part's first chunk length, with that tree too, in the same call.
 # 5. learned_trained: FrontierNet trained for TRAIN_ITERATIONS steps (gpu_issue6.sh, bfloat16,
-#    into RUN), then learned + PointNav (bfloat16) at SIZES2 with it and weights/pointnav_mjx.
+#    into RUN), then learned + PointNav (bfloat16) at SIZES2 and LEARNED_RES with it and
+#    weights/pointnav_mjx.
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile;
 # also stream, learned_trained);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
@@ -60,10 +61,13 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     echo "== FrontierNet training, ${TRAIN_ITERATIONS:-1500} steps; $(date -u +%T)"
     LOCAL=1 T=${TT:-300} MINUTES=${TRAIN_MINUTES:-4.6} ITERATIONS=${TRAIN_ITERATIONS:-1500} \
       DTYPE=bfloat16 EVAL_HOUSES=16 EVAL_KEYFRAMES=256 bash experiments/gpu_issue6.sh
-    echo "== learned + pointnav with the trained weights; $(date -u +%T)"
+    # at LEARNED_RES (default 160x120, `ofjax run`'s default camera): the sensor FrontierNet
+    # trains on, and the shipped PointNav policy reads 112 x 112 depth
+    echo "== learned + pointnav with the trained weights at ${LEARNED_RES:-160x120}; $(date -u +%T)"
     timeout "${T2:-280}" python3 -m experiments.bench_run --setups learned-bf16+pointnav \
       --batch-sizes "${SIZES2:-4096}" --repeats 1 --max-steps "${MAX_STEPS:-500}" \
-      --weights weights/pointnav_mjx --frontier-weights "${RUN:-/tmp/frontiernet}/weights"
+      --learned-resolution "${LEARNED_RES:-160x120}" --weights weights/pointnav_mjx \
+      --frontier-weights "${RUN:-/tmp/frontiernet}/weights"
   fi
   if [[ $parts == *stream* ]]; then
     ways=
