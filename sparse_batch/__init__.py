@@ -152,7 +152,8 @@ def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
 
     ``consts``: per-example (or shared) inputs the loop reads but does not change. Under vmap
     each iteration steps only the examples still running, gathered into the smallest block of
-    ``tiers(n, levels, ratio)`` that holds them; the loop ends when the last example stops. A batch
+    ``tiers(n, levels, ratio)`` that holds them (once per block size: a loop per size); the
+    loop ends when the last example stops. A batch
     of fewer than ``min_batch`` runs the plain ``lax.while_loop`` under vmap (every example
     until the last stops), as in ``cond``.
     """
@@ -175,31 +176,33 @@ def while_loop(cond_fun: Callable, body_fun: Callable, init_val, consts=(),
         vcond = jax.vmap(cond_fun, in_axes=(c_axes, 0))
         vbody = jax.vmap(body_fun, in_axes=(c_axes, 0))
         sizes = tiers(n, levels, ratio)
+        v_batched = jax.tree.map(lambda _: True, val)
 
-        def block(size):
-            if size == n:
-                def whole(carry):
-                    v, active = carry
-                    new = vbody(consts, v)
-                    new = jax.tree.map(lambda a, b: jnp.where(
-                        active.reshape((n,) + (1,) * (a.ndim - 1)), a, b), new, v)
-                    return new, active & vcond(consts, new)
-                return whole
+        def level(k, c, v, active):
+            # Block sizes[k] steps while more examples run than sizes[k + 1] holds; then the
+            # running ones move to a block of that size, once: the block stays the loop's
+            # carry (no gather, scatter or copy of the whole batch per iteration), and
+            # examples that stop inside it keep their values.
+            rest = sizes[k + 1] if k + 1 < len(sizes) else 0
 
-            def part(carry):
+            def body(carry):
                 v, active = carry
-                idx, rows = _block_rows(active, size)
-                c = _gather(consts, c_batched, rows)
-                new = vbody(c, _gather(v, jax.tree.map(lambda _: True, v), rows))
-                return _scatter(v, idx, new), active.at[idx].set(vcond(c, new), mode="drop")
-            return part
+                new = jax.tree.map(lambda a, b: jnp.where(
+                    active.reshape(active.shape + (1,) * (a.ndim - 1)), a, b), vbody(c, v), v)
+                return new, active & vcond(c, new)
+            v, active = jax.lax.while_loop(lambda cr: cr[1].sum() > rest, body, (v, active))
+            if not rest:
+                return v, active
 
-        branches = [block(s) for s in sizes]
+            def smaller(v, active):
+                idx, rows = _block_rows(active, rest)
+                inner, inner_active = level(k + 1, _gather(c, c_batched, rows),
+                                            _gather(v, v_batched, rows), idx < active.shape[0])
+                return _scatter(v, idx, inner), active.at[idx].set(inner_active, mode="drop")
+            # most calls end in the whole batch, with no rows to move
+            return jax.lax.cond(active.any(), smaller, lambda v, a: (v, a), v, active)
 
-        def step(carry):
-            return jax.lax.switch(_tier_index(carry[1].sum(), sizes), branches, carry)
-
-        out, _ = jax.lax.while_loop(lambda c: c[1].any(), step, (val, vcond(consts, val)))
+        out, _ = level(0, consts, val, vcond(consts, val))
         return out, jax.tree.map(lambda _: True, out)
 
     return f(consts, init_val)
