@@ -301,9 +301,9 @@ def _relax_loop(dist, exact, iters, free, agent_ij, agent_in, active, cap,
     def body(consts, c):
         free, cap = consts[0], consts[-1]
         d, e, it, _ = c
-        # diagonal_ok per iteration rather than as a constant: under vmap the loop gathers its
-        # constants for the episodes still relaxing at every iteration, and one bool map is
-        # less to gather than five.
+        # diagonal_ok per iteration rather than as a constant: one bool map to gather into
+        # each smaller block instead of five (chosen when the loop gathered its constants
+        # every iteration; now it does so once per block size, and a constant is untried).
         diag = diagonal_ok(free)
         for _ in range(cfg.sweeps_per_iter):
             d, prev = relax(d, free, diag, cfg), d
