@@ -104,15 +104,22 @@ def test_import_direction(pkg):
     assert not bad, f"{pkg} must not import {sorted(FORBIDDEN[pkg])}:\n" + "\n".join(bad)
 
 
+def run_python(code: str) -> subprocess.CompletedProcess:
+    """``code`` in a fresh interpreter at the repo root (on the CPU unless JAX_PLATFORMS says
+    otherwise); fails the test if it exits non-zero."""
+    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return proc
+
+
 def test_method_modules_load_no_world_or_policy_at_runtime():
     code = ("import json, sys\n"
             "import ofjax.agent, ofjax.manager, ofjax.frontiers, ofjax.som, ofjax.prompts\n"
             "tops = ('sims', 'policies', 'experiments')\n"
             "print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in tops)))\n")
-    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr
+    proc = run_python(code)
     loaded = json.loads(proc.stdout.strip().splitlines()[-1])
     assert loaded == [], f"importing the method modules loaded {loaded}"
 
@@ -127,7 +134,4 @@ def test_importing_any_module_starts_no_jax_backend():
             "    for m in pkgutil.walk_packages(path, pkg + '.'):\n"
             "        importlib.import_module(m.name)\n"
             "        assert not xla_bridge.backends_are_initialized(), m.name\n")
-    env = dict(os.environ, JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))
-    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    run_python(code)
