@@ -17,9 +17,9 @@
 #    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
 # BASELINE=DIR (an export of another commit's packages) times section 1's geometric + map
 # batches, and the stream part's first chunk length, with that tree too, in the same call.
-# 5. learned_trained: FrontierNet trained for TRAIN_ITERATIONS steps (gpu_issue6.sh, bfloat16,
-#    into RUN), then learned + PointNav (bfloat16) at SIZES2 and LEARNED_RES with it and
-#    weights/pointnav_mjx.
+# 5. learned_trained: FrontierNet trained for TRAIN_ITERATIONS steps at input side TRAIN_INPUT
+#    (gpu_issue6.sh, bfloat16, into RUN), then learned + PointNav (bfloat16) at SIZES2 and
+#    LEARNED_RES with it and weights/pointnav_mjx.
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile;
 # also stream, learned_trained);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
@@ -58,9 +58,12 @@ parts=${PARTS:-e2e,eval,sweep,profile}
   if [[ $parts == *learned_trained* ]]; then
     # keyframe detection runs on the keyframes only, so its cost follows their count, which the
     # weights drive: train FrontierNet first (gpu_issue6.sh, bfloat16), then time with it
-    echo "== FrontierNet training, ${TRAIN_ITERATIONS:-1500} steps; $(date -u +%T)"
-    LOCAL=1 T=${TT:-300} MINUTES=${TRAIN_MINUTES:-4.6} ITERATIONS=${TRAIN_ITERATIONS:-1500} \
-      DTYPE=bfloat16 EVAL_HOUSES=16 EVAL_KEYFRAMES=256 bash experiments/gpu_issue6.sh
+    # at TRAIN_INPUT (default 160): the 160x120 sensor's side, not upsampled to 320 (4x the
+    # pixels, no more information; the original's 320 crop comes from 640x480 frames)
+    echo "== FrontierNet training at ${TRAIN_INPUT:-160}, ${TRAIN_ITERATIONS:-5000} steps; $(date -u +%T)"
+    LOCAL=1 T=${TT:-300} MINUTES=${TRAIN_MINUTES:-4.6} ITERATIONS=${TRAIN_ITERATIONS:-5000} \
+      INPUT=${TRAIN_INPUT:-160} DTYPE=bfloat16 EVAL_HOUSES=16 EVAL_KEYFRAMES=256 \
+      bash experiments/gpu_issue6.sh
     # at LEARNED_RES (default 160x120, `ofjax run`'s default camera): the sensor FrontierNet
     # trains on, and the shipped PointNav policy reads 112 x 112 depth
     echo "== learned + pointnav with the trained weights at ${LEARNED_RES:-160x120}; $(date -u +%T)"
