@@ -8,6 +8,7 @@ replayed is what a run executes.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import time
 
@@ -91,6 +92,11 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
     vmapped on its own; the sparse steps compute the same rows in any block), so the rows are
     a batch-by-batch run's (tests/test_refill.py).
 
+    On the GPU a chunk's call returns only when the chunk has run (its while loops read their
+    predicates on the host), so the chunks are called from a worker thread: at a chunk end
+    only reading ``done`` and admitting come before the next chunk's launch; the ended
+    episodes' paths and callbacks and the next block's prefetch run while it runs.
+
     Args:
       program: the compiled chunk program (``Batches.compile``).
       inputs: (model, truth, state, params) of ``batches.inputs_of(eps[:batches.slots])``.
@@ -99,12 +105,12 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
         poses (k, T' + 1, 3) from the start to the chunk's end (a shorter one padded with its
         last pose).
       on_chunk: ``on_chunk(state, active)`` after each chunk, ``active`` (slots,) bool the
-        slots whose episodes run on.
+        slots whose episodes run on (the state and slots before the refill).
     Returns:
       {"chunks": chunks run, "admitted": episodes reset into freed slots, "prefetched": those
       of them whose inputs were on the device before their chunk ended (``Batches.prefetch``),
       "host_s": seconds from each chunk's results reaching the host to the next chunk's
-      launch, summed (paths, callbacks, admission: the device waits for the host then)}.
+      launch, summed (reading ``done``, admission: the device waits for the host then)}.
     """
     model, tr, s, params = inputs
     eps = np.asarray(eps)
@@ -116,44 +122,60 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
     first = np.zeros(batches.slots, int)  # each slot's episode's first chunk
     pieces, base = [], 0  # the chunks' poses (slots, chunk_steps, 3) from chunk `base` on
     chunks = admitted = 0
-    prefetched, host_s, ready = batches.prefetched, 0.0, None
-    while (held >= 0).any():
-        s, p = program(model, tr, s, params)
-        if ready is not None:
-            host_s += time.perf_counter() - ready
-        batches.prefetch(queued)  # while the chunk runs
-        pieces.append(np.asarray(p))
-        ready = time.perf_counter()
-        chunks += 1
-        ended = np.flatnonzero((held >= 0) & np.asarray(s.done))
-        if ended.size:
-            # episodes that started at the same chunk have paths of one length: one gather each
-            longest = 1 + (chunks - first[ended].min()) * pieces[-1].shape[1]
-            paths = np.empty((ended.size, longest, 3), np.float32)
-            for f in np.unique(first[ended]):
-                at = np.flatnonzero(first[ended] == f)
-                rows = ended[at]
-                path = np.concatenate([origin[rows][:, None]] + [q[rows] for q in
-                                                                 pieces[f - base:]], 1)
-                paths[at] = np.concatenate(
-                    [path, np.repeat(path[:, -1:], longest - path.shape[1], 1)], 1)
-            on_ended(held[ended], ended, s, paths)
+    prefetched, host_s = batches.prefetched, 0.0
+    with concurrent.futures.ThreadPoolExecutor(1) as worker:
+        running = worker.submit(program, model, tr, s, params)
+        while running is not None:
+            s, p = running.result()
+            ready = time.perf_counter()
+            pieces.append(np.asarray(p))
+            chunks += 1
+            ended = np.flatnonzero((held >= 0) & np.asarray(s.done))
+            # what the ended episodes' hand-over needs, taken before their slots are refilled
+            done_eps, done_first, done_origin = held[ended], first[ended], origin[ended]
+            done_pieces, done_base = pieces, base
             held[ended] = -1
-        if on_chunk is not None:
-            on_chunk(s, held >= 0)
-        free = np.flatnonzero(held < 0)[: len(queued)]
-        if free.size:
-            new, queued = np.asarray(queued[: free.size]), queued[free.size:]
-            model, tr, s, params = batches.admit(model, tr, s, params, free, new)
-            held[free] = new
-            origin[free] = start[new]
-            first[free] = chunks
-            admitted += free.size
-        if (held >= 0).any():  # poses no running episode needs any more go
-            keep = first[held >= 0].min()
-            pieces, base = pieces[keep - base:], keep
+            active, ended_state = held >= 0, s
+            free = np.flatnonzero(held < 0)[: len(queued)]
+            if free.size:
+                new, queued = np.asarray(queued[: free.size]), queued[free.size:]
+                model, tr, s, params = batches.admit(model, tr, s, params, free, new)
+                held[free] = new
+                origin[free] = start[new]
+                first[free] = chunks
+                admitted += free.size
+            running = None
+            if (held >= 0).any():
+                running = worker.submit(program, model, tr, s, params)
+                host_s += time.perf_counter() - ready
+                keep = first[held >= 0].min()  # poses no running episode needs any more go
+                pieces, base = pieces[keep - base:], keep
+            # while the next chunk runs:
+            batches.prefetch(queued)
+            if ended.size:
+                on_ended(done_eps, ended, ended_state,
+                         _paths(done_origin, done_first, ended, done_pieces, done_base, chunks))
+            if on_chunk is not None:
+                on_chunk(ended_state, active)
     return dict(chunks=chunks, admitted=admitted, prefetched=batches.prefetched - prefetched,
                 host_s=host_s)
+
+
+def _paths(origin, first, slots, pieces, base: int, chunks: int) -> np.ndarray:
+    """(k, T' + 1, 3) poses of k episodes that ended at chunk ``chunks``' end, from their start
+    poses ``origin`` (k, 3), first chunks ``first`` (k,) and slots ``slots`` (k,), out of
+    ``pieces`` (the chunks' (slots, chunk_steps, 3) poses from chunk ``base`` on), each shorter
+    path padded with its last pose. Episodes that started at the same chunk have paths of one
+    length: one gather each."""
+    longest = 1 + (chunks - first.min()) * pieces[-1].shape[1]
+    paths = np.empty((first.size, longest, 3), np.float32)
+    for f in np.unique(first):
+        at = np.flatnonzero(first == f)
+        rows = slots[at]
+        path = np.concatenate([origin[at][:, None]] + [q[rows] for q in pieces[f - base:]], 1)
+        paths[at] = np.concatenate(
+            [path, np.repeat(path[:, -1:], longest - path.shape[1], 1)], 1)
+    return paths
 
 
 def _sharder(devices):
