@@ -73,7 +73,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       --frontier-weights "${RUN:-/tmp/frontiernet}/weights"
   fi
   if [[ $parts == *stream* ]]; then
-    ways=
+    ways=${STREAM_ONLY:+--streamed-only}  # STREAM_ONLY=1: no batch-by-batch run beside
     for c in ${STREAM_CHUNKS:-50 25 10}; do
       echo "== ${STREAM_EPISODES:-16384} episodes streamed through the slots ($c-step chunks)" \
         "$([ -n "$ways" ] && echo alone || echo vs batch by batch); $(date -u +%T)"
