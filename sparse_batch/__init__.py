@@ -13,7 +13,7 @@ that block, and scatter the results back. Every example is computed by the per-e
 function on its own operands, so what else is in the batch changes nothing but float
 rounding: XLA may sum a block's rows in another order than the whole batch's (1 ulp seen in
 tests/test_sparse_batch.py; the episode loop's results were identical to the dense loop's,
-tests/test_sparse_loop.py).
+tests/test_refill.py).
 
 Operands must be passed explicitly (the functions may close over constants, not over traced
 values): the batching rule needs to know which inputs are per example.

@@ -37,7 +37,7 @@ jax.config.update("jax_compilation_cache_max_size", COMPILE_CACHE_BYTES)
 # that neither xdist worker is left running one of them alone at the end.
 _SLOW_FIRST = ("test_resume.py", "test_distributed.py", "test_train_pointnav.py",
                "test_train_frontiernet.py", "test_sweep.py", "test_episode_video.py",
-               "test_cli.py", "test_sparse_loop.py", "test_vlm_loop.py")
+               "test_cli.py", "test_refill.py", "test_vlm_loop.py")
 
 
 def pytest_collection_modifyitems(items):

@@ -1,6 +1,8 @@
 """Continuous batching (``batches.sim_stream``): episodes streamed through a batch's slots, each
 slot taking the next episode when its own ends, give the rows and trajectories of the same
-episodes run all at once in one dense batch, in any order and with spare slots."""
+episodes run all at once in one dense batch, in any order and with spare slots. So do the
+loop's sparse steps (sparse_batch: detection on keyframe episodes only, finished episodes and
+converged planner fields skipped) in a plain batch."""
 import dataclasses
 import sys
 
@@ -91,3 +93,17 @@ def test_stream_of_a_subset_in_any_order_with_spare_slots(setup):
     rows, counts, _ = stream_rows(setup, np.asarray(eps))
     assert_same(setup, rows, eps)
     assert counts["admitted"] == 0
+
+
+def test_sparse_batch_gives_the_rows_of_the_dense_batch(setup):
+    # the stream's program (every sparse step on) stepping one plain batch to its end: its
+    # episodes end at different steps, so late chunks step a mostly finished batch (blocks of
+    # one episode), and keyframes are per episode
+    b = setup["stream"]
+    _, model, tr, s0, params = b.inputs(0)
+    s, poses = sim_batch(setup["program"], model, tr, s0, params, b.lcfg)
+    fin = jax.tree.map(np.asarray, setup["final"](s))
+    assert len(set(fin["num_steps"].tolist())) > 1, "want episodes of different lengths"
+    rows = {e: ({k: v[e] for k, v in fin.items()}, poses[e][: int(fin["num_steps"][e]) + 1])
+            for e in range(SLOTS)}
+    assert_same(setup, rows, range(SLOTS))
