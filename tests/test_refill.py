@@ -5,6 +5,9 @@ loop's sparse steps (sparse_batch: detection on keyframe episodes only, finished
 converged planner fields skipped) in a plain batch."""
 import dataclasses
 import sys
+import threading
+import time
+import types
 
 import jax
 import numpy as np
@@ -107,3 +110,60 @@ def test_sparse_batch_gives_the_rows_of_the_dense_batch(setup):
     rows = {e: ({k: v[e] for k, v in fin.items()}, poses[e][: int(fin["num_steps"][e]) + 1])
             for e in range(SLOTS)}
     assert_same(setup, rows, range(SLOTS))
+
+
+
+class _Slots:
+    """A stand-in for ``Batches`` and its chunk program, on the host: episode e runs
+    ``lengths[e]`` chunks of 2 steps, each chunk's poses are (its number, 0, 0), and a chunk's
+    call returns only when it has run (``CHUNK_S``), as on the GPU. ``began[k]`` is set as
+    chunk k's call starts."""
+
+    CHUNK_S = 0.2
+
+    def __init__(self, slots: int, lengths):
+        self.slots, self.lengths = slots, np.asarray(lengths)
+        self.start = np.zeros((self.lengths.size, 3), np.float32)
+        self.prefetched = self.calls = 0
+        self.began = [threading.Event() for _ in range(8)]
+
+    def state(self, left):
+        return types.SimpleNamespace(pose=np.zeros((self.slots, 3), np.float32), done=left <= 0,
+                                     left=left)
+
+    def program(self, model, tr, s, params):
+        self.calls += 1
+        self.began[self.calls].set()
+        time.sleep(self.CHUNK_S)
+        poses = np.zeros((self.slots, 2, 3), np.float32)
+        poses[..., 0] = self.calls
+        return self.state(s.left - 1), poses
+
+    def admit(self, model, tr, s, params, free, new):
+        left = s.left.copy()
+        left[free] = self.lengths[new]
+        return model, tr, self.state(left), params
+
+    def prefetch(self, queue):
+        pass
+
+
+def test_stream_hands_over_while_the_next_chunk_runs():
+    # 2 slots: episode 0 ends after chunk 1 (episode 2 takes its slot), 1 and 2 after chunk 2
+    # (episode 3 takes one), 3 after chunk 3
+    b = _Slots(2, [1, 2, 1, 1])
+    paths, hand_overs = {}, [0]
+
+    def on_ended(eps, slots, state, poses):
+        hand_overs[0] += 1
+        if hand_overs[0] < 3:  # the next chunk runs while its predecessor's ends are handed over
+            assert b.began[hand_overs[0] + 1].wait(5.0), "the hand-over came before the launch"
+        paths.update({int(e): poses[j, :, 0].tolist() for j, e in enumerate(eps)})
+
+    counts = sim_stream(b, b.program, (None, None, b.state(b.lengths[:2].copy()), None),
+                        np.arange(4), on_ended)
+    assert counts["chunks"] == 3 and counts["admitted"] == 2
+    # the poses of chunk 1 were still there for episode 1, the last pose padding shorter paths
+    assert paths == {0: [0, 1, 1], 1: [0, 1, 1, 2, 2], 2: [0, 2, 2, 2, 2], 3: [0, 3, 3]}
+    # a chunk end's host time is reading `done` and admitting, not the chunk's call
+    assert counts["host_s"] < b.CHUNK_S
