@@ -110,7 +110,8 @@ def test_sparse_batch_gives_the_rows_of_the_dense_batch(setup):
     rows = {e: ({k: v[e] for k, v in fin.items()}, poses[e][: int(fin["num_steps"][e]) + 1])
             for e in range(SLOTS)}
     assert_same(setup, rows, range(SLOTS))
-
+    # ... and the poses past each episode's end too (it stays where it stopped)
+    np.testing.assert_array_equal(poses, setup["poses"][:SLOTS, : poses.shape[1]])
 
 
 class _Slots:
