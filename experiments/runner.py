@@ -703,6 +703,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         raise ValueError("a multi-process run asks the simulated VLMs inside the loop only")
     check_out(cfg.out, resume)
     inp = prepare(cfg, inputs)
+    prepared_s = time.perf_counter() - t_start
     truth, start, keys, manager, meta = inp.truth, inp.start, inp.keys, inp.manager, inp.meta
     variants, excluded = inp.variants, inp.excluded
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
@@ -747,6 +748,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
                         [rows[j] for j in drawn])
         report.append_jsonl(results, rows)
 
+    t_batches = time.perf_counter()
     try:
         timing, compile_s, memory, asked = run_batches(
             truth, start, keys, manager, cfg, cfg.progress, on_rows,
@@ -755,6 +757,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         queue_metrics = queue.metrics() if queue is not None else None
         if queue is not None:
             queue.close()
+    batches_s = time.perf_counter() - t_batches
     done = len(written)
     if nproc > 1:
         if not merged:
@@ -790,6 +793,13 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     summary["environment"] = env
     summary["loop_seconds"] = loop_s
     summary["compile_seconds"] = compile_s
+    # where the wall time went: episodes generated or read and stacked, the batches' own set-up
+    # (inputs to the device, compile-cache reads, small programs), compilation, the loop, and
+    # the rest (results file in order, summary)
+    summary["phase_seconds"] = dict(
+        episodes=prepared_s, compile=compile_s, loop=loop_s,
+        batch_setup=batches_s - compile_s - loop_s,
+        finish=wall - prepared_s - batches_s)
     summary["program_memory"] = memory
     if queue is not None:
         summary["vlm_service"] = dict(
