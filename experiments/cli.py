@@ -146,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "pointnav (the learned PointNav policy in --weights)")
     run.add_argument("--weights", default="",
                      help="pointnav weights folder (ofjax pointnav convert / train; default: "
-                          "the policy trained here, weights/pointnav_mjx)")
+                          "the policy trained here, policies/weights/pointnav_mjx)")
     run.add_argument("--pointnav-sample", action="store_true",
                      help="pointnav: draw actions from the policy's distribution (as "
                           "habitat-baselines evaluates) instead of its argmax (as VLFM drives)")

@@ -19,7 +19,7 @@
 # batches, and the stream part's first chunk length, with that tree too, in the same call.
 # 5. learned_trained: FrontierNet trained for TRAIN_ITERATIONS steps at input side TRAIN_INPUT
 #    (gpu_issue6.sh, bfloat16, into RUN), then learned + PointNav (bfloat16) at SIZES2 and
-#    LEARNED_RES with it and weights/pointnav_mjx.
+#    LEARNED_RES with it and policies/weights/pointnav_mjx.
 # LOCAL=1 skips installing the wheels; PARTS picks sections (default e2e,eval,sweep,profile;
 # also stream, learned_trained);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
@@ -69,7 +69,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     echo "== learned + pointnav with the trained weights at ${LEARNED_RES:-160x120}; $(date -u +%T)"
     timeout "${T2:-280}" python3 -m experiments.bench_run --setups learned-bf16+pointnav \
       --batch-sizes "${SIZES2:-4096}" --repeats 1 --max-steps "${MAX_STEPS:-500}" \
-      --learned-resolution "${LEARNED_RES:-160x120}" --weights weights/pointnav_mjx \
+      --learned-resolution "${LEARNED_RES:-160x120}" --weights policies/weights/pointnav_mjx \
       --frontier-weights "${RUN:-/tmp/frontiernet}/weights"
   fi
   if [[ $parts == *stream* ]]; then

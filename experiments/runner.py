@@ -4,6 +4,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import importlib.metadata
+import importlib.resources
 import json
 import os
 import subprocess
@@ -42,8 +43,7 @@ EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiment
 DEFAULT_VLM_CACHE = "~/.cache/ofjax/vlm"
 # The PointNav policy PPO-trained in these houses (BENCHMARKS.md, issue 5), float16 on disk:
 # what `--controller pointnav` drives with when no --weights is given.
-SHIPPED_POINTNAV = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
-                                "weights", "pointnav_mjx")
+SHIPPED_POINTNAV = str(importlib.resources.files("policies") / "weights" / "pointnav_mjx")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -118,9 +118,9 @@ def test_ofjax_run_with_the_pointnav_controller(tmp_path, weights, capsys):
 
 
 def test_the_shipped_policy_is_the_default_pointnav_weights():
-    """weights/pointnav_mjx (PPO-trained here, float16 on disk) loads as the float32 network
-    its config names, and is what `--controller pointnav` drives with when no --weights is
-    given."""
+    """policies/weights/pointnav_mjx (PPO-trained here, float16 on disk) loads as the float32
+    network its config names, and is what `--controller pointnav` drives with when no --weights
+    is given."""
     from experiments import runner
     cfg = runner.RunConfig(controller="pointnav")
     assert cfg.weights == runner.SHIPPED_POINTNAV
