@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from experiments.vlm_kinds import VLM_KINDS  # noqa: F401 (re-exported: the runner, tests)
 from sims import vocabulary
 from sims.furniture import GROUPS
 from sims.house import CATEGORIES, ROOM_TYPES, House
@@ -28,8 +29,6 @@ from sims.navgrid import distance_at
 from sims.render import visible_instances
 from sims.splits import load_split
 from sims.trirender import TriMesh
-
-VLM_KINDS = ("oracle", "semantic", "constant")
 
 # Categories a segmenter prompted with the key may return by mistake (look-alikes).
 LOOKALIKES = {

@@ -8,13 +8,14 @@ import io
 import os
 import sys
 import time
-import zipfile
 
-import numpy as np
-
+# The parser is built from plain modules only (names read from the data files: configs, splits,
+# prompt sets; constants: methods, VLM kinds): `ofjax ... --help` and a bad flag answer without
+# loading JAX or the simulator, which each command's handler imports itself.
 from experiments import (configs, frontiernet_cli, methods, paper_report, pointnav_cli,
                          prompt_study)
-from experiments.backends import VLM_KINDS
+from experiments.vlm_kinds import VLM_KINDS
+from ofjax.prompts import available_prompt_sets
 from sims import splits
 
 
@@ -27,8 +28,13 @@ class CommandFailed(Exception):
     as one line and exit status 1."""
 
 
-def read_npz(path: str) -> dict[str, np.ndarray]:
-    """Every array of an .npz file; ValueError (one line) when it cannot be read as one."""
+def read_npz(path: str) -> dict:
+    """Every array of an .npz file ({name: array}); ValueError (one line) when it cannot be
+    read as one."""
+    import zipfile
+
+    import numpy as np
+
     try:
         f = np.load(path)
         if not isinstance(f, np.lib.npyio.NpzFile):
@@ -89,6 +95,37 @@ def _positive(text: str) -> int:
     return v
 
 
+def _split_name(text: str) -> str:
+    """--split: a split as ``splits.canonical_name`` names it (a bare "ovon-like" is its
+    default subset)."""
+    try:
+        return splits.canonical_name(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def add_split_flag(p: argparse.ArgumentParser, help: str = "") -> None:
+    """--split (default hm3d-like), listing the splits and what a bare subset file name means."""
+    names = splits.available()
+    bare = [f"{stem} = {splits.canonical_name(stem)}"
+            for stem in dict.fromkeys(n.partition(":")[0] for n in names if ":" in n)]
+    p.add_argument("--split", default="hm3d-like", type=_split_name, metavar="SPLIT",
+                   help=f"{help}benchmark-like split (sims/splits/*.json): {', '.join(names)}"
+                        + (f"; a bare name is its default subset ({', '.join(bare)})"
+                           if bare else ""))
+
+
+def add_run_flags(p: argparse.ArgumentParser) -> None:
+    """The flags of `ofjax run` that `sweep` and `prompts` take too (RUN_FLAGS_SHARED): there
+    they override the config file's run.* fields, as they do beside `run --config`."""
+    p.add_argument("--episodes", type=_episode_count, default=16,
+                   help="a count, or 'benchmark': the split's validation size (hm3d-like "
+                        "2,000, mp3d-like 2,195)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
+    p.add_argument("--max-steps", type=_positive, default=500)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="ofjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -100,11 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
                           f"{', '.join(configs.available())}; flags given beside it win")
     run.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                      help="override any config field, after the flags: run.episodes=100, "
-                          "manager.tau_merge=2.0 (repeatable)")
-    run.add_argument("--episodes", type=_episode_count, default=16,
-                     help="a count, or 'benchmark': the split's validation size (hm3d-like "
-                          "2,000, mp3d-like 2,195)")
-    run.add_argument("--seed", type=int, default=0)
+                          "manager.tau_merge=2.0, or a bare field name that one section has: "
+                          "tau_merge=2.0 (repeatable)")
+    add_run_flags(run)
     run.add_argument("--out", default=None,
                      help="the run folder (default: a new runs/run-YYYYMMDD-HHMMSS); one that "
                           "already holds a run is refused without --resume")
@@ -115,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help=f"simulated VLM: one of {', '.join(VLM_KINDS)}, or several "
                           "comma-separated to run the same episodes under each side by side; "
                           "or a real one: openai (--vlm-url, --vlm-model) or hf (--vlm-model "
-                          "PATH, a local transformers model)")
+                          "PATH, a local transformers model; pip install 'ofjax[hf]')")
     run.add_argument("--method", default="openfrontier",
                      help="the method, or several comma-separated to run them side by side on "
                           "the same episodes: "
@@ -128,8 +163,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="lockstep: each step waits for its answers (reproducible); "
                           "overlapped: episodes go on and merge answers when they arrive")
     run.add_argument("--prompt-set", default="paper",
-                     help="prompt set (ofjax/prompt_sets/*.json): paper, paper_history, "
-                          "no_reasons, numeric_only, rephrased")
+                     help="prompt set (ofjax/prompt_sets/*.json): "
+                          f"{', '.join(available_prompt_sets())}")
     run.add_argument("--vlm-concurrency", type=_positive, default=64,
                      help="queries in flight at once (hf: batch size)")
     run.add_argument("--vlm-cache", default="~/.cache/ofjax/vlm",
@@ -155,9 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "learned (FrontierNet in --frontier-weights)")
     run.add_argument("--frontier-weights", default="",
                      help="FrontierNet weights folder (ofjax frontiernet convert)")
-    run.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
-    run.add_argument("--split", default="hm3d-like", choices=splits.available(),
-                     help="benchmark-like split (sims/splits/*.json)")
+    add_split_flag(run)
     run.add_argument("--categories", default="", help="comma-separated goal categories")
     run.add_argument("--goal-context", type=float, default=0.0,
                      help="share of goals with a relation: 'plant in the bathroom', 'chair near "
@@ -165,7 +198,6 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--batch", type=_positive, default=None,
                      help="episodes in the device batch at once (default: all, at most 1024); "
                      "more stream through its slots")
-    run.add_argument("--max-steps", type=_positive, default=500)
     run.add_argument("--plots", type=int, default=4, help="trajectory pictures to write")
     run.add_argument("--no-progress", action="store_true")
     run.add_argument("--scene", default="",
@@ -185,16 +217,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     sw = sub.add_parser("sweep", help="a grid of config values on the same episodes: "
                                       "thresholds, methods and VLMs side by side in one program")
+    sw.set_defaults(parser=sw)
     sw.add_argument("config", help="a config file or a name from experiments/configs: "
                                    f"{', '.join(configs.available())}")
     sw.add_argument("--grid", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
-                    help="a field and its values (repeatable): manager.* thresholds, "
+                    help="a field and its values (repeatable; a bare field name that one "
+                         "section has will do: tau_merge=1,2): manager.* thresholds, "
                          "run.method and run.vlm run side by side; other run.* fields get one "
                          "run (and compile) per value")
     sw.add_argument("--listed", action="store_true",
                     help="the i-th values of all fields together, instead of every combination")
     sw.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                    help="override a config field for the whole sweep (repeatable)")
+                    help="override a config field for the whole sweep, after the flags "
+                         "(repeatable)")
+    add_run_flags(sw)
     sw.add_argument("--out", default=None, help="the sweep folder (default: a new "
                                                 "runs/sweep-YYYYMMDD-HHMMSS)")
     sw.add_argument("--resume", action="store_true", help="continue the sweep in --out")
@@ -208,24 +244,23 @@ def build_parser() -> argparse.ArgumentParser:
     exp = wsub.add_parser("export", help="scene.xml, world.json, navgrid.npz, episodes")
     exp.add_argument("--seed", type=int, required=True)
     exp.add_argument("--out", required=True)
-    exp.add_argument("--split", default="hm3d-like", choices=splits.available(),
-                     help="the house is house 0 of (split, seed), as in `ofjax run`")
+    add_split_flag(exp, help="the house is house 0 of (split, seed), as in `ofjax run`; ")
     ren = wsub.add_parser("render", help="depth.npy, rgb.png, semantic.npy at a pose")
     ren.add_argument("--seed", type=int, required=True)
     ren.add_argument("--pose", required=True, help="X,Y,YAW in the MuJoCo frame (m, m, rad)")
     ren.add_argument("--out", required=True)
     ren.add_argument("--resolution", default="640x480")
     ren.add_argument("--hfov", type=float, default=79.0)
-    ren.add_argument("--split", default="hm3d-like", choices=splits.available())
+    add_split_flag(ren)
     gal = wsub.add_parser("gallery", help="rooms.png and objects.png: a view per room type "
                                           "and per object category")
     gal.add_argument("--out", required=True)
-    gal.add_argument("--split", default="hm3d-like", choices=splits.available())
+    add_split_flag(gal)
     gal.add_argument("--resolution", default="320x240", help="WxH of each tile")
     gal.add_argument("--max-houses", type=_positive, default=40)
     st = wsub.add_parser("stats", help="a split's houses and episodes: geodesic distances, "
                                        "rooms, categories")
-    st.add_argument("--split", default="hm3d-like", choices=splits.available())
+    add_split_flag(st)
     st.add_argument("--houses", type=_positive, default=16)
     st.add_argument("--seed", type=int, default=0)
 
@@ -270,36 +305,52 @@ def given_flags(parser: argparse.ArgumentParser, argv: list[str]) -> set[str]:
     return set(vars(probe.parse_args(argv)))
 
 
-# `ofjax run` flags -> RunConfig fields, where the names differ or one flag sets several.
-def _flag_fields(args) -> dict:
-    width, height = parse_resolution(args.resolution)
-    return dict(
-        episodes=dict(episodes=args.episodes), resolution=dict(width=width, height=height),
-        no_progress=dict(progress=not args.no_progress),
-        categories=dict(categories=tuple(c for c in args.categories.split(",") if c)))
+def _flag_fields(args, dest: str) -> dict:
+    """The RunConfig fields the `run` flag ``dest`` sets: its own name, or where the names
+    differ or one flag sets several, those."""
+    value = getattr(args, dest)
+    if dest == "resolution":
+        width, height = parse_resolution(value)
+        return dict(width=width, height=height)
+    if dest == "no_progress":
+        return dict(progress=not value)
+    if dest == "categories":
+        return dict(categories=tuple(c for c in value.split(",") if c))
+    return {dest: value}
 
 
-RUN_FLAGS = ("seed", "vlm", "method", "split", "goal_context", "batch", "max_steps", "plots",
-             "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode",
-             "prompt_set", "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history",
-             "vlm_service", "controller", "weights", "pointnav_sample", "frontiers",
-             "frontier_weights")
+RUN_FLAGS_SHARED = ("episodes", "seed", "resolution", "max_steps")  # add_run_flags'
+RUN_FLAGS = RUN_FLAGS_SHARED + (
+    "vlm", "method", "split", "goal_context", "batch", "plots", "no_progress", "categories",
+    "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode", "prompt_set",
+    "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history", "vlm_service", "controller",
+    "weights", "pointnav_sample", "frontiers", "frontier_weights")
+
+
+def experiment(args, flags: tuple[str, ...], given: set[str]) -> configs.Experiment:
+    """The config of a `run`, `sweep` or `prompts` invocation: the config file's
+    (``args.config``, if any), then the ``flags`` (all of them without a config file, those in
+    ``given``, see ``given_flags``, with one), then --set; "benchmark" episodes resolved
+    against the split."""
+    exp = configs.load(args.config) if args.config else configs.Experiment({}, {})
+    run = dict(exp.run)
+    for dest in flags:
+        if dest in given or not args.config:
+            run.update(_flag_fields(args, dest))
+    exp = configs.Experiment(run, exp.manager).with_overrides(
+        dict(configs.parse_override(o) for o in args.set))
+    if "episodes" in exp.run:
+        exp = configs.Experiment(
+            dict(exp.run, episodes=episode_count(exp.run["episodes"],
+                                                 exp.run.get("split", "hm3d-like"))),
+            exp.manager)
+    return exp
 
 
 def run_config_kwargs(args, given: set[str]) -> dict:
-    """RunConfig keyword arguments of an `ofjax run` invocation: the config file's (if any),
-    then the flags (all of them without a config, the given ones with one), then --set."""
-    flags = {k: dict(((k, getattr(args, k)),)) for k in RUN_FLAGS} | _flag_fields(args)
-    use = flags if not args.config else {k: v for k, v in flags.items() if k in given}
-    exp = configs.load(args.config) if args.config else configs.Experiment({}, {})
-    merged = configs.Experiment(
-        {**exp.run, **{k: v for d in use.values() for k, v in d.items()}}, exp.manager)
-    merged = merged.with_overrides(dict(configs.parse_override(o) for o in args.set))
-    kwargs = dict(merged.run, manager=merged.manager)
-    split = kwargs.get("split", "hm3d-like")
-    if "episodes" in kwargs:
-        kwargs["episodes"] = episode_count(kwargs["episodes"], split)
-    return kwargs
+    """RunConfig keyword arguments of an `ofjax run` invocation (``experiment``)."""
+    exp = experiment(args, RUN_FLAGS, given)
+    return dict(exp.run, manager=exp.manager)
 
 
 def _cmd_run(args):
@@ -337,13 +388,8 @@ def _cmd_sweep(args):
     if args.resume and args.out is None:
         raise UsageError("--resume needs the --out of the sweep to continue")
     try:
-        exp = configs.load(args.config, args.set)
+        exp = experiment(args, RUN_FLAGS_SHARED, given_flags(args.parser, args.argv[1:]))
         fields = sweep.parse_grid(args.grid)
-        if "episodes" in exp.run:
-            exp = configs.Experiment(
-                dict(exp.run, episodes=episode_count(exp.run["episodes"],
-                                                     exp.run.get("split", "hm3d-like"))),
-                exp.manager)
         sweep.sweep(exp, fields, args.out or new_run_dir(kind="sweep"), listed=args.listed,
                     compare=not args.no_compare, progress=not args.no_progress,
                     resume=args.resume)
@@ -411,18 +457,31 @@ def compile_cache_dir() -> str:
     return os.path.join(root, "ofjax", "xla")
 
 
+# What mujoco.mjx prints (to stdout, with print) on import when the optional Warp backend is
+# not installed; ofjax never uses Warp.
+WARP_NOTICES = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def import_mjx_quietly() -> None:
+    """Imports mujoco.mjx (first, before anything else does) without its Warp notices; any
+    other output of the import passes through."""
+    with contextlib.redirect_stdout(io.StringIO()) as captured:
+        from mujoco import mjx  # noqa: F401
+    sys.stdout.write("".join(line for line in captured.getvalue().splitlines(keepends=True)
+                             if not line.startswith(WARP_NOTICES)))
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)  # --help and bad flags end here, before JAX loads
+    args.argv = argv
     # Leave GPU memory to other processes (a VLM server beside the run, say); JAX reads this
     # when its backend starts, which is after this point.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     import jax
     jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
     jax.config.update("jax_compilation_cache_max_size", COMPILE_CACHE_BYTES)
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    args.argv = argv
-    with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice about optional Warp
-        from mujoco import mjx  # noqa: F401
+    import_mjx_quietly()
     handlers = {"run": _cmd_run, "sweep": _cmd_sweep, "world": _cmd_world, "bench": _cmd_bench,
                 "pointnav": pointnav_cli.handle, "frontiernet": frontiernet_cli.handle,
                 "report": paper_report.handle, "prompts": prompt_study.handle}

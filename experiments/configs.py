@@ -4,7 +4,8 @@ A config file has two tables: ``[run]`` holds `runner.RunConfig` fields (split, 
 VLM, sensor, ...) and ``[manager]`` the frontier manager's thresholds (`ofjax.manager.
 ManagerParams`, the paper's symbols). `experiments/configs/*.toml` give the paper's setup per
 split; `ofjax run --config NAME` takes a name from there or a path. Overrides use the same
-dotted names, typed by the field they replace: ``run.episodes=100``, ``manager.tau_merge=2``.
+dotted names, typed by the field they replace: ``run.episodes=100``, ``manager.tau_merge=2``,
+or a bare field name that only one section has: ``tau_merge=2``.
 """
 from __future__ import annotations
 
@@ -12,9 +13,8 @@ import dataclasses
 import os
 import tomllib
 
-import numpy as np
-
-from ofjax.manager import ManagerParams, default_params
+# The fields' modules (ofjax.manager, the runner) load JAX: they are imported where the fields
+# are needed, so the config names (``available``) are cheap for the `ofjax` command's parser.
 
 CONFIG_DIR = os.path.join(os.path.dirname(__file__), "configs")
 SECTIONS = ("run", "manager")
@@ -46,12 +46,18 @@ def run_fields() -> dict:
 
 def manager_fields() -> dict:
     """ManagerParams' fields and their default values (NumPy scalars: dtype int32 or float32)."""
+    import numpy as np
+
+    from ofjax.manager import ManagerParams, default_params
+
     p = default_params()
     return {f.name: np.asarray(getattr(p, f.name)) for f in dataclasses.fields(ManagerParams)}
 
 
 def _coerce(key: str, default, value):
     """``value`` (TOML-typed, or a command-line string) as the type of ``default``."""
+    import numpy as np
+
     text = isinstance(value, str)
     try:
         if isinstance(default, np.ndarray):  # a manager threshold
@@ -91,19 +97,39 @@ def _field(key: str) -> tuple[str, str, object]:
     if section not in SECTIONS or not name:
         raise ValueError(f"{key!r}: expected SECTION.FIELD with SECTION one of "
                          f"{', '.join(SECTIONS)}")
-    fields = run_fields() if section == "run" else manager_fields()
+    fields = _fields_of(section)
     if name not in fields:
         raise ValueError(f"unknown field {key!r}; {section} fields: {', '.join(sorted(fields))}")
     return section, name, fields[name]
 
 
+def _fields_of(section: str) -> dict:
+    return run_fields() if section == "run" else manager_fields()
+
+
+def qualified(key: str) -> str:
+    """``key`` as SECTION.FIELD: a bare field name ("tau_merge") stands for the one field of
+    that name across the sections; ValueError when no section or several have it."""
+    if "." in key:
+        return key
+    found = [f"{s}.{key}" for s in SECTIONS if key in _fields_of(s)]
+    if len(found) > 1:
+        raise ValueError(f"{key!r} names several fields: {', '.join(found)}; write one of them")
+    if not found:
+        raise ValueError(f"{key!r}: no section has this field; expected SECTION.FIELD with "
+                         f"SECTION one of {', '.join(SECTIONS)}")
+    return found[0]
+
+
 def parse_override(text: str) -> tuple[str, str]:
-    """``"section.field=value"`` -> (key, raw value); ValueError on a malformed one."""
+    """``"section.field=value"`` (or ``"field=value"``, see ``qualified``) -> (SECTION.FIELD,
+    raw value); ValueError on a malformed one."""
     key, eq, value = text.partition("=")
     if not eq or not key.strip():
         raise ValueError(f"bad override {text!r}: expected SECTION.FIELD=VALUE")
-    _field(key.strip())
-    return key.strip(), value.strip()
+    key = qualified(key.strip())
+    _field(key)
+    return key, value.strip()
 
 
 def coerce(key: str, value):

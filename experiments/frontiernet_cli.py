@@ -31,10 +31,37 @@ def add_parser(sub) -> None:
     ev.add_argument("--inputs", required=True, help="npz with rgbd (N, S, S, 4) float32")
     ev.add_argument("--out", required=True, help="npz to write: df, logits")
     ev.add_argument("--batch", type=int, default=16, help="frames per network call")
-    from experiments import train_frontiernet
     tr = fsub.add_parser("train", help="train on simulator ground truth (resumable; "
-                                       "RUN_DIR/weights is a --weights folder)")
-    train_frontiernet.add_arguments(tr)
+                                       "RUN_DIR/weights is a --weights folder)",
+                         description="Flags left out take TrainConfig's values "
+                                     "(experiments/train_frontiernet.py).")
+    add_train_arguments(tr)
+
+
+def add_train_arguments(p) -> None:
+    """The training flags (`ofjax frontiernet train` and ``python -m
+    experiments.train_frontiernet``). Those left out are None: ``train_frontiernet.
+    config_from_args`` takes TrainConfig's values (here, without JAX, they are not known)."""
+    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
+    p.add_argument("--houses", type=int, help="training houses")
+    p.add_argument("--first-house", type=int,
+                   help="index of the first training house (held-out houses are refused)")
+    p.add_argument("--batch", type=int, help="keyframes per iteration")
+    p.add_argument("--iterations", type=int,
+                   help="optimiser steps in total, across resumed runs")
+    p.add_argument("--minutes", type=float, help="this run's time budget")
+    p.add_argument("--checkpoint-every", type=int)
+    p.add_argument("--eval-houses", type=int,
+                   help="held-out houses scored when training is complete (0: none)")
+    p.add_argument("--eval-keyframes", type=int)
+    p.add_argument("--encoder", help="resnet34 (the original) or resnet18")
+    p.add_argument("--input-size", type=int,
+                   help="side of the network's square input (a multiple of 32)")
+    p.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
+    p.add_argument("--lr", type=float, help="peak AdamW learning rate")
+    p.add_argument("--dtype", help="computation dtype: float32, or bfloat16 (mixed precision, "
+                                   "float32 weights)")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def handle(args) -> None:

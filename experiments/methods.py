@@ -1,7 +1,7 @@
 """The named methods of issue 7: the paper's method, its baselines and ablations, as values.
 
 Each method is overrides of traced ``ManagerParams`` fields, and for the baselines that need one
-the simulated VLM answering (``experiments.backends.VLM_KINDS``; None: the run's own VLM, which
+the simulated VLM answering (``experiments.vlm_kinds.VLM_KINDS``; None: the run's own VLM, which
 may be a real one), never different code: all of them, and threshold sweeps on top,
 run in one vmapped program over (method x episode) compiled once, on identical episodes.
 ``manager_params`` builds one method's parameters, ``stack_params`` the leading method axis.
@@ -9,13 +9,15 @@ run in one vmapped program over (method x episode) compiled once, on identical e
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+from experiments.vlm_kinds import VLM_KINDS
 
-from experiments.backends import VLM_KINDS
-from ofjax.manager import ManagerParams, default_params
+if TYPE_CHECKING:
+    from ofjax.manager import ManagerParams
+
+# JAX and the manager are imported where the parameters are built: the method names (METHODS)
+# are then cheap for the `ofjax` command's parser.
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,9 +53,7 @@ METHODS: dict[str, Method] = {
                                        "toward the goal each frontier offers"),
 }
 
-_FIELDS = tuple(f.name for f in dataclasses.fields(ManagerParams))
-assert all(m.vlm in VLM_KINDS + (None,) and set(m.manager) <= set(_FIELDS)
-           for m in METHODS.values())
+assert all(m.vlm in VLM_KINDS + (None,) for m in METHODS.values())
 
 
 def method(name: str) -> Method:
@@ -69,11 +69,17 @@ def manager_params(method_name: str, base: ManagerParams | None = None, **extra)
     stacked grid keeps one compilation; a batched base gets the value on every row). A
     non-integral value for an int32 field is an error rather than a silent truncation.
     """
+    import jax.numpy as jnp
+    import numpy as np
+
+    from ofjax.manager import ManagerParams, default_params
+
+    fields = tuple(f.name for f in dataclasses.fields(ManagerParams))
     overrides = {**method(method_name).manager, **extra}
-    bad = [k for k in overrides if k not in _FIELDS]
+    bad = [k for k in overrides if k not in fields]
     if bad:
         raise ValueError(f"unknown ManagerParams field {bad[0]!r}; known fields: "
-                         f"{', '.join(_FIELDS)}")
+                         f"{', '.join(fields)}")
     base = default_params() if base is None else base
     new = {}
     for k, v in overrides.items():
@@ -87,6 +93,9 @@ def manager_params(method_name: str, base: ManagerParams | None = None, **extra)
 
 def stack_params(params: list[ManagerParams]) -> ManagerParams:
     """Stack along a new leading axis (one row per entry) for ``jax.vmap(..., in_axes=0)``."""
+    import jax
+    import jax.numpy as jnp
+
     if not params:
         raise ValueError("stack_params needs at least one ManagerParams")
     return jax.tree.map(lambda *xs: jnp.stack(xs), *params)

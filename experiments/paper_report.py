@@ -1,6 +1,7 @@
-"""`ofjax report DIR... --out REPORT_DIR`: a Markdown + PNG report over finished run folders.
+"""`ofjax report DIR... [--out REPORT_DIR]`: a Markdown + PNG report over finished run folders.
 
   ofjax report runs/hm3d runs/mp3d runs/sweep-tau runs/prompts --out report/
+  ofjax report runs/hm3d          # writes runs/hm3d/report/
 
 Each DIR is a run folder (config.json, results.jsonl, summary.json, trajectories/*.png) or a
 folder holding run folders at any depth. Two kinds of folder are recognised on top:
@@ -28,10 +29,12 @@ import json
 import os
 import shutil
 
-import cv2
 import numpy as np
 
-from experiments import plots, report, runner, stats
+from experiments import report, stats
+
+# cv2, experiments.plots and experiments.runner (JAX, the simulator) are imported where they are
+# used: the `ofjax` command builds its parser (``add_parser``) without them.
 
 # Metrics of a results row: (row key, column name, unit). SR is a proportion (Wilson interval);
 # the rest are per-episode means (bootstrap).
@@ -52,7 +55,8 @@ def add_parser(sub) -> None:
                                       "per-category results, sweep and prompt charts")
     p.add_argument("dirs", nargs="+", metavar="DIR",
                    help="a run folder, or a folder holding run folders (searched recursively)")
-    p.add_argument("--out", required=True, help="report folder: report.md and its PNGs")
+    p.add_argument("--out", default=None, help="report folder: report.md and its PNGs "
+                                               "(default: the first DIR's report/)")
     p.add_argument("--trajectories", type=int, default=TRAJECTORIES_PER_RUN,
                    help="trajectory pictures copied per run")
     p.add_argument("--videos", metavar="ROWS",
@@ -62,6 +66,7 @@ def add_parser(sub) -> None:
 
 
 def handle(args) -> None:
+    out = args.out or os.path.join(args.dirs[0], "report")
     rows = None
     if args.videos is not None:
         from experiments import episode_video  # late: loads JAX and the simulator
@@ -70,10 +75,10 @@ def handle(args) -> None:
             episode_video.check_rows(load_runs(args.dirs), rows)  # before report.md is written
         except ValueError as e:
             raise _usage(str(e)) from None
-    path = write_report(args.dirs, args.out, trajectories=args.trajectories)
+    path = write_report(args.dirs, out, trajectories=args.trajectories)
     if rows is not None:
         try:
-            md = episode_video.report_videos(load_runs(args.dirs), args.out, rows)
+            md = episode_video.report_videos(load_runs(args.dirs), out, rows)
         except ValueError as e:
             raise _usage(str(e)) from None
         with open(path, "a") as f:
@@ -161,6 +166,8 @@ SETUP_FIELDS = ("frontiers", "controller", "network_dtype", "pointnav_sample")
 def setup_text(run_cfg: dict) -> str:
     """The run config's SETUP_FIELDS that differ from RunConfig's defaults, as
     "frontiers=learned, controller=pointnav" ("" for the default agent)."""
+    from experiments import runner
+
     default = runner.RunConfig()
     return ", ".join(f"{k}={run_cfg[k]}" for k in SETUP_FIELDS
                      if k in run_cfg and run_cfg[k] != getattr(default, k))
@@ -323,6 +330,8 @@ def failure_table(counts: dict[tuple, dict[str, int]]) -> str:
 
 def failure_chart(counts: dict[tuple, dict[str, int]]) -> np.ndarray:
     """failure_modes.png: one stacked bar of mode shares per variant and split (BGR image)."""
+    from experiments import plots
+
     labels = [f"{v} | {s}" for v, s in counts]
     shares = [[c[m] / max(1, sum(c.values())) for m in report.FAILURE_MODES]
               for c in counts.values()]
@@ -396,6 +405,8 @@ def sweep_series(rows: list[dict], field: str, values: list, key: str) -> tuple[
 
 def sweep_chart(rows: list[dict], field: str, values: list) -> np.ndarray:
     """SR and SPL (95% CI whiskers) against ``field``, side by side, legend below (BGR)."""
+    from experiments import plots
+
     panels, labels = [], []
     for key, name, _ in METRICS[:2]:
         series, ticks = sweep_series(rows, field, values, key)
@@ -506,6 +517,8 @@ def given_differences(study: dict, names: list[str], key: str) -> dict[str, dict
 
 def prompt_chart(study: dict, names: list[str]) -> np.ndarray:
     """SR and SPL (95% CI) per prompt set, one bar per method within a set (BGR image)."""
+    from experiments import plots
+
     methods = sorted({r["method"] for r in study["rows"]})
     panels = []
     for key, label, _ in METRICS[:2]:
@@ -579,6 +592,8 @@ def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, st
 # --- the report -------------------------------------------------------------------------------
 
 def _image(out_dir: str, name: str, img: np.ndarray, alt: str) -> str:
+    import cv2
+
     cv2.imwrite(os.path.join(out_dir, name), img)
     return f"![{alt}]({name})"
 

@@ -28,10 +28,33 @@ def add_parser(sub) -> None:
     ev.add_argument("--weights", required=True, help="folder written by `pointnav convert`")
     ev.add_argument("--inputs", required=True, help="npz: depth, pointgoal, masks, prev_actions")
     ev.add_argument("--out", required=True, help="npz to write: logits, values, hidden")
-    from experiments import train_pointnav
     tr = psub.add_parser("train", help="PPO in the procedural houses (resumable; "
-                                       "RUN_DIR/weights is a --weights folder)")
-    train_pointnav.add_arguments(tr)
+                                       "RUN_DIR/weights is a --weights folder)",
+                         description="Flags left out take TrainConfig's values "
+                                     "(experiments/train_pointnav.py).")
+    add_train_arguments(tr)
+
+
+def add_train_arguments(p) -> None:
+    """The training flags (`ofjax pointnav train` and ``python -m experiments.train_pointnav``).
+    Those left out are None: ``train_pointnav.config_from_args`` takes TrainConfig's values
+    (here, without JAX, they are not known)."""
+    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
+    p.add_argument("--envs", type=int, help="environments = training houses")
+    p.add_argument("--iterations", type=int,
+                   help="collect + update rounds in total, across resumed runs (0: no "
+                   "training, e.g. to score --init's weights on the held-out houses)")
+    p.add_argument("--minutes", type=float, help="this run's time budget")
+    p.add_argument("--eval-houses", type=int,
+                   help="held-out houses scored when training is complete")
+    p.add_argument("--init", help="weights folder to start from when RUN_DIR has no checkpoint "
+                                  "yet")
+    p.add_argument("--rollout-steps", type=int)
+    p.add_argument("--resolution", default="160x120", help="WxH of the depth sensor")
+    p.add_argument("--input-size", type=int,
+                   help="side of the network's square depth input (at most the sensor's)")
+    p.add_argument("--backbone", help="resnet18 or resnet50")
+    p.add_argument("--no-progress", action="store_true")
 
 
 def handle(args) -> None:

@@ -1,9 +1,11 @@
 """`ofjax prompts`: the same episodes under several prompt sets, compared episode by episode.
 
   ofjax prompts CONFIG --prompt-sets paper,no_reasons[,...] [--set SECTION.FIELD=VALUE ...]
-                [--out DIR] [--no-progress]
+                [--episodes N --seed S --resolution WxH --max-steps T] [--out DIR]
+                [--no-progress]
 
-CONFIG is a config name (experiments/configs) or a TOML file, with --set overrides applied.
+CONFIG is a config name (experiments/configs) or a TOML file, with the run flags given (as
+`ofjax run --config` takes them), then --set overrides applied.
 Each prompt set gets a run folder OUT/<set>/ (an ordinary `ofjax run` folder) whose RunConfig
 equals the others' but for ``prompt_set``. OUT/prompts.json holds, per set, SR (Wilson 95%
 interval) and SPL (bootstrap 95% interval) and the VLM queue's queries, cache hits and backend
@@ -43,16 +45,22 @@ MATCH_KEYS = ("episode_id", "scene_id", "vlm", "method")
 
 
 def add_parser(sub) -> None:
+    from experiments.cli import add_run_flags
+    from ofjax.prompts import available_prompt_sets
+
     p = sub.add_parser("prompts", help="the same episodes under several prompt sets: SR/SPL "
-                                       "with 95% intervals and paired differences")
+                                       "with 95%% intervals and paired differences")
+    p.set_defaults(parser=p)  # which flags were given: see cli.given_flags
     p.add_argument("config", help="a config file (TOML), or a name from experiments/configs: "
                                   f"{', '.join(configs.available())}")
     p.add_argument("--prompt-sets", required=True, metavar="A,B[,...]",
-                   help="comma-separated prompt sets (ofjax/prompt_sets), at least two; the "
-                        "first is the baseline of the paired differences")
+                   help="comma-separated prompt sets (ofjax/prompt_sets: "
+                        f"{', '.join(available_prompt_sets())}), at least two; the first is "
+                        "the baseline of the paired differences")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="override any config field: run.episodes=100, run.vlm_service=true "
-                        "(repeatable)")
+                   help="override any config field, after the flags: run.episodes=100, "
+                        "run.vlm_service=true (repeatable)")
+    add_run_flags(p)
     p.add_argument("--out", default=None,
                    help="the study folder (default: a new runs/prompts-YYYYMMDD-HHMMSS); one "
                         "that already holds a study is refused")
@@ -60,10 +68,10 @@ def add_parser(sub) -> None:
 
 
 def handle(args) -> None:
-    from experiments.cli import UsageError
+    from experiments.cli import RUN_FLAGS_SHARED, UsageError, experiment, given_flags
 
     try:
-        exp = configs.load(args.config, args.set)
+        exp = experiment(args, RUN_FLAGS_SHARED, given_flags(args.parser, args.argv[1:]))
     except ValueError as e:
         raise UsageError(str(e)) from None
     names = [n.strip() for n in args.prompt_sets.split(",") if n.strip()]

@@ -1,11 +1,14 @@
 """`ofjax run`: episodes -> batched compiled loop -> results.jsonl, summary.json, pictures."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import importlib.metadata
+import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import time
 
@@ -39,6 +42,7 @@ from sims.render import Camera
 MAX_BATCH = 1024
 FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.vlm_loop)
+HF_MODULES = ("torch", "transformers", "PIL")  # what --vlm hf loads (pyproject's hf extra)
 DEFAULT_VLM_CACHE = "~/.cache/ofjax/vlm"
 # The PointNav policy PPO-trained in these houses (BENCHMARKS.md, issue 5), float16 on disk:
 # what `--controller pointnav` drives with when no --weights is given.
@@ -217,6 +221,10 @@ class RunConfig:
             raise ValueError("--vlm openai needs --vlm-url and --vlm-model")
         if self.vlm[0] == "hf" and not self.vlm_model:
             raise ValueError("--vlm hf needs --vlm-model (a local model directory)")
+        missing = ([m for m in HF_MODULES if importlib.util.find_spec(m) is None]
+                   if self.vlm[0] == "hf" else [])
+        if missing:
+            raise ValueError(f"--vlm hf needs {', '.join(missing)}: pip install 'ofjax[hf]'")
         if self.vlm_mode not in vlm_loop.MODES:
             raise ValueError(f"unknown --vlm-mode {self.vlm_mode!r}; choose from "
                              f"{', '.join(vlm_loop.MODES)}")
@@ -417,8 +425,9 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
               [np.arange(lo, min(lo + bsz, n)) for lo in sorted(set(todo // bsz * bsz))])
     groups = [g for g in groups if g.size]
     timing, compile_s, stats = [], 0.0, []
+    # the first compile takes a minute or more at scale: the bar says what the wait is
     bar = tqdm(total=sum(g.size for g in groups) * cfg.max_steps, unit="step",
-               disable=not progress, desc="episodes", smoothing=0.0)
+               disable=not progress, desc="compiling the episode loop…", smoothing=0.0)
     programs = memory = sim_fn = None
     final = jax.jit(jax.vmap(lambda x: loop.finalize(x, lcfg)))
     ended_count = [0]  # episodes ended in this invocation (the bar's postfix)
@@ -434,6 +443,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
                 programs = vlm_loop.batched_halves(batches.axes, lcfg)
                 vlm_loop.compile_halves(programs, model, tr, s, params)
             compile_s = time.perf_counter() - t0
+            bar.set_description("episodes")
         ended_steps, hand_s, agent_steps = [0], [0.0], [0]
 
         def hand_over(held, slots, state, poses):
@@ -618,6 +628,22 @@ def open_results(out: str, resolved: dict, resume: bool) -> None:
     os.replace(tmp, config)
 
 
+def undo_start(out: str, made: list[str], keep_config: bool) -> None:
+    """Removes what a start that failed before its first row wrote, so that the same command
+    runs again instead of meeting "already holds a run": config.json (unless ``keep_config``:
+    a resumed run's) and ``made``, the folders that did not exist before it (trajectories/
+    whole, ``out`` itself where nothing else is left in it)."""
+    if not keep_config:
+        with contextlib.suppress(FileNotFoundError):
+            os.remove(os.path.join(out, "config.json"))
+    for path in reversed(made):  # trajectories/ first
+        if path == out:
+            with contextlib.suppress(OSError):  # not empty: other processes' part files
+                os.rmdir(out)
+        else:
+            shutil.rmtree(path, ignore_errors=True)
+
+
 def environment(external: bool = False) -> dict:
     """What produced a run: the device, package versions, and the git commit of the code
     (None outside a checkout; ``git_dirty``: uncommitted changes to tracked files).
@@ -715,6 +741,9 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     if resume:
         check_config(cfg.out, resolved)
     distributed.barrier("ofjax-run-checked")  # all have checked --out before config.json is
+    # the queue (an HF model loads here) before config.json: its failure leaves no folder
+    queue = make_queue(cfg) if cfg.external else None
+    made = [p for p in (cfg.out, os.path.join(cfg.out, "trajectories")) if not os.path.exists(p)]
     if me == 0:
         open_results(cfg.out, resolved, resume)
     results = os.path.join(cfg.out, "results.jsonl")
@@ -731,8 +760,8 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     written = set(report.row_indices(report.cut_torn(results))) if resume else set()
     todo = [i for lo in starts for i in range(lo, min(lo + bsz, len(meta))) if i not in written]
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
-    queue = make_queue(cfg) if cfg.external else None
     prompt_set = load_prompt_set(cfg.prompt_set).id
+    rows_written = [False]
 
     def on_rows(eps, slots, fin, poses, state):
         new = np.array([i not in written for i in eps], bool)
@@ -746,11 +775,16 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
             write_plots(cfg.out, truth, eps[drawn], poses[drawn], mgrs,
                         [rows[j] for j in drawn])
         report.append_jsonl(results, rows)
+        rows_written[0] = True
 
     try:
         timing, compile_s, memory, asked = run_batches(
             truth, start, keys, manager, cfg, cfg.progress, on_rows,
             [m["goal_text"] for m in meta], queue, todo)
+    except BaseException:  # a failed or interrupted start must not block the same command
+        if not rows_written[0] and me == 0:
+            undo_start(cfg.out, made, keep_config=resume)
+        raise
     finally:
         queue_metrics = queue.metrics() if queue is not None else None
         if queue is not None:

@@ -29,7 +29,6 @@ the true frontier pixels).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import sys
@@ -41,6 +40,7 @@ import optax
 
 from experiments import frontiernet_data as fd
 from experiments import training
+from experiments.frontiernet_cli import add_train_arguments as add_arguments  # noqa: F401
 from experiments.training import EVAL_HOUSE_OFFSET
 from ofjax import frontiernet as fnet
 from ofjax.frontiernet_convert import save_params
@@ -291,36 +291,17 @@ def _new_walks(hs: fd.HouseSet, key, cfg: TrainConfig) -> fd.Walkers:
     return fd.reset(hs, house, k_walk, cfg.data)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The training flags (shared by ``ofjax frontiernet train`` and this module's main)."""
-    d = TrainConfig()
-    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
-    p.add_argument("--houses", type=int, default=d.houses, help="training houses")
-    p.add_argument("--first-house", type=int, default=d.first_house,
-                   help=f"index of the first training house (below {EVAL_HOUSE_OFFSET})")
-    p.add_argument("--batch", type=int, default=d.batch, help="keyframes per iteration")
-    p.add_argument("--iterations", type=int, default=d.iterations,
-                   help="optimiser steps in total, across resumed runs")
-    p.add_argument("--minutes", type=float, default=d.minutes, help="this run's time budget")
-    p.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
-    p.add_argument("--eval-houses", type=int, default=d.eval_houses,
-                   help="held-out houses scored when training is complete (0: none)")
-    p.add_argument("--eval-keyframes", type=int, default=d.eval_keyframes)
-    p.add_argument("--encoder", default=d.net.encoder, help="resnet34 (the original) or resnet18")
-    p.add_argument("--input-size", type=int, default=d.net.input_size,
-                   help="side of the network's square input (a multiple of 32)")
-    p.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
-    p.add_argument("--lr", type=float, default=d.optim.lr, help="peak AdamW learning rate")
-    p.add_argument("--dtype", default=d.optim.compute_dtype,
-                   help=f"computation dtype, one of {', '.join(fnet.DTYPES)} (bfloat16: mixed "
-                        "precision, float32 weights)")
-    p.add_argument("--no-progress", action="store_true")
-
-
 def config_from_args(args) -> TrainConfig:
-    """TrainConfig of parsed ``add_arguments`` flags; ValueError on bad values."""
+    """TrainConfig of parsed ``add_arguments`` flags (None: TrainConfig's value); ValueError
+    on bad values."""
     from experiments.cli import UsageError, parse_resolution
 
+    d = TrainConfig()
+    args = training.with_defaults(
+        args, houses=d.houses, first_house=d.first_house, batch=d.batch,
+        iterations=d.iterations, minutes=d.minutes, checkpoint_every=d.checkpoint_every,
+        eval_houses=d.eval_houses, eval_keyframes=d.eval_keyframes, encoder=d.net.encoder,
+        input_size=d.net.input_size, lr=d.optim.lr, dtype=d.optim.compute_dtype)
     try:
         width, height = parse_resolution(args.resolution)
     except UsageError as e:
@@ -338,7 +319,6 @@ def config_from_args(args) -> TrainConfig:
         net = fnet.FrontierNetConfig(encoder=args.encoder, input_size=args.input_size)
     except ValueError as e:
         raise ValueError(f"--encoder / --input-size: {e}") from None
-    d = TrainConfig()
     try:
         optim = dataclasses.replace(d.optim, lr=args.lr, compute_dtype=args.dtype)
     except ValueError as e:

@@ -17,7 +17,6 @@ and with sampled ones (eval/sampled_success, eval/sampled_spl).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import sys
@@ -28,6 +27,7 @@ import numpy as np
 from flax import struct
 
 from experiments import training
+from experiments.pointnav_cli import add_train_arguments as add_arguments  # noqa: F401
 from experiments.training import EVAL_HOUSE_OFFSET
 from policies import ppo
 from policies import pointnav
@@ -246,29 +246,14 @@ def train(cfg: TrainConfig, out: str, progress: bool = True) -> dict:
     return training.write_summary(out, summary)
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    """The training flags (shared by ``ofjax pointnav train`` and this module's main)."""
-    d = TrainConfig()
-    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
-    p.add_argument("--envs", type=int, default=d.envs, help="environments = training houses")
-    p.add_argument("--iterations", type=int, default=d.iterations,
-                   help="collect + update rounds in total, across resumed runs (0: no "
-                   "training, e.g. to score --init's weights on the held-out houses)")
-    p.add_argument("--minutes", type=float, default=d.minutes, help="this run's time budget")
-    p.add_argument("--eval-houses", type=int, default=d.eval_houses,
-                   help="held-out houses scored when training is complete")
-    p.add_argument("--init", default=d.init,
-                   help="weights folder to start from when RUN_DIR has no checkpoint yet")
-    p.add_argument("--rollout-steps", type=int, default=d.ppo.rollout_steps)
-    p.add_argument("--resolution", default="160x120", help="WxH of the depth sensor")
-    p.add_argument("--input-size", type=int, default=d.policy.input_size,
-                   help="side of the network's square depth input (at most the sensor's)")
-    p.add_argument("--backbone", default=d.policy.backbone)
-    p.add_argument("--no-progress", action="store_true")
-
-
 def config_from_args(args) -> TrainConfig:
-    """TrainConfig of parsed ``add_arguments`` flags; ValueError on bad values."""
+    """TrainConfig of parsed ``add_arguments`` flags (None: TrainConfig's value); ValueError
+    on bad values."""
+    d = TrainConfig()
+    args = training.with_defaults(
+        args, envs=d.envs, iterations=d.iterations, minutes=d.minutes,
+        eval_houses=d.eval_houses, init=d.init, rollout_steps=d.ppo.rollout_steps,
+        input_size=d.policy.input_size, backbone=d.policy.backbone)
     try:
         width, height = (int(v) for v in args.resolution.lower().split("x"))
     except ValueError:
@@ -281,7 +266,6 @@ def config_from_args(args) -> TrainConfig:
     if args.iterations < 0:
         raise ValueError("--iterations must not be negative (0 with --init: evaluate those "
                          "weights)")
-    d = TrainConfig()
     return TrainConfig(
         envs=args.envs, iterations=args.iterations, minutes=args.minutes,
         eval_houses=args.eval_houses, init=args.init,

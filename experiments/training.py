@@ -158,6 +158,13 @@ def write_summary(out: str, summary: dict) -> dict:
     return summary
 
 
+def with_defaults(args: argparse.Namespace, **defaults) -> argparse.Namespace:
+    """A copy of ``args`` whose flags left out (None) take ``defaults``' values (a training
+    module's TrainConfig defaults, which its parser cannot know without loading JAX)."""
+    given = {k: v for k, v in vars(args).items() if v is not None}
+    return argparse.Namespace(**{**defaults, **given})
+
+
 def main(module, argv=None) -> None:
     """A training module's ``python -m`` entry: its flags, its train, the summary printed."""
     p = argparse.ArgumentParser(description=module.__doc__.splitlines()[0])

@@ -19,11 +19,17 @@ import dataclasses
 import functools
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sims import vocabulary
-from sims.furniture import GROUPS
-from sims.house import CATEGORIES, ROOM_TYPES, HouseSpec
-from sims.navgrid import NavGridConfig
+
+if TYPE_CHECKING:
+    from sims.house import HouseSpec
+    from sims.navgrid import NavGridConfig
+
+# sims.house, sims.navgrid and sims.furniture (JAX, NumPy) are imported where they are used:
+# the split names (``available``, ``canonical_name``) then cost only reading the files, for the
+# `ofjax` command's parser.
 
 SPLIT_DIR = Path(__file__).with_name("splits")
 PLACEMENTS = ("wall", "free")
@@ -52,11 +58,13 @@ class Layout:
 
     @property
     def spec(self) -> HouseSpec:
+        from sims.house import HouseSpec
         return HouseSpec(max_boxes=self.max_boxes, max_rooms=self.max_rooms,
                          max_objects=self.max_objects)
 
     @property
     def nav(self) -> NavGridConfig:
+        from sims.navgrid import NavGridConfig
         return NavGridConfig(shape=(self.grid_cells, self.grid_cells))
 
 
@@ -89,6 +97,7 @@ class Split:
     @property
     def goal_ids(self) -> tuple[int, ...]:
         """CATEGORIES index of every goal category, in task-id order."""
+        from sims.house import CATEGORIES
         return tuple(CATEGORIES.index(c) for c in self.goal_categories)
 
     def __hash__(self):  # room_priors is a dict; name and version identify a split
@@ -105,6 +114,9 @@ def available() -> tuple[str, ...]:
 
 
 def _check(d: dict, path: Path) -> None:
+    from sims.furniture import GROUPS
+    from sims.house import CATEGORIES, ROOM_TYPES
+
     def fail(msg):
         raise ValueError(f"{path}: {msg}")
 
@@ -164,26 +176,39 @@ def _vocabulary_priors(priors: dict, probability: float) -> dict:
     return out
 
 
-@functools.lru_cache(maxsize=None)
-def load_split(name: str) -> Split:
-    """The split ``name``, ``file`` or ``file:subset`` (ValueError naming the known splits if
-    there is no such file or subset)."""
+def canonical_name(name: str) -> str:
+    """The name of the split ``name`` loads: ``file``, or ``file:subset`` for a file with
+    subsets (its bare name: the ``default_subset``, "ovon-like" -> "ovon-like:val_unseen").
+    Reads the file only; ValueError naming the known splits if there is no such file or subset."""
     stem, _, subset = name.partition(":")
     path = SPLIT_DIR / f"{stem}.json"
     if not path.is_file():
         raise ValueError(f"unknown split {name!r}; splits are {', '.join(available())}")
     d = json.loads(path.read_text())
+    if "subsets" not in d:
+        if subset:
+            raise ValueError(f"split {stem!r} has no subsets; splits are "
+                             f"{', '.join(available())}")
+        return stem
+    subset = subset or d.get("default_subset", "")
+    if subset not in d["subsets"]:
+        raise ValueError(f"unknown split {name!r}; splits are {', '.join(available())}")
+    return f"{stem}:{subset}"
+
+
+@functools.lru_cache(maxsize=None)
+def load_split(name: str) -> Split:
+    """The split ``name``, ``file`` or ``file:subset`` (ValueError naming the known splits if
+    there is no such file or subset)."""
+    name = canonical_name(name)
+    stem, _, subset = name.partition(":")
+    path = SPLIT_DIR / f"{stem}.json"
+    d = json.loads(path.read_text())
     _check(d, path)
     priors = d["room_priors"]
-    if "subsets" in d:
-        subset = subset or d["default_subset"]
-        if subset not in d["subsets"]:
-            raise ValueError(f"unknown split {name!r}; splits are {', '.join(available())}")
+    if subset:
         goals = d["subsets"][subset]
         priors = _vocabulary_priors(priors, float(d["vocabulary_probability"]))
-        name = f"{stem}:{subset}"
-    elif subset:
-        raise ValueError(f"split {stem!r} has no subsets; splits are {', '.join(available())}")
     else:
         goals = d["goal_categories"]
     return Split(

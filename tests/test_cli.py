@@ -25,6 +25,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -506,3 +507,123 @@ def test_default_run_folders_are_new_and_resume_needs_one(tmp_path, capsys, monk
     assert not os.path.exists(second)
     assert cli.main(["run", "--resume"]) == 2
     assert "--resume needs the --out" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# --help: every command's, from the parser alone (no JAX, no simulator), and quick
+
+REPO = Path(__file__).resolve().parents[1]
+HEAVY_MODULES = ("jax", "flax", "mujoco", "experiments.runner")
+HELP_SECONDS = 2.0  # measured ~0.6 s wall on the 2-core CI machine; headroom for a busy one
+# Every command's --help in one process: (command, exit code, output) as JSON, and which heavy
+# modules the process loaded. The commands are read from the parser, so new ones are covered.
+HELP_PROBE = """
+import argparse, contextlib, io, json, sys
+from experiments import cli
+
+def commands(parser, prefix=()):
+    yield prefix
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from commands(sub, prefix + (name,))
+
+helps = []
+for cmd in commands(cli.build_parser()):
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text), contextlib.redirect_stderr(text):
+        try:
+            code = cli.main([*cmd, "--help"])
+        except SystemExit as e:
+            code = e.code
+    helps.append((" ".join(cmd), code, text.getvalue()))
+print(json.dumps(dict(helps=helps, loaded=[m for m in sys.argv[1:] if m in sys.modules])))
+"""
+
+
+def test_every_help_works_without_jax_or_import_noise():
+    res = subprocess.run([sys.executable, "-c", HELP_PROBE, *HEAVY_MODULES], cwd=REPO, env=ENV,
+                         capture_output=True, text=True, timeout=ERROR_TIMEOUT_S)
+    assert res.returncode == 0, res.stderr[-3000:]
+    probe = json.loads(res.stdout)
+    assert probe["loaded"] == [], f"--help loaded {probe['loaded']}"
+    names = {cmd for cmd, _, _ in probe["helps"]}
+    assert {"", "run", "sweep", "world stats", "bench sim", "pointnav train", "frontiernet train",
+            "report", "prompts"} <= names, names
+    for cmd, code, text in probe["helps"]:
+        assert code == 0, f"`ofjax {cmd} --help` exited {code}:\n{text[-2000:]}"
+        assert text.startswith(f"usage: ofjax {cmd}".rstrip()), text[:300]
+        assert "warp" not in text.lower() and "Traceback" not in text, text[-2000:]
+    assert not res.stderr, res.stderr[-2000:]
+
+
+def test_top_level_help_is_quick_and_quiet():
+    t0 = time.perf_counter()
+    res = subprocess.run([sys.executable, "-m", "experiments.cli", "--help"], cwd=REPO, env=ENV,
+                         capture_output=True, text=True, timeout=ERROR_TIMEOUT_S)
+    seconds = time.perf_counter() - t0
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "usage: ofjax" in res.stdout and "warp" not in (res.stdout + res.stderr).lower()
+    assert not res.stderr, res.stderr
+    print(f"`python -m experiments.cli --help`: {seconds:.2f} s")
+    assert seconds < HELP_SECONDS, f"--help took {seconds:.2f} s"
+
+
+# ---------------------------------------------------------------------------------------------
+# what the flags mean (the parser and the config layering only: nothing runs)
+
+def test_a_split_file_with_subsets_means_its_default_one():
+    from experiments import cli
+    from sims import splits
+
+    parse = cli.build_parser().parse_args
+    assert parse(["run", "--split", "ovon-like"]).split == "ovon-like:val_unseen"
+    assert parse(["run", "--split", "ovon-like:val_seen"]).split == "ovon-like:val_seen"
+    assert parse(["world", "stats", "--split", "ovon-like"]).split == "ovon-like:val_unseen"
+    assert parse(["run"]).split == "hm3d-like"
+    assert splits.load_split("ovon-like").name == splits.canonical_name("ovon-like")
+    with pytest.raises(ValueError, match="has no subsets"):
+        splits.canonical_name("hm3d-like:val_unseen")
+
+
+# ---------------------------------------------------------------------------------------------
+# a missing optional dependency: one line naming the extra to install (pyproject's)
+
+MISSING_PROBE = """
+import contextlib, io, json, sys
+sys.modules.update({name: None for name in sys.argv[1].split(",")})  # as if not installed
+from experiments import cli
+
+out = []
+for argv in json.loads(sys.argv[2]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = cli.main(argv)
+    out.append((code, err.getvalue()))
+print(json.dumps(out))
+"""
+
+
+def test_a_missing_optional_dependency_names_its_extra(tmp_path):
+    import tomllib
+
+    extras = tomllib.loads((REPO / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]
+    ckpt = tmp_path / "ckpt.pth"
+    ckpt.write_bytes(b"")
+    commands = {  # argv -> (the extra, the modules the message names)
+        ("pointnav", "convert", str(ckpt), str(tmp_path / "p")): ("convert", ["torch"]),
+        ("frontiernet", "convert", str(ckpt), str(tmp_path / "f")): ("convert", ["torch"]),
+        ("run", "--vlm", "hf", "--vlm-model", str(tmp_path / "model"), "--episodes", "1",
+         "--out", str(tmp_path / "run")): ("hf", ["torch", "transformers"]),
+    }
+    res = subprocess.run([sys.executable, "-c", MISSING_PROBE, "torch,transformers",
+                          json.dumps([list(a) for a in commands])], cwd=REPO, env=ENV,
+                         capture_output=True, text=True, timeout=ERROR_TIMEOUT_S)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for (argv, (extra, modules)), (code, err) in zip(commands.items(), json.loads(res.stdout)):
+        assert extra in extras, f"pyproject.toml has no [{extra}] extra"
+        assert code == 2 and err.count("\n") == 1, (argv, code, err)
+        assert err.startswith("ofjax: error: ") and "Traceback" not in err, err
+        assert f"pip install 'ofjax[{extra}]'" in err and all(m in err for m in modules), err
+    assert not (tmp_path / "run").exists() and not (tmp_path / "p").exists()

@@ -265,3 +265,16 @@ def test_parser_pattern_matches_cli():
     paper_report.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["report", "a", "b", "--out", "r"])
     assert (args.dirs, args.out, args.trajectories) == (["a", "b"], "r", 3)
+
+
+def test_the_report_goes_to_the_first_dirs_report_folder_by_default(tmp_path, capsys):
+    for name, successes in (("a", [1, 0, 1]), ("b", [0, 1])):
+        write_run(tmp_path / name, make_rows(successes))
+    argv = ["report", str(tmp_path / "a"), str(tmp_path / "b")]
+    assert cli.main(argv) == 0
+    path = tmp_path / "a" / "report" / "report.md"
+    assert capsys.readouterr().out.strip() == str(path)
+    md = path.read_text()
+    assert "| a | 3 |" in md and "| b | 2 |" in md and not (tmp_path / "b" / "report").exists()
+    assert cli.main(argv) == 0  # the report folder inside a DIR is not taken for a run
+    assert path.read_text() == md

@@ -13,6 +13,10 @@ from ofjax.serving.query import Query
 TINY = ["--set", "run.episodes=3", "--set", "run.max_steps=24", "--set", "run.width=64",
         "--set", "run.height=48", "--set", "run.plots=0", "--no-progress"]
 SIM = TINY + ["--set", "run.vlm=oracle", "--set", "run.vlm_service=true"]
+# SIM through the flags `prompts` shares with `run`
+SIM_FLAGS = ["--episodes", "3", "--max-steps", "24", "--resolution", "64x48", "--set",
+             "run.plots=0", "--no-progress", "--set", "run.vlm=oracle", "--set",
+             "run.vlm_service=true"]
 
 
 def _rows(path):
@@ -31,7 +35,7 @@ def _key(r):
 def test_two_sets_same_episodes_intervals_and_paired_differences(tmp_path, capsys):
     out = tmp_path / "study"
     assert cli.main(["prompts", "hm3d-like", "--prompt-sets", "paper,no_reasons", "--out",
-                  str(out)] + SIM) == 0
+                  str(out)] + SIM_FLAGS) == 0
     printed = capsys.readouterr().out
     assert f"prompt study: {out}" in printed and "dSR vs paper" in printed
     paper, other = _rows(out / "paper"), _rows(out / "no_reasons")
@@ -41,6 +45,8 @@ def test_two_sets_same_episodes_intervals_and_paired_differences(tmp_path, capsy
     study = _study(out)
     assert study["prompt_sets"] == ["paper", "no_reasons"]
     assert study["config"]["prompt_set"] == "paper" and study["config"]["vlm_service"]
+    assert [study["config"][k] for k in ("episodes", "max_steps", "width", "height")] == [
+        3, 24, 64, 48]
     for name, rows in (("paper", paper), ("no_reasons", other)):
         s = study["per_set"][name]
         assert s["episodes"] == 3

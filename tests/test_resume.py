@@ -122,3 +122,31 @@ def test_run_folder_refusals(runs, case, needles):
     for needle in needles:
         assert needle in lines[0], (needle, lines[0])
     assert (runs["ref"] / "results.jsonl").read_bytes().count(b"\n") == EPISODES
+
+
+def test_a_start_that_fails_before_its_first_row_leaves_nothing_in_the_way(
+        runs, tmp_path, monkeypatch, capsys):
+    """Ctrl-C while the episode loop compiles: the run folder holds no config.json after it, so
+    the same command then runs (into a folder it made: gone; into the user's: left as it was).
+    In this process, with the progress bar on: it says when it is compiling."""
+    from experiments import batches, cli
+
+    def interrupted(*_):
+        raise KeyboardInterrupt
+
+    flags = [f for f in FLAGS if f != "--no-progress"]
+    new, mine = tmp_path / "new", tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("the user's")
+    with monkeypatch.context() as m:
+        m.setattr(batches.Batches, "compile", interrupted)
+        for out in (new, mine):
+            assert cli.main(flags + ["--out", str(out)]) == 130
+    assert "compiling the episode loop" in capsys.readouterr().err
+    assert not new.exists()
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]
+    assert cli.main(flags + ["--out", str(new)]) == 0
+    err = capsys.readouterr().err
+    compiling, counting = err.find("compiling the episode loop"), err.rfind("episodes: 100%")
+    assert 0 <= compiling < counting, err[-2000:]
+    assert (new / "results.jsonl").read_bytes() == (runs["ref"] / "results.jsonl").read_bytes()

@@ -4,10 +4,13 @@ import json
 
 import pytest
 
-from experiments import cli, sweep
+from experiments import cli, configs, sweep
 
 TINY = ["--set", "run.episodes=2", "--set", "run.max_steps=24", "--set", "run.width=64",
         "--set", "run.height=48", "--set", "run.plots=0", "--no-progress"]
+# the same through the flags `sweep` shares with `run`
+TINY_FLAGS = ["--episodes", "2", "--max-steps", "24", "--resolution", "64x48", "--set",
+              "run.plots=0", "--no-progress"]
 
 
 def test_grid_parses_typed_values_and_expands():
@@ -40,6 +43,40 @@ def test_listed_grids_need_equal_lengths():
         sweep.grid_points(sweep.parse_grid(["manager.g_min=1,2", "manager.r_near=1"]), True)
 
 
+def test_a_bare_field_name_is_the_one_field_of_that_name(monkeypatch, capsys):
+    assert sweep.parse_grid(["tau_merge=1,2"]) == [("manager.tau_merge", (1.0, 2.0))]
+    assert configs.parse_override("max_steps=9") == ("run.max_steps", "9")
+    with pytest.raises(ValueError, match="'tau': no section has this field"):
+        sweep.parse_grid(["tau=1,2"])
+    fields = configs.run_fields()  # a run field named like a threshold: the name is ambiguous
+    monkeypatch.setattr(configs, "run_fields", lambda: {**fields, "tau_merge": 1.0})
+    assert cli.main(["sweep", "hm3d-like", "--grid", "tau_merge=1,2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ofjax: error: ")
+    assert "'tau_merge' names several fields: run.tau_merge, manager.tau_merge" in err
+    assert sweep.parse_grid(["manager.tau_merge=1"]) == [("manager.tau_merge", (1.0,))]
+
+
+def _experiment(argv):
+    args = cli.build_parser().parse_args(argv)
+    args.argv = argv
+    return cli.experiment(args, cli.RUN_FLAGS_SHARED, cli.given_flags(args.parser, argv[1:]))
+
+
+def test_runs_flags_override_the_config_and_set_overrides_them():
+    config = configs.load("mp3d-like").run
+    exp = _experiment(["sweep", "mp3d-like", "--grid", "g_min=1", "--episodes", "3",
+                       "--resolution", "64x48", "--seed", "4", "--max-steps", "30",
+                       "--set", "seed=5"])
+    assert [exp.run[k] for k in ("episodes", "width", "height", "seed", "max_steps")] == [
+        3, 64, 48, 5, 30]
+    exp = _experiment(["sweep", "mp3d-like", "--grid", "g_min=1", "--episodes", "benchmark"])
+    assert exp.run["episodes"] == 2195  # the split's validation size
+    assert {k: exp.run.get(k) for k in ("width", "height", "seed", "max_steps")} == {
+        k: config.get(k) for k in ("width", "height", "seed", "max_steps")}  # not given
+    assert exp.manager == configs.load("mp3d-like").manager
+
+
 def test_cli_refuses_bad_sweeps(capsys):
     assert cli.main(["sweep", "hm3d-like", "--grid", "manager.nope=1,2"]) == 2
     assert "manager.nope" in capsys.readouterr().err
@@ -52,8 +89,9 @@ def traced_sweep(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "s"
     # two points (each run alone costs a compile): a threshold and a method that brings its
     # own simulated VLM, so both kinds of traced input differ between them
-    argv = ["sweep", "hm3d-like", "--listed", "--grid", "manager.tau_merge=1.0,2.5",
-            "--grid", "run.method=openfrontier,nearest_frontier", "--out", str(out)] + TINY
+    # (bare field names: the one field of each name)
+    argv = ["sweep", "hm3d-like", "--listed", "--grid", "tau_merge=1.0,2.5",
+            "--grid", "method=openfrontier,nearest_frontier", "--out", str(out)] + TINY_FLAGS
     assert cli.main(argv) == 0
     return out
 
@@ -75,6 +113,9 @@ def test_traced_points_share_one_program_and_match_one_by_one(traced_sweep):
     assert len({(r["episode_id"], r["scene_id"]) for r in rows}) == 2
     summary = json.loads((traced_sweep / "all" / "summary.json").read_text())
     assert len(summary["per_variant"]) == 2
+    run_cfg = json.loads((traced_sweep / "all" / "config.json").read_text())["run"]
+    assert (run_cfg["episodes"], run_cfg["max_steps"], run_cfg["width"], run_cfg["height"]) == (
+        2, 24, 64, 48)
 
 
 def test_a_finished_sweep_is_not_overwritten(traced_sweep, capsys):
