@@ -1,6 +1,11 @@
 """The VLM queue and the OpenAI-compatible backend against a real loopback HTTP server."""
+import hashlib
+import itertools
 import json
 import multiprocessing
+import os
+import signal
+import sqlite3
 import time
 
 import cv2
@@ -9,9 +14,9 @@ import pytest
 
 from experiments.chat_server import (FAULTS, ChatServer, expected_frontier_answer,
                                      expected_presence)
-from ofjax.serving.cache import AnswerCache, cache_key
+from ofjax.serving.cache import FORMAT, AnswerCache, cache_key
 from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig, retry_after_seconds
-from ofjax.serving.query import BackendError, Query
+from ofjax.serving.query import BackendError, Query, ServiceUnusable
 from ofjax.serving.queue import QueueConfig, VLMQueue
 
 LABELS = ["A", "B", "C"]
@@ -175,17 +180,56 @@ def test_cache_key_covers_backend_model_params_and_the_request():
 
 def test_corrupt_cache_entries_are_detected_not_trusted(tmp_path):
     cache = AnswerCache(tmp_path)
-    keys = [f"{i:02x}" + "0" * 62 for i in range(4)]
+    keys = [f"{i:02x}" + "0" * 62 for i in range(3)]
     for k in keys:
         cache.put(k, f"answer {k[:2]}")
-    cache.path(keys[0]).write_text("{not json")
-    entry = json.loads(cache.path(keys[1]).read_text())
-    cache.path(keys[1]).write_text(json.dumps(entry | {"text": "tampered"}))
-    cache.path(keys[2]).write_text(json.dumps(entry))  # an entry of another key
-    assert [cache.get(k) for k in keys] == [None, None, None, "answer 03"]
-    assert cache.stats.corrupt == 3 and cache.stats.hits == 1
+    with sqlite3.connect(cache.file) as db:  # text changed behind the checksum's back
+        db.execute("UPDATE answers SET text = 'tampered' WHERE key = ?", (keys[0],))
+    assert [cache.get(k) for k in keys] == [None, "answer 01", "answer 02"]
+    assert cache.stats.corrupt == 1 and cache.stats.hits == 2 and cache.stats.misses == 1
     cache.put(keys[0], "fresh")
     assert cache.get(keys[0]) == "fresh"
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "answers.sqlite3").write_text("not a database, " * 100)
+    with pytest.raises(ServiceUnusable, match="answers.sqlite3 is not a readable SQLite"):
+        AnswerCache(tmp_path / "other")
+
+
+def test_cache_is_bounded_and_evicts_the_least_recently_used(tmp_path):
+    key = lambda i: f"{i:064x}"  # noqa: E731
+    entry = 64 + 36  # bytes of one entry: the key and a 36-byte answer
+    cache = AnswerCache(tmp_path, max_bytes=4 * entry)
+    for i in range(4):
+        cache.put(key(i), f"answer {i}".ljust(36))
+    assert cache.get(key(0)) is not None  # 0 is now the most recently used: 1 goes first
+    cache.put(key(4), "answer 4".ljust(36))
+    cache.put(key(5), "answer 5".ljust(36))
+    assert cache.stats.evictions == 2
+    assert [cache.get(key(i)) is not None for i in range(6)] == [True, False, False, True,
+                                                                True, True]
+    cache.put(key(0), "x" * 36)  # a rewrite of a stored key changes no count
+    cache.put(key(9), "y" * 1000)  # larger than the whole bound: not stored, nothing evicted
+    cache.close()
+    again = AnswerCache(tmp_path, max_bytes=4 * entry)  # the bound and the order persist
+    assert again.get(key(9)) is None and again.stats.evictions == 0
+    again.put(key(6), "answer 6".ljust(36))
+    assert [again.get(key(i)) is not None for i in (3, 4, 5, 0, 6)] == [False, True, True,
+                                                                       True, True]
+    with sqlite3.connect(again.file) as db:
+        assert db.execute("SELECT SUM(size) FROM answers").fetchone()[0] == 4 * entry
+
+
+def test_cache_reads_answers_of_the_one_file_per_answer_layout(tmp_path):
+    key = "ab" + "1" * 62
+    old = tmp_path / "ab" / f"{key}.json"
+    old.parent.mkdir()
+    old.write_text(json.dumps({"format": FORMAT, "key": key, "text": "old answer",
+                               "sha256": hashlib.sha256(b"old answer").hexdigest()}))
+    cache = AnswerCache(tmp_path)
+    assert cache.get(key) == "old answer" and cache.stats.hits == 1
+    old.unlink()
+    assert AnswerCache(tmp_path).get(key) == "old answer"  # copied into the store
+    assert cache.get("ab" + "2" * 62) is None and cache.stats.misses == 1
 
 
 def _write_many(root, worker):
@@ -210,7 +254,42 @@ def test_cache_is_safe_under_concurrent_writer_processes(tmp_path):
     assert all(s is None or s.startswith("answer ") for s in seen) and cache.stats.corrupt == 0
     assert [cache.get(f"{i:02x}" + "a" * 62) for i in range(20)] == [f"answer {i}"
                                                                      for i in range(20)]
-    assert not list(tmp_path.glob("*/.*.tmp"))  # no temporary file left behind
+    assert all(cache.get(f"{w:02x}{i:04x}" + "b" * 58) == "mine"
+               for w in range(3) for i in range(200))
+    with sqlite3.connect(cache.file) as db:  # every answer once, and the byte count exact
+        n, size = db.execute("SELECT COUNT(*), SUM(size) FROM answers").fetchone()
+        assert n == 20 + 3 * 200
+        assert db.execute("SELECT value FROM meta WHERE name = 'bytes'").fetchone()[0] == size
+
+
+def _write_forever(root):
+    cache = AnswerCache(root)
+    for i in itertools.count():
+        cache.put(f"{i:064x}", f"answer {i} " * 50)
+
+
+def test_a_killed_writer_leaves_a_readable_store(tmp_path):
+    proc = multiprocessing.get_context("spawn").Process(target=_write_forever,
+                                                        args=(str(tmp_path),))
+    proc.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # until it has written a few hundred answers
+        time.sleep(0.2)
+        if (tmp_path / "answers.sqlite3").exists():
+            with sqlite3.connect(tmp_path / "answers.sqlite3", timeout=30) as db:
+                if db.execute("SELECT COUNT(*) FROM answers").fetchone()[0] > 300:
+                    break
+    os.kill(proc.pid, signal.SIGKILL)  # mid-write, as likely as not
+    proc.join()
+    cache = AnswerCache(tmp_path)
+    with sqlite3.connect(cache.file) as db:
+        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        keys = [k for (k,) in db.execute("SELECT key FROM answers")]
+    assert len(keys) > 300
+    assert all(cache.get(k) == f"answer {int(k, 16)} " * 50 for k in keys)
+    assert cache.stats.corrupt == 0
+    cache.put("f" * 64, "after")  # and writable
+    assert cache.get("f" * 64) == "after"
 
 
 def test_retry_after_header_forms():

@@ -59,6 +59,12 @@ class BackendError(Exception):
         self.reason, self.retryable, self.retry_after = reason, retryable, retry_after
 
 
+class ServiceUnusable(Exception):
+    """The VLM service cannot be used as configured (a server that cannot be reached, does not
+    serve the model or refuses the key; a cache file that is not a store): one line naming
+    what and why, to be shown as it is."""
+
+
 class Backend(Protocol):
     """A VLM behind one interface.
 
