@@ -18,6 +18,12 @@ run is reproducible whatever the order in which concurrent requests arrive:
   429 (with Retry-After), 500, 503, timeout (no answer for ``hang`` s), drop (connection closed
   without a response), malformed (a body that is not JSON), truncated (a JSON answer cut short),
   wrong_labels (other labels than asked), out_of_range (probabilities outside [0, 1]).
+
+A real server's refusals, as OpenAI words them: a request without the right API key gets 401;
+with ``models`` given, ``GET /v1/models`` lists them and a request naming another model gets 404
+(``model_not_found``); ``refuse`` names parameters the "model" rejects with a 400, as OpenAI's
+reasoning models do: "max_tokens" (it wants max_completion_tokens) and "temperature" (any
+value but the default, 1).
 """
 from __future__ import annotations
 
@@ -37,6 +43,7 @@ from ofjax.serving.loop_thread import LoopThread
 
 FAULTS = ("429", "500", "503", "timeout", "drop", "malformed", "truncated", "wrong_labels",
           "out_of_range")
+REFUSABLE = ("max_tokens", "temperature")
 _LABELS = re.compile(r"labeled frontiers ([A-Z](?:\s*,\s*[A-Z])*)")
 
 
@@ -94,6 +101,12 @@ def answer_text(parts, fault: str | None) -> str:
     return text[: max(1, len(text) // 2)] if fault == "truncated" else text
 
 
+def _error(status: int, message: str, code: str, param: str | None = None):
+    """An error response in OpenAI's shape."""
+    return web.json_response({"error": {"message": message, "type": "invalid_request_error",
+                                        "param": param, "code": code}}, status=status)
+
+
 class ChatServer:
     """The server (aiohttp, on its own event loop in a background thread); use as a context
     manager or call ``close``. One event loop serves every connection, so thousands of
@@ -105,17 +118,31 @@ class ChatServer:
       retry_after: the Retry-After value sent with 429s (s).
       hang: s a "timeout" fault holds the request before dropping it unanswered.
       api_key: if set, requests without "Authorization: Bearer <api_key>" get 401.
+      models: model names served, listed by GET /models; a request for another gets 404.
+        None: any name is served and there is no /models (as on some servers).
+      list_models: serve GET /models (with ``models``).
+      refuse: parameters of ``REFUSABLE`` answered with a 400 naming them.
       port: 0 picks a free port.
+
+    Attributes (besides the arguments): ``seen``, ``log`` (time, body digest, fault) of
+    requests served, ``refused`` (parameter -> 400s sent), ``fields`` (each chat request's
+    body less its messages and response format, in arrival order).
     """
 
     def __init__(self, capacity: int = 64, latency: float = 0.0, faults: dict | None = None,
                  retry_after: float = 0.05, hang: float = 5.0, api_key: str | None = None,
+                 models: tuple | None = None, list_models: bool = True, refuse: tuple = (),
                  port: int = 0):
         unknown = set(faults or {}) - set(FAULTS)
         if unknown:
             raise ValueError(f"unknown faults {sorted(unknown)}; known: {FAULTS}")
+        if set(refuse) - set(REFUSABLE):
+            raise ValueError(f"refuse takes parameters of {REFUSABLE}, got {refuse}")
         self.capacity, self.latency, self.faults = capacity, latency, dict(faults or {})
         self.retry_after, self.hang, self.api_key = retry_after, hang, api_key
+        self.models, self.list_models, self.refuse = models, list_models, tuple(refuse)
+        self.refused = collections.Counter()
+        self.fields: list[dict] = []
         self.seen = collections.Counter()  # request body digest -> times seen
         self.log: list[tuple[float, str, str | None]] = []  # (time, body digest, fault)
         self.active = self.max_active = 0
@@ -129,6 +156,8 @@ class ChatServer:
         app = web.Application(client_max_size=64 * 2 ** 20)
         app.router.add_post("/v1/chat/completions", self._handle)
         app.router.add_post("/chat/completions", self._handle)
+        if self.models is not None and self.list_models:
+            app.router.add_get("/v1/models", self._list_models)
         self._runner = web.AppRunner(app, access_log=None)
         await self._runner.setup()
         site = web.TCPSite(self._runner, "127.0.0.1", port, backlog=1024)
@@ -145,16 +174,50 @@ class ChatServer:
                 return name
         return None
 
+    def _key_refused(self, request):
+        """A 401 response unless the request carries the API key (or none is wanted)."""
+        if self.api_key is None or \
+                request.headers.get("Authorization") == f"Bearer {self.api_key}":
+            return None
+        return _error(401, "Incorrect API key provided.", "invalid_api_key")
+
+    async def _list_models(self, request):
+        return self._key_refused(request) or web.json_response(
+            {"object": "list", "data": [{"id": m, "object": "model", "owned_by": "ofjax"}
+                                        for m in self.models]})
+
+    def _refusal(self, body: dict):
+        """The 400 or 404 a real server sends for this body's model or parameters, or None."""
+        if self.models is not None and body.get("model") not in self.models:
+            return _error(404, f"The model `{body.get('model')}` does not exist.",
+                          "model_not_found", "model")
+        if "max_tokens" in self.refuse and "max_tokens" in body:
+            self.refused["max_tokens"] += 1
+            return _error(400, "Unsupported parameter: 'max_tokens' is not supported with this "
+                               "model. Use 'max_completion_tokens' instead.",
+                          "unsupported_parameter", "max_tokens")
+        if "temperature" in self.refuse and body.get("temperature", 1) != 1:
+            self.refused["temperature"] += 1
+            return _error(400, f"Unsupported value: 'temperature' does not support "
+                               f"{body['temperature']} with this model. Only the default (1) "
+                               f"value is supported.", "unsupported_value", "temperature")
+        return None
+
     async def _handle(self, request):
         raw = await request.read()
-        if self.api_key is not None and \
-                request.headers.get("Authorization") != f"Bearer {self.api_key}":
-            return web.json_response({"error": "bad key"}, status=401)
+        refused = self._key_refused(request)
+        if refused is not None:
+            return refused
         try:
             body = json.loads(raw)
             parts = request_parts(body)
         except (ValueError, KeyError, IndexError, TypeError, AttributeError):
             return web.json_response({"error": "bad request"}, status=400)
+        self.fields.append({k: v for k, v in body.items()
+                            if k not in ("messages", "response_format")})
+        refused = self._refusal(body)
+        if refused is not None:
+            return refused
         digest = hashlib.sha256(raw).hexdigest()
         fault = self._fault(digest)
         self.images_per_request[len(parts[1])] += 1
@@ -201,9 +264,17 @@ def main(argv=None) -> None:
     p.add_argument("--latency", type=float, default=0.3, help="s per request")
     p.add_argument("--fault", action="append", default=[], metavar="NAME=P",
                    help=f"inject a fault with probability P per request; names: {FAULTS}")
+    p.add_argument("--model", action="append", default=None,
+                   help="a model name to serve and list at /v1/models (repeatable; default: "
+                        "any name, no /v1/models)")
+    p.add_argument("--api-key", default=None, help="refuse requests without this key (401)")
+    p.add_argument("--refuse", action="append", default=[], choices=REFUSABLE,
+                   help="a parameter the model refuses with a 400, as OpenAI's reasoning "
+                        "models do (repeatable)")
     args = p.parse_args(argv)
     faults = {k: float(v) for k, v in (f.split("=", 1) for f in args.fault)}
     server = ChatServer(capacity=args.capacity, latency=args.latency, faults=faults,
+                        api_key=args.api_key, models=args.model, refuse=args.refuse,
                         port=args.port)
     print(f"listening on {server.url}", flush=True)
     try:

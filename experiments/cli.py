@@ -141,6 +141,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--vlm-service", action="store_true",
                      help="ask a simulated VLM through the VLM service (queue, set-of-marks "
                           "images, answer parsing) instead of inside the compiled loop")
+    run.add_argument("--vlm-extra-body", default="", metavar="JSON",
+                     help="openai: a JSON object merged into every request body, e.g. "
+                          "'{\"top_k\": 20}' (part of the cache key: no secrets)")
+    run.add_argument("--vlm-max-failure-share", type=float, default=0.05, metavar="SHARE",
+                     help="stop the run (finished episodes kept; --resume goes on) once more "
+                          "than this share of the VLM queries failed after retries, counted "
+                          "once 20 have ended (run.vlm_failure_min_queries); 1: never")
+    run.add_argument("--vlm-cache-gb", type=float, default=1.0,
+                     help="bound of the answer cache; the least recently used answers go")
     run.add_argument("--controller", default="map", choices=("map", "pointnav"),
                      help="point-goal controller: map (occupancy grid + shortest path) or "
                           "pointnav (the learned PointNav policy in --weights)")
@@ -283,7 +292,7 @@ RUN_FLAGS = ("seed", "vlm", "method", "split", "goal_context", "batch", "max_ste
              "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode",
              "prompt_set", "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history",
              "vlm_service", "controller", "weights", "pointnav_sample", "frontiers",
-             "frontier_weights")
+             "frontier_weights", "vlm_extra_body", "vlm_max_failure_share", "vlm_cache_gb")
 
 
 def run_config_kwargs(args, given: set[str]) -> dict:
@@ -303,7 +312,8 @@ def run_config_kwargs(args, given: set[str]) -> dict:
 
 
 def _cmd_run(args):
-    from experiments import distributed, runner
+    from experiments import distributed, runner, vlm_loop
+    from ofjax.serving.query import ServiceUnusable
 
     if args.resume and args.out is None:
         raise UsageError("--resume needs the --out of the run to continue")
@@ -327,8 +337,12 @@ def _cmd_run(args):
         raise UsageError(str(e)) from None
     try:
         runner.run(cfg, inputs, resume=args.resume)
-    except runner.RunFolderError as e:
+    except (runner.RunFolderError, ServiceUnusable) as e:
         raise UsageError(str(e)) from None
+    except vlm_loop.TooManyFailures as e:
+        raise CommandFailed(f"{e}. Stopped: {cfg.out} keeps the episodes that finished; once "
+                            f"the server answers, continue with --resume --out {cfg.out}"
+                            ) from None
 
 
 def _cmd_sweep(args):

@@ -108,6 +108,12 @@ class RunConfig:
     vlm_timeout: float = 120.0  # s per query attempt
     vlm_history: int = 0  # past keyframes sent with each frontier query (prompt set paper_history)
     vlm_service: bool = False  # a simulated VLM answers through ofjax.serving (queue, parser)
+    vlm_extra_body: str = ""  # openai: a JSON object merged into every request body
+    # the run stops (its finished rows kept, --resume goes on) once more than this share of
+    # its ended queries failed after retries, counted from this many ended queries on
+    vlm_max_failure_share: float = 0.05
+    vlm_failure_min_queries: int = vlm_loop.FAILURE_SHARE_MIN_QUERIES
+    vlm_cache_gb: float = 1.0  # the answer cache's bound (least recently used answers go)
     controller: str = "map"  # or "pointnav": the learned policy in ``weights``
     weights: str = ""  # pointnav: a weights folder (ofjax pointnav convert / train); "": shipped
     pointnav_sample: bool = False  # pointnav: sampled actions instead of the argmax (VLFM's)
@@ -228,8 +234,30 @@ class RunConfig:
         if self.vlm_history and load_prompt_set(self.prompt_set).history is None:
             raise ValueError(f"--vlm-history needs a prompt set with a history add-on (e.g. "
                              f"paper_history), not {self.prompt_set!r}")
-        if self.vlm_concurrency <= 0 or self.vlm_timeout <= 0:
-            raise ValueError("--vlm-concurrency and --vlm-timeout must be positive")
+        if self.vlm_concurrency <= 0 or self.vlm_timeout <= 0 or self.vlm_cache_gb <= 0:
+            raise ValueError("--vlm-concurrency, --vlm-timeout and --vlm-cache-gb must be "
+                             "positive")
+        if not 0.0 <= self.vlm_max_failure_share <= 1.0 or self.vlm_failure_min_queries < 1:
+            raise ValueError(f"--vlm-max-failure-share {self.vlm_max_failure_share} is not a "
+                             f"share in [0, 1], or run.vlm_failure_min_queries "
+                             f"{self.vlm_failure_min_queries} is not positive")
+        if self.vlm_extra_body:
+            self.extra_body()  # ValueError for anything but a JSON object
+
+    def extra_body(self) -> dict:
+        """``vlm_extra_body`` parsed: {} when empty; ValueError (one line) unless a JSON
+        object."""
+        if not self.vlm_extra_body:
+            return {}
+        try:
+            body = json.loads(self.vlm_extra_body)
+        except ValueError as e:
+            raise ValueError(f"--vlm-extra-body is not JSON ({e}): {self.vlm_extra_body!r}"
+                             ) from None
+        if not isinstance(body, dict):
+            raise ValueError(f"--vlm-extra-body must be a JSON object, e.g. '{{\"top_k\": "
+                             f"20}}'; got {self.vlm_extra_body!r}")
+        return body
 
     def loop_config(self, grid_shape: tuple[int, int]) -> loop.LoopConfig:
         """The loop settings for houses whose navigation grid is ``grid_shape`` (Hg, Wg) cells.
@@ -358,22 +386,31 @@ def scene_inputs(cfg: RunConfig):
     return truth, eps.start_pose[rows], meta, int((~reachable).sum())
 
 
-def make_queue(cfg: RunConfig) -> VLMQueue:
-    """The VLM queue of an external-VLM run: its backend, cache and concurrency."""
+def external_vlm(cfg: RunConfig) -> tuple:
+    """(backend, answer cache or None) of an external-VLM run, ready before any episode: an
+    OpenAI-compatible server is asked whether it can answer (``check_server``; what it made the
+    backend change is printed). Raises ServiceUnusable (one line) for a server that cannot be
+    reached, does not serve the model or refuses the key, or a cache file that is not a store.
+    """
     if cfg.vlm_service:  # simulated answers cost nothing: no cache, which would replay noise
-        return VLMQueue(SimulatedBackend(cfg.vlm[0]),
-                        QueueConfig(max_concurrency=cfg.vlm_concurrency, timeout=cfg.vlm_timeout),
-                        None)
+        return SimulatedBackend(cfg.vlm[0]), None
     if cfg.vlm[0] == "openai":
-        from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
-        backend = OpenAIBackend(OpenAIConfig(cfg.vlm_url, cfg.vlm_model,
-                                             timeout=cfg.vlm_timeout))
-        concurrency = cfg.vlm_concurrency
+        from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig, check_server
+        backend = OpenAIBackend(OpenAIConfig(cfg.vlm_url, cfg.vlm_model, timeout=cfg.vlm_timeout,
+                                             extra_body=cfg.extra_body()))
+        for change in check_server(backend):
+            print(f"VLM server {cfg.vlm_url}: {change}")
     else:
         from ofjax.serving.hf_backend import HFBackend
         backend = HFBackend(cfg.vlm_model, max_batch=cfg.vlm_concurrency)
-        concurrency = 1  # one model: batches, not parallel calls
-    cache = AnswerCache(os.path.expanduser(cfg.vlm_cache)) if cfg.vlm_cache else None
+    cache = (AnswerCache(os.path.expanduser(cfg.vlm_cache), int(cfg.vlm_cache_gb * 2 ** 30))
+             if cfg.vlm_cache else None)
+    return backend, cache
+
+
+def make_queue(cfg: RunConfig, backend, cache) -> VLMQueue:
+    """The VLM queue of an external-VLM run over ``external_vlm(cfg)``: its concurrency."""
+    concurrency = 1 if backend.name == "hf" else cfg.vlm_concurrency  # hf: batches instead
     return VLMQueue(backend, QueueConfig(max_concurrency=concurrency, timeout=cfg.vlm_timeout),
                     cache)
 
@@ -477,7 +514,9 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
                 names = [targets[i] for i in eps] + [targets[eps[-1]]] * (batches.slots - eps.size)
                 simulated = queue.backend if isinstance(queue.backend, SimulatedBackend) else None
                 service = vlm_loop.ExternalVLM(queue, load_prompt_set(cfg.prompt_set), names,
-                                               cfg.vlm_mode, cfg.vlm_history, simulated)
+                                               cfg.vlm_mode, cfg.vlm_history, simulated,
+                                               cfg.vlm_max_failure_share,
+                                               cfg.vlm_failure_min_queries)
                 if simulated is not None and sim_fn is None:
                     sim_fn = batched_sim_answers(lcfg)
                 s, path = vlm_loop.run_episodes(model, tr, s, params, *programs, service,
@@ -567,8 +606,10 @@ class RunFolderError(ValueError):
 
 
 RUN_FILES = ("config.json", "results.jsonl", "summary.json")
-# Where a run is written and whether it draws a progress bar: free to change on --resume.
-UNCHECKED_FIELDS = ("run.out", "run.progress")
+# Where a run is written, whether it draws a progress bar, when a failing VLM stops it and how
+# much its answer cache keeps: free to change on --resume.
+UNCHECKED_FIELDS = ("run.out", "run.progress", "run.vlm_max_failure_share",
+                    "run.vlm_failure_min_queries", "run.vlm_cache_gb")
 
 
 def check_out(out: str, resume: bool) -> None:
@@ -702,6 +743,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     if nproc > 1 and cfg.external:
         raise ValueError("a multi-process run asks the simulated VLMs inside the loop only")
     check_out(cfg.out, resume)
+    vlm = external_vlm(cfg) if cfg.external else None  # before the run folder is written
     inp = prepare(cfg, inputs)
     truth, start, keys, manager, meta = inp.truth, inp.start, inp.keys, inp.manager, inp.meta
     variants, excluded = inp.variants, inp.excluded
@@ -731,7 +773,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     written = set(report.row_indices(report.cut_torn(results))) if resume else set()
     todo = [i for lo in starts for i in range(lo, min(lo + bsz, len(meta))) if i not in written]
     os.makedirs(os.path.join(cfg.out, "trajectories"), exist_ok=True)
-    queue = make_queue(cfg) if cfg.external else None
+    queue = make_queue(cfg, *vlm) if cfg.external else None
     prompt_set = load_prompt_set(cfg.prompt_set).id
 
     def on_rows(eps, slots, fin, poses, state):

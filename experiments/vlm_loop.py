@@ -16,6 +16,12 @@ Scheduling modes:
     after the answer arrived. Staleness (steps from keyframe to merge) is recorded per query.
     An episode with a query in flight asks no new one. Presence questions are always waited
     for: the manager decides on the step it asks.
+
+A run whose server keeps failing would go on as exploration alone (every frontier at 0.5):
+once more than ``max_failure_share`` of the queries ended so far failed after their retries,
+counted from ``min_queries`` ended queries on (one early failure is no trend),
+``run_episodes`` stops with ``TooManyFailures`` after the step's finished episodes were handed
+over.
 """
 from __future__ import annotations
 
@@ -37,6 +43,11 @@ from ofjax.som import encode_jpeg
 from ofjax.vlm import frontier_request, slot_probabilities
 
 MODES = ("lockstep", "overlapped")
+FAILURE_SHARE_MIN_QUERIES = 20
+
+
+class TooManyFailures(RuntimeError):
+    """More than the allowed share of a run's VLM queries failed (one line)."""
 
 
 @dataclasses.dataclass
@@ -100,14 +111,20 @@ class ExternalVLM:
         history-augmented variant; needs a prompt set with a history add-on); 0 for none.
       simulated: the queue's backend when it is ``sim_backend.SimulatedBackend``: each query's
         answer (``answers``' ``sim``) is filed with it before the query is submitted.
+      max_failure_share: the most of the queue's ended queries that may have failed
+        (``check_failures``); 1 for no limit.
+      min_queries: ended queries before the share counts.
     """
 
     def __init__(self, queue: VLMQueue, prompts: PromptSet, targets, mode: str = "lockstep",
-                 history: int = 0, simulated: SimulatedBackend | None = None):
+                 history: int = 0, simulated: SimulatedBackend | None = None,
+                 max_failure_share: float = 1.0,
+                 min_queries: int = FAILURE_SHARE_MIN_QUERIES):
         if mode not in MODES:
             raise ValueError(f"unknown VLM mode {mode!r}; choose from {', '.join(MODES)}")
         self.queue, self.prompts, self.targets, self.mode = queue, prompts, list(targets), mode
         self.history, self.simulated = history, simulated
+        self.max_failure_share, self.min_queries = max_failure_share, min_queries
         self.stats = ServiceStats()
         self.pending: dict = {}  # episode -> (future, request, proposals (numpy), step)
         self.recent = collections.defaultdict(lambda: collections.deque(maxlen=history))
@@ -128,6 +145,19 @@ class ExternalVLM:
         future = self._submit(Query(request.prompt, request.images, request.schema),
                               lambda: frontier_text(request.labels, sim_probs[e, request.slots]))
         return future, request
+
+    def check_failures(self) -> None:
+        """Raises TooManyFailures once more than ``max_failure_share`` of the queue's ended
+        queries (this run's, over all its batches) failed, from ``min_queries`` ended queries
+        on."""
+        ended, failed = self.queue.ended()
+        if ended < self.min_queries or failed <= self.max_failure_share * ended:
+            return
+        reasons = collections.Counter(self.queue.metrics()["failures"]).most_common(3)
+        raise TooManyFailures(
+            f"{failed} of {ended} VLM queries failed after retries ({failed / ended:.0%}, more "
+            f"than --vlm-max-failure-share {self.max_failure_share:g}); most often: "
+            + ", ".join(f"{r} ({n})" for r, n in reasons))
 
     def answers(self, obs: loop.Observation, done, t: int, sim=None):
         """This step's (proposals, probs (B, K), merge (B,), presence (B,)) as device arrays.
@@ -234,7 +264,8 @@ def run_episodes(model, tr, s, params, obs_fn, act_fn, service: ExternalVLM, max
                  on_step=None, sim_fn=None):
     """Steps one batch until every episode is done; returns (state, poses (B, T + 1, 3),
     loop seconds). ``sim_fn``: ``sim_backend.batched_sim_answers`` for a simulated backend.
-    ``on_step(state, poses)`` after each step, as ``batches.sim_batch``'s ``on_chunk``."""
+    ``on_step(state, poses)`` after each step, as ``batches.sim_batch``'s ``on_chunk``; then
+    ``service.check_failures()`` (TooManyFailures: the episodes that ended are handed over)."""
     t0 = time.perf_counter()
     poses = [np.asarray(s.pose)[:, None]]
     for t in range(max_steps):
@@ -245,6 +276,7 @@ def run_episodes(model, tr, s, params, obs_fn, act_fn, service: ExternalVLM, max
         poses.append(np.asarray(s.pose)[:, None])
         if on_step is not None:
             on_step(s, poses)
+        service.check_failures()
         if bool(np.asarray(s.done).all()):
             break
     jax.block_until_ready(s)

@@ -1,5 +1,6 @@
 """`ofjax run` with a real VLM backend: the loopback chat server, the cache, both modes, hf."""
 import json
+import socket
 
 import pytest
 
@@ -85,6 +86,74 @@ def test_external_vlm_flags_are_checked(capsys):
     assert "paper" in capsys.readouterr().err
     assert cli.main(RUN + ["--vlm", "hf", "--vlm-model", "m", "--vlm-history", "2"]) == 2
     assert "paper_history" in capsys.readouterr().err
+
+
+def _closed_port_url():
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()  # nothing listens there now
+    return f"http://127.0.0.1:{port}/v1"
+
+
+def test_a_server_that_cannot_answer_stops_the_run_before_it_starts(tmp_path, capsys,
+                                                                     monkeypatch):
+    """One line naming the URL and the cause, exit status 2, before any episode is generated
+    or compiled and before the run folder is written."""
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    out = tmp_path / "run"
+    openai = lambda url, model="sim-vlm": RUN + [  # noqa: E731
+        "--vlm", "openai", "--vlm-url", url, "--vlm-model", model, "--out", str(out)]
+    closed = _closed_port_url()
+    with ChatServer(models=("sim-vlm",)) as listed, ChatServer(api_key="k") as keyed:
+        cases = [(openai(closed), f"VLM server {closed}: unreachable (Connection refused)"),
+                 (openai(listed.url, "nope"), f"VLM server {listed.url}: does not serve model "
+                                              f"'nope' (it lists: sim-vlm;"),
+                 (openai(keyed.url), f"VLM server {keyed.url}: wants an API key (HTTP 401: "
+                                     f"Incorrect API key provided.); put it in $OPENAI_API_KEY")]
+        for args, line in cases:
+            assert cli.main(args) == 2
+            err = capsys.readouterr().err
+            assert err.startswith(f"ofjax: error: {line}") and err.count("\n") == 1, err
+            assert not out.exists()
+        monkeypatch.setenv("OPENAI_API_KEY", "wrong")
+        assert cli.main(openai(keyed.url)) == 2
+        assert "refused the API key in $OPENAI_API_KEY (HTTP 401" in capsys.readouterr().err
+        assert listed.log == keyed.log == []  # no query was ever asked
+    assert cli.main(openai(closed) + ["--vlm-extra-body", "{top_k: 20}"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ofjax: error: --vlm-extra-body is not JSON") and err.count("\n") == 1
+    assert cli.main(openai(closed) + ["--vlm-extra-body", "[1]"]) == 2
+    assert "must be a JSON object" in capsys.readouterr().err
+
+
+def test_a_failing_server_stops_the_run_and_resume_finishes_it(tmp_path, capsys):
+    """Two batches of three: the first batch's answers come from the cache, every query of the
+    second fails. The run stops (exit 1, one line) with the first batch's rows kept; --resume
+    against the healed server finishes it, as an uninterrupted run would have."""
+    six = RUN[:2] + ["6"] + RUN[3:] + ["--batch", "3"]
+    with ChatServer() as server:
+        args = six + ["--vlm", "openai", "--vlm-url", server.url, "--vlm-model", "sim-vlm"]
+        cache = ["--vlm-cache", str(tmp_path / "cache")]
+        assert cli.main(args + ["--vlm-cache", "", "--out", str(tmp_path / "whole")]) == 0
+        first = RUN + args[len(six):] + cache + ["--out", str(tmp_path / "first")]
+        assert cli.main(first) == 0  # the first batch's answers, into the cache
+        server.faults = {"500": 1.0}
+        stopped = args + cache + ["--out", str(tmp_path / "stopped"),
+                                  "--set", "run.vlm_failure_min_queries=8"]
+        assert cli.main(stopped) == 1
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("ofjax: error: ")
+        assert "VLM queries failed after retries" in err and "most often: http_500" in err
+        assert f"continue with --resume --out {tmp_path / 'stopped'}" in err
+        whole = sorted(_rows(tmp_path / "whole"), key=lambda r: r["index"])
+        assert sorted(_rows(tmp_path / "stopped"), key=lambda r: r["index"]) == whole[:3]
+        assert not (tmp_path / "stopped" / "summary.json").exists()
+        server.faults = {}
+        assert cli.main(stopped + ["--resume"]) == 0
+    assert _rows(tmp_path / "stopped") == _rows(tmp_path / "whole")
+    summary = _summary(tmp_path / "stopped")
+    assert summary["resumed_episodes"] == 3 and summary["vlm_service"]["queue"]["failed"] == 0
 
 
 def test_simulated_vlm_through_the_service_reproduces_the_compiled_loop(tmp_path):

@@ -5,6 +5,7 @@ import json
 import multiprocessing
 import os
 import signal
+import socket
 import sqlite3
 import time
 
@@ -15,7 +16,8 @@ import pytest
 from experiments.chat_server import (FAULTS, ChatServer, expected_frontier_answer,
                                      expected_presence)
 from ofjax.serving.cache import FORMAT, AnswerCache, cache_key
-from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig, retry_after_seconds
+from ofjax.serving.openai_backend import (OpenAIBackend, OpenAIConfig, check_server,
+                                          error_message, refused_parameter, retry_after_seconds)
 from ofjax.serving.query import BackendError, Query, ServiceUnusable
 from ofjax.serving.queue import QueueConfig, VLMQueue
 
@@ -290,6 +292,107 @@ def test_a_killed_writer_leaves_a_readable_store(tmp_path):
     assert cache.stats.corrupt == 0
     cache.put("f" * 64, "after")  # and writable
     assert cache.get("f" * 64) == "after"
+
+
+def _closed_port_url():
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()  # nothing listens there now
+    return f"http://127.0.0.1:{port}/v1"
+
+
+def _check(url, model="sim-vlm", key_env="OFJAX_TEST_KEY"):
+    return check_server(OpenAIBackend(OpenAIConfig(url, model, api_key_env=key_env,
+                                                   timeout=5.0)))
+
+
+def test_check_names_the_url_and_why_a_server_cannot_be_used(monkeypatch):
+    url = _closed_port_url()
+    with pytest.raises(ServiceUnusable, match=rf"^VLM server {url}: unreachable \(Connection "
+                                              r"refused\)$"):
+        _check(url)
+    monkeypatch.setenv("OFJAX_TEST_KEY", "s3cret")
+    with ChatServer(models=("sim-vlm", "other")) as server:
+        assert _check(server.url) == []
+        with pytest.raises(ServiceUnusable, match=r"does not serve model 'nope' \(it lists: "
+                                                  r"other, sim-vlm; .*http_404"):
+            _check(server.url, "nope")
+        with pytest.raises(ServiceUnusable, match="has no chat completions endpoint at "
+                                                  f"{server.url}/x/chat/completions"):
+            _check(server.url + "/x")  # a wrong root: no /models either
+    with ChatServer(models=("sim-vlm",), list_models=False) as server:  # a 404 on the request
+        assert _check(server.url) == []
+        with pytest.raises(ServiceUnusable, match=r"does not serve model 'nope' \(HTTP 404: "
+                                                  r"The model `nope` does not exist.\)"):
+            _check(server.url, "nope")
+    with ChatServer(api_key="other") as server:  # /models not served: the request tells
+        with pytest.raises(ServiceUnusable, match=r"refused the API key in \$OFJAX_TEST_KEY "
+                                                  r"\(HTTP 401: Incorrect API key"):
+            _check(server.url)
+        with pytest.raises(ServiceUnusable, match=r"wants an API key \(HTTP 401: .*\); put "
+                                                  r"it in \$OFJAX_UNSET_KEY"):
+            _check(server.url, key_env="OFJAX_UNSET_KEY")
+    with ChatServer(models=("sim-vlm",), api_key="other") as server:  # refused at /models
+        with pytest.raises(ServiceUnusable, match="refused the API key"):
+            _check(server.url)
+        assert server.log == []
+    with ChatServer(faults={"503": 1.0}) as server:  # failing now, maybe not later: it passes
+        assert _check(server.url) == []
+
+
+def test_refused_parameters_are_fixed_once_and_kept(tmp_path):
+    queries = _frontier_queries(6, seed=10)
+    with ChatServer(refuse=("max_tokens", "temperature")) as server:
+        backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm"))
+        asked = backend.params()
+        with VLMQueue(backend, QueueConfig(max_concurrency=1, **FAST),
+                      AnswerCache(tmp_path)) as q:
+            results = [f.result(timeout=10) for f in q.submit_many(queries)]
+        assert server.refused == {"max_tokens": 1, "temperature": 1}  # then never again
+        assert [sorted(f) for f in server.fields[2:]] == [["max_completion_tokens", "model"]] * 6
+        assert all(f["max_completion_tokens"] == 512 for f in server.fields[2:])
+        assert len(backend.adjustments) == 2 and backend.params()["temperature"] is None
+        # the answers are filed under what was asked (the model's own temperature)
+        fresh = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm"))
+        assert fresh.params() == asked and len(check_server(fresh)) == 2  # the check learns
+        calls = len(server.log)
+        with VLMQueue(fresh, QueueConfig(**FAST), AnswerCache(tmp_path)) as q:
+            again = [f.result(timeout=10) for f in q.submit_many(queries)]
+        assert len(server.log) == calls and all(r.cached for r in again)
+    assert all(r.ok for r in results) and [r.text for r in again] == [r.text for r in results]
+    for query, r in zip(queries, results):
+        assert _probs(r.text) == expected_frontier_answer(list(query.images), LABELS)
+
+
+def test_extra_body_fields_reach_the_server_and_the_key():
+    extra = {"top_k": 20, "chat_template_kwargs": {"enable_thinking": False}}
+    query = _frontier_queries(1, seed=11)[0]
+    with ChatServer() as server:
+        backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm", extra_body=extra))
+        with VLMQueue(backend, QueueConfig(**FAST)) as q:
+            assert q.submit(query).result(timeout=10).ok
+            plain = VLMQueue(OpenAIBackend(OpenAIConfig(server.url, "sim-vlm")))
+            assert plain.key(query) != q.key(query)
+            plain.close()
+    assert server.fields == [{"model": "sim-vlm", "temperature": 0.0, "max_tokens": 512,
+                              **extra}]
+
+
+def test_server_error_messages_and_refusals_are_read():
+    assert error_message(b'{"error": {"message": "The  model\\n`x` is gone"}}') == \
+        "The model `x` is gone"
+    assert error_message(b'{"error": "model \\"x\\" not found"}') == 'model "x" not found'
+    assert error_message(b'{"detail": "Not Found"}') == "Not Found"
+    assert error_message(b"<html>" + b"x" * 400) == "<html>" + "x" * 294
+    refused = lambda err: refused_parameter(json.dumps({"error": err}).encode())  # noqa: E731
+    assert refused({"message": "Unsupported value: 'temperature' does not support 0 with this "
+                               "model.", "param": "temperature"}) == "temperature"
+    assert refused("'max_tokens' is not supported, use 'max_completion_tokens'") == "max_tokens"
+    # a limit that is too large is not an unsupported parameter: no renaming fixes it
+    assert refused({"message": "max_tokens is too large: 10**6. This model supports at most "
+                               "16384 completion tokens", "param": "max_tokens"}) is None
+    assert refused({"message": "Unsupported parameter: 'max_completion_tokens'"}) is None
 
 
 def test_retry_after_header_forms():

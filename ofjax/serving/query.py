@@ -51,18 +51,20 @@ class BackendError(Exception):
         "bad_response", ...).
       retryable: whether the same call may succeed later.
       retry_after: seconds the server asked to wait (Retry-After), or None.
+      detail: the cause in words ("Connection refused", the server's error message), or "".
     """
 
     def __init__(self, reason: str, retryable: bool, retry_after: float | None = None,
                  detail: str = ""):
         super().__init__(f"{reason}{': ' + detail if detail else ''}")
         self.reason, self.retryable, self.retry_after = reason, retryable, retry_after
+        self.detail = detail
 
 
-class ServiceUnusable(Exception):
+class ServiceUnusable(ValueError):
     """The VLM service cannot be used as configured (a server that cannot be reached, does not
     serve the model or refuses the key; a cache file that is not a store): one line naming
-    what and why, to be shown as it is."""
+    what and why, to be shown as it is (a ValueError: bad input, as a command sees it)."""
 
 
 class Backend(Protocol):

@@ -11,7 +11,10 @@ connection) is retried after a full-jitter exponential backoff (uniform in [0, m
 2^n)]), at least as long as the server's Retry-After; anything else fails the query at once.
 Every query ends answered or failed with a reason, including when the queue is closed early
 ("cancelled") and when a backend raises something unexpected ("error: ..."): no query is lost.
-Answers are written to the cache, and a cached query never reaches a worker.
+Answers are written to the cache, and a cached query never reaches a worker. A query's cache
+key holds the backend's parameters when it is submitted; a backend that changed its request on
+the way (``openai_backend``: a parameter the server refused) has its answer stored under the
+parameters it was answered with.
 """
 from __future__ import annotations
 
@@ -85,6 +88,7 @@ class _Item:
     key: str
     future: concurrent.futures.Future
     submitted: float  # time.monotonic()
+    params: dict  # the backend's, in the key
     attempts: int = 0
 
 
@@ -100,7 +104,6 @@ class VLMQueue:
     def __init__(self, backend: Backend, cfg: QueueConfig = QueueConfig(),
                  cache: AnswerCache | None = None):
         self.backend, self.cfg, self.cache = backend, cfg, cache
-        self._params = dict(backend.params())
         self._rng = random.Random(cfg.seed)
         self._lock = threading.Lock()
         self._latencies: list[float] = []
@@ -120,8 +123,10 @@ class VLMQueue:
 
     # -- submitting ---------------------------------------------------------------------------
 
-    def key(self, query: Query) -> str:
-        return cache_key(self.backend.name, self.backend.model, self._params, query)
+    def key(self, query: Query, params: dict | None = None) -> str:
+        """The cache key of ``query`` under ``params`` (default: the backend's now)."""
+        params = self.backend.params() if params is None else params
+        return cache_key(self.backend.name, self.backend.model, params, query)
 
     def submit(self, query: Query) -> concurrent.futures.Future:
         """Queues one query; returns a Future of its ``Result`` (never raises for the query's
@@ -132,7 +137,8 @@ class VLMQueue:
         with self._lock:
             self._counts["queries"] += 1
             self._first = now if self._first is None else self._first
-        item = _Item(query, self.key(query), concurrent.futures.Future(), now)
+        params = self.backend.params()
+        item = _Item(query, self.key(query, params), concurrent.futures.Future(), now, params)
         text = self.cache.get(item.key) if self.cache is not None else None
         if text is not None:
             self._finish(item, text, None, cached=True)
@@ -191,9 +197,11 @@ class VLMQueue:
             except (asyncio.TimeoutError, TimeoutError):
                 err = BackendError("timeout", retryable=True)
             else:
+                params = self.backend.params()
                 for item, text in zip(batch, texts):
                     if self.cache is not None:
-                        self.cache.put(item.key, text)
+                        same = params == item.params
+                        self.cache.put(item.key if same else self.key(item.query, params), text)
                     self._finish(item, text, None)
                 return
             if not err.retryable or attempt == self.cfg.max_attempts:
@@ -224,6 +232,12 @@ class VLMQueue:
         item.future.set_result(result)
 
     # -- metrics and shutdown -----------------------------------------------------------------
+
+    def ended(self) -> tuple[int, int]:
+        """(queries ended so far, how many of them failed): cheap enough to ask every step."""
+        with self._lock:
+            c = self._counts
+            return c["cache_hits"] + c["answered"] + c["failed"], c["failed"]
 
     def metrics(self) -> dict:
         """Counts (queries, cache_hits, answered, failed, calls, retries), failure reasons,
