@@ -1,6 +1,12 @@
 """The VLM queue and the OpenAI-compatible backend against a real loopback HTTP server."""
+import hashlib
+import itertools
 import json
 import multiprocessing
+import os
+import signal
+import socket
+import sqlite3
 import time
 
 import cv2
@@ -9,9 +15,10 @@ import pytest
 
 from experiments.chat_server import (FAULTS, ChatServer, expected_frontier_answer,
                                      expected_presence)
-from ofjax.serving.cache import AnswerCache, cache_key
-from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig, retry_after_seconds
-from ofjax.serving.query import BackendError, Query
+from ofjax.serving.cache import FORMAT, AnswerCache, cache_key
+from ofjax.serving.openai_backend import (OpenAIBackend, OpenAIConfig, check_server,
+                                          error_message, refused_parameter, retry_after_seconds)
+from ofjax.serving.query import BackendError, Query, ServiceUnusable
 from ofjax.serving.queue import QueueConfig, VLMQueue
 
 LABELS = ["A", "B", "C"]
@@ -175,17 +182,56 @@ def test_cache_key_covers_backend_model_params_and_the_request():
 
 def test_corrupt_cache_entries_are_detected_not_trusted(tmp_path):
     cache = AnswerCache(tmp_path)
-    keys = [f"{i:02x}" + "0" * 62 for i in range(4)]
+    keys = [f"{i:02x}" + "0" * 62 for i in range(3)]
     for k in keys:
         cache.put(k, f"answer {k[:2]}")
-    cache.path(keys[0]).write_text("{not json")
-    entry = json.loads(cache.path(keys[1]).read_text())
-    cache.path(keys[1]).write_text(json.dumps(entry | {"text": "tampered"}))
-    cache.path(keys[2]).write_text(json.dumps(entry))  # an entry of another key
-    assert [cache.get(k) for k in keys] == [None, None, None, "answer 03"]
-    assert cache.stats.corrupt == 3 and cache.stats.hits == 1
+    with sqlite3.connect(cache.file) as db:  # text changed behind the checksum's back
+        db.execute("UPDATE answers SET text = 'tampered' WHERE key = ?", (keys[0],))
+    assert [cache.get(k) for k in keys] == [None, "answer 01", "answer 02"]
+    assert cache.stats.corrupt == 1 and cache.stats.hits == 2 and cache.stats.misses == 1
     cache.put(keys[0], "fresh")
     assert cache.get(keys[0]) == "fresh"
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "answers.sqlite3").write_text("not a database, " * 100)
+    with pytest.raises(ServiceUnusable, match="answers.sqlite3 is not a readable SQLite"):
+        AnswerCache(tmp_path / "other")
+
+
+def test_cache_is_bounded_and_evicts_the_least_recently_used(tmp_path):
+    key = lambda i: f"{i:064x}"  # noqa: E731
+    entry = 64 + 36  # bytes of one entry: the key and a 36-byte answer
+    cache = AnswerCache(tmp_path, max_bytes=4 * entry)
+    for i in range(4):
+        cache.put(key(i), f"answer {i}".ljust(36))
+    assert cache.get(key(0)) is not None  # 0 is now the most recently used: 1 goes first
+    cache.put(key(4), "answer 4".ljust(36))
+    cache.put(key(5), "answer 5".ljust(36))
+    assert cache.stats.evictions == 2
+    assert [cache.get(key(i)) is not None for i in range(6)] == [True, False, False, True,
+                                                                True, True]
+    cache.put(key(0), "x" * 36)  # a rewrite of a stored key changes no count
+    cache.put(key(9), "y" * 1000)  # larger than the whole bound: not stored, nothing evicted
+    cache.close()
+    again = AnswerCache(tmp_path, max_bytes=4 * entry)  # the bound and the order persist
+    assert again.get(key(9)) is None and again.stats.evictions == 0
+    again.put(key(6), "answer 6".ljust(36))
+    assert [again.get(key(i)) is not None for i in (3, 4, 5, 0, 6)] == [False, True, True,
+                                                                       True, True]
+    with sqlite3.connect(again.file) as db:
+        assert db.execute("SELECT SUM(size) FROM answers").fetchone()[0] == 4 * entry
+
+
+def test_cache_reads_answers_of_the_one_file_per_answer_layout(tmp_path):
+    key = "ab" + "1" * 62
+    old = tmp_path / "ab" / f"{key}.json"
+    old.parent.mkdir()
+    old.write_text(json.dumps({"format": FORMAT, "key": key, "text": "old answer",
+                               "sha256": hashlib.sha256(b"old answer").hexdigest()}))
+    cache = AnswerCache(tmp_path)
+    assert cache.get(key) == "old answer" and cache.stats.hits == 1
+    old.unlink()
+    assert AnswerCache(tmp_path).get(key) == "old answer"  # copied into the store
+    assert cache.get("ab" + "2" * 62) is None and cache.stats.misses == 1
 
 
 def _write_many(root, worker):
@@ -210,7 +256,143 @@ def test_cache_is_safe_under_concurrent_writer_processes(tmp_path):
     assert all(s is None or s.startswith("answer ") for s in seen) and cache.stats.corrupt == 0
     assert [cache.get(f"{i:02x}" + "a" * 62) for i in range(20)] == [f"answer {i}"
                                                                      for i in range(20)]
-    assert not list(tmp_path.glob("*/.*.tmp"))  # no temporary file left behind
+    assert all(cache.get(f"{w:02x}{i:04x}" + "b" * 58) == "mine"
+               for w in range(3) for i in range(200))
+    with sqlite3.connect(cache.file) as db:  # every answer once, and the byte count exact
+        n, size = db.execute("SELECT COUNT(*), SUM(size) FROM answers").fetchone()
+        assert n == 20 + 3 * 200
+        assert db.execute("SELECT value FROM meta WHERE name = 'bytes'").fetchone()[0] == size
+
+
+def _write_forever(root):
+    cache = AnswerCache(root)
+    for i in itertools.count():
+        cache.put(f"{i:064x}", f"answer {i} " * 50)
+
+
+def test_a_killed_writer_leaves_a_readable_store(tmp_path):
+    proc = multiprocessing.get_context("spawn").Process(target=_write_forever,
+                                                        args=(str(tmp_path),))
+    proc.start()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # until it has written a few hundred answers
+        time.sleep(0.2)
+        if (tmp_path / "answers.sqlite3").exists():
+            with sqlite3.connect(tmp_path / "answers.sqlite3", timeout=30) as db:
+                if db.execute("SELECT COUNT(*) FROM answers").fetchone()[0] > 300:
+                    break
+    os.kill(proc.pid, signal.SIGKILL)  # mid-write, as likely as not
+    proc.join()
+    cache = AnswerCache(tmp_path)
+    with sqlite3.connect(cache.file) as db:
+        assert db.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        keys = [k for (k,) in db.execute("SELECT key FROM answers")]
+    assert len(keys) > 300
+    assert all(cache.get(k) == f"answer {int(k, 16)} " * 50 for k in keys)
+    assert cache.stats.corrupt == 0
+    cache.put("f" * 64, "after")  # and writable
+    assert cache.get("f" * 64) == "after"
+
+
+def _closed_port_url():
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()  # nothing listens there now
+    return f"http://127.0.0.1:{port}/v1"
+
+
+def _check(url, model="sim-vlm", key_env="OFJAX_TEST_KEY"):
+    return check_server(OpenAIBackend(OpenAIConfig(url, model, api_key_env=key_env,
+                                                   timeout=5.0)))
+
+
+def test_check_names_the_url_and_why_a_server_cannot_be_used(monkeypatch):
+    url = _closed_port_url()
+    with pytest.raises(ServiceUnusable, match=rf"^VLM server {url}: unreachable \(Connection "
+                                              r"refused\)$"):
+        _check(url)
+    monkeypatch.setenv("OFJAX_TEST_KEY", "s3cret")
+    with ChatServer(models=("sim-vlm", "other")) as server:
+        assert _check(server.url) == []
+        with pytest.raises(ServiceUnusable, match=r"does not serve model 'nope' \(it lists: "
+                                                  r"other, sim-vlm; .*http_404"):
+            _check(server.url, "nope")
+        with pytest.raises(ServiceUnusable, match="has no chat completions endpoint at "
+                                                  f"{server.url}/x/chat/completions"):
+            _check(server.url + "/x")  # a wrong root: no /models either
+    with ChatServer(models=("sim-vlm",), list_models=False) as server:  # a 404 on the request
+        assert _check(server.url) == []
+        with pytest.raises(ServiceUnusable, match=r"does not serve model 'nope' \(HTTP 404: "
+                                                  r"The model `nope` does not exist.\)"):
+            _check(server.url, "nope")
+    with ChatServer(api_key="other") as server:  # /models not served: the request tells
+        with pytest.raises(ServiceUnusable, match=r"refused the API key in \$OFJAX_TEST_KEY "
+                                                  r"\(HTTP 401: Incorrect API key"):
+            _check(server.url)
+        with pytest.raises(ServiceUnusable, match=r"wants an API key \(HTTP 401: .*\); put "
+                                                  r"it in \$OFJAX_UNSET_KEY"):
+            _check(server.url, key_env="OFJAX_UNSET_KEY")
+    with ChatServer(models=("sim-vlm",), api_key="other") as server:  # refused at /models
+        with pytest.raises(ServiceUnusable, match="refused the API key"):
+            _check(server.url)
+        assert server.log == []
+    with ChatServer(faults={"503": 1.0}) as server:  # failing now, maybe not later: it passes
+        assert _check(server.url) == []
+
+
+def test_refused_parameters_are_fixed_once_and_kept(tmp_path):
+    queries = _frontier_queries(6, seed=10)
+    with ChatServer(refuse=("max_tokens", "temperature")) as server:
+        backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm"))
+        asked = backend.params()
+        with VLMQueue(backend, QueueConfig(max_concurrency=1, **FAST),
+                      AnswerCache(tmp_path)) as q:
+            results = [f.result(timeout=10) for f in q.submit_many(queries)]
+        assert server.refused == {"max_tokens": 1, "temperature": 1}  # then never again
+        assert [sorted(f) for f in server.fields[2:]] == [["max_completion_tokens", "model"]] * 6
+        assert all(f["max_completion_tokens"] == 512 for f in server.fields[2:])
+        assert len(backend.adjustments) == 2 and backend.params()["temperature"] is None
+        # the answers are filed under what was asked (the model's own temperature)
+        fresh = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm"))
+        assert fresh.params() == asked and len(check_server(fresh)) == 2  # the check learns
+        calls = len(server.log)
+        with VLMQueue(fresh, QueueConfig(**FAST), AnswerCache(tmp_path)) as q:
+            again = [f.result(timeout=10) for f in q.submit_many(queries)]
+        assert len(server.log) == calls and all(r.cached for r in again)
+    assert all(r.ok for r in results) and [r.text for r in again] == [r.text for r in results]
+    for query, r in zip(queries, results):
+        assert _probs(r.text) == expected_frontier_answer(list(query.images), LABELS)
+
+
+def test_extra_body_fields_reach_the_server_and_the_key():
+    extra = {"top_k": 20, "chat_template_kwargs": {"enable_thinking": False}}
+    query = _frontier_queries(1, seed=11)[0]
+    with ChatServer() as server:
+        backend = OpenAIBackend(OpenAIConfig(server.url, "sim-vlm", extra_body=extra))
+        with VLMQueue(backend, QueueConfig(**FAST)) as q:
+            assert q.submit(query).result(timeout=10).ok
+            plain = VLMQueue(OpenAIBackend(OpenAIConfig(server.url, "sim-vlm")))
+            assert plain.key(query) != q.key(query)
+            plain.close()
+    assert server.fields == [{"model": "sim-vlm", "temperature": 0.0, "max_tokens": 512,
+                              **extra}]
+
+
+def test_server_error_messages_and_refusals_are_read():
+    assert error_message(b'{"error": {"message": "The  model\\n`x` is gone"}}') == \
+        "The model `x` is gone"
+    assert error_message(b'{"error": "model \\"x\\" not found"}') == 'model "x" not found'
+    assert error_message(b'{"detail": "Not Found"}') == "Not Found"
+    assert error_message(b"<html>" + b"x" * 400) == "<html>" + "x" * 294
+    refused = lambda err: refused_parameter(json.dumps({"error": err}).encode())  # noqa: E731
+    assert refused({"message": "Unsupported value: 'temperature' does not support 0 with this "
+                               "model.", "param": "temperature"}) == "temperature"
+    assert refused("'max_tokens' is not supported, use 'max_completion_tokens'") == "max_tokens"
+    # a limit that is too large is not an unsupported parameter: no renaming fixes it
+    assert refused({"message": "max_tokens is too large: 10**6. This model supports at most "
+                               "16384 completion tokens", "param": "max_tokens"}) is None
+    assert refused({"message": "Unsupported parameter: 'max_completion_tokens'"}) is None
 
 
 def test_retry_after_header_forms():
