@@ -1,4 +1,5 @@
-"""`ofjax report DIR... --out REPORT_DIR`: a Markdown + PNG report over finished run folders.
+"""`ofjax report DIR... --out REPORT_DIR`: a Markdown report (PNG/SVG charts, CSV tables) over
+finished run folders.
 
   ofjax report runs/hm3d runs/mp3d runs/sweep-tau runs/prompts --out report/
 
@@ -19,19 +20,22 @@ SR/SPL per object category; (4) sweep charts, metric against each grid field; (5
 prompt-study charts and paired differences against the first set; (6) a few copied top-down
 trajectory pictures per run. Intervals come from experiments/stats.py: Wilson for SR, a
 percentile bootstrap over episodes (fixed seed) for the means, so the report is the
-same every time for the same folders.
+same every time for the same folders. Every table is also written as a CSV beside report.md
+(experiments/tables.py: an interval's value, low and high in three columns, at full
+precision) and every picture as an SVG beside its PNG (experiments/plots.py).
 """
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import os
 import shutil
 
-import cv2
 import numpy as np
 
 from experiments import plots, report, runner, stats
+from experiments.tables import Interval, Share, Table
 
 # Metrics of a results row: (row key, column name, unit). SR is a proportion (Wilson interval);
 # the rest are per-episode means (bootstrap).
@@ -263,23 +267,17 @@ def metric_ci(rows: list[dict], key: str) -> tuple[float, float, float]:
     return stats.proportion_ci(values) if key == "success" else stats.mean_ci(values)
 
 
-def format_ci(ci: tuple[float, float, float], digits: int = 3) -> str:
-    """(value, low, high) as "0.500 [0.237, 0.763]"; "-" for NaN."""
-    v, lo, hi = ci
-    if not np.isfinite(v):
-        return "-"
-    return f"{v:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+def interval(rows: list[dict], key: str, digits: int = 3) -> Interval:
+    """``metric_ci`` as a table cell shown with ``digits`` decimals."""
+    return Interval(*metric_ci(rows, key), digits=digits)
 
 
-def markdown_table(header: list[str], body: list[list[str]]) -> str:
-    """A GitHub Markdown table; the first column left-aligned, the others right-aligned."""
-    lines = ["| " + " | ".join(header) + " |",
-             "|" + "|".join([":---"] + ["---:"] * (len(header) - 1)) + "|"]
-    lines += ["| " + " | ".join(row) + " |" for row in body]
-    return "\n".join(lines)
+def difference(d: dict) -> Interval:
+    """A stats.paired_difference dict's mean and interval as a table cell."""
+    return Interval(d["mean"], d["low"], d["high"])
 
 
-def paper_table(rows: list[dict]) -> str:
+def paper_table(rows: list[dict]) -> Table:
     """SR and SPL (95% CI) per variant (rows) and split (columns), as in the paper's table."""
     splits = sorted({r["split"] for r in rows})
     cells = group_rows(rows, "variant", "split")
@@ -288,21 +286,20 @@ def paper_table(rows: list[dict]) -> str:
         line = [variant]
         for s in splits:
             g = cells.get((variant, s), [])
-            line += [format_ci(metric_ci(g, "success")) if g else "-",
-                     format_ci(metric_ci(g, "spl")) if g else "-"]
+            line += [interval(g, "success") if g else None, interval(g, "spl") if g else None]
         body.append(line)
     header = ["method"] + [f"{s} {m}" for s in splits for m in ("SR", "SPL")]
-    return markdown_table(header, body)
+    return Table("sr_spl", header, body, intervals=tuple(header[1:]))
 
 
-def detailed_table(rows: list[dict]) -> str:
+def detailed_table(rows: list[dict]) -> Table:
     """Episodes, SR, SPL, SoftSPL and DTG (m), each with its 95% CI, per variant and split."""
     body = []
     for (variant, split), g in group_rows(rows, "variant", "split").items():
-        body.append([variant, split, str(len(g))] + [format_ci(metric_ci(g, k), 2 if u else 3)
-                                                     for k, _, u in METRICS])
+        body.append([variant, split, len(g)] + [interval(g, k, 2 if u else 3)
+                                                for k, _, u in METRICS])
     header = ["method", "split", "episodes"] + [f"{n} ({u})" if u else n for _, n, u in METRICS]
-    return markdown_table(header, body)
+    return Table("detailed", header, body, intervals=tuple(header[3:]))
 
 
 def failure_counts(rows: list[dict]) -> dict[tuple, dict[str, int]]:
@@ -311,18 +308,18 @@ def failure_counts(rows: list[dict]) -> dict[tuple, dict[str, int]]:
             for k, g in group_rows(rows, "variant", "split").items()}
 
 
-def failure_table(counts: dict[tuple, dict[str, int]]) -> str:
+def failure_table(counts: dict[tuple, dict[str, int]]) -> Table:
     """Per variant and split: each failure mode's episodes and share ("3 (30.0%)")."""
     body = []
     for (variant, split), c in counts.items():
         n = sum(c.values())
-        body.append([variant, split, str(n)] + [f"{c[m]} ({100 * c[m] / n:.1f}%)"
-                                                for m in report.FAILURE_MODES])
-    return markdown_table(["method", "split", "episodes", *report.FAILURE_MODES], body)
+        body.append([variant, split, n] + [Share(c[m], n) for m in report.FAILURE_MODES])
+    return Table("failure_modes", ["method", "split", "episodes", *report.FAILURE_MODES], body,
+                 shares=report.FAILURE_MODES)
 
 
-def failure_chart(counts: dict[tuple, dict[str, int]]) -> np.ndarray:
-    """failure_modes.png: one stacked bar of mode shares per variant and split (BGR image)."""
+def failure_chart(counts: dict[tuple, dict[str, int]]) -> plots.Figure:
+    """failure_modes.png: one stacked bar of mode shares per variant and split."""
     labels = [f"{v} | {s}" for v, s in counts]
     shares = [[c[m] / max(1, sum(c.values())) for m in report.FAILURE_MODES]
               for c in counts.values()]
@@ -331,15 +328,22 @@ def failure_chart(counts: dict[tuple, dict[str, int]]) -> np.ndarray:
                                    colours=list(FAILURE_COLOURS))
 
 
-def category_tables(rows: list[dict]) -> str:
-    """Per variant, a table of SR and SPL (95% CI) per split and object category."""
+def category_table(rows: list[dict]) -> Table:
+    """SR and SPL (95% CI) per variant, object category and split."""
+    body = [[variant, cat, split, len(c), interval(c, "success"), interval(c, "spl")]
+            for (variant,), g in group_rows(rows, "variant").items()
+            for (cat, split), c in group_rows(g, "object_category", "split").items()]
+    return Table("categories", ["method", "category", "split", "episodes", "SR", "SPL"], body,
+                 intervals=("SR", "SPL"))
+
+
+def category_markdown(table: Table) -> str:
+    """``category_table`` as report.md shows it: a table per variant (its first column)."""
     parts = []
-    for (variant,), g in group_rows(rows, "variant").items():
-        body = [[cat, split, str(len(c)), format_ci(metric_ci(c, "success")),
-                 format_ci(metric_ci(c, "spl"))]
-                for (cat, split), c in group_rows(g, "object_category", "split").items()]
-        parts.append(f"**{variant}**\n\n"
-                     + markdown_table(["category", "split", "episodes", "SR", "SPL"], body))
+    for variant in dict.fromkeys(row[0] for row in table.rows):
+        sub = dataclasses.replace(table, header=table.header[1:],
+                                  rows=[r[1:] for r in table.rows if r[0] == variant])
+        parts.append(f"**{variant}**\n\n" + sub.markdown())
     return "\n\n".join(parts)
 
 
@@ -394,8 +398,8 @@ def sweep_series(rows: list[dict], field: str, values: list, key: str) -> tuple[
     return series, ticks
 
 
-def sweep_chart(rows: list[dict], field: str, values: list) -> np.ndarray:
-    """SR and SPL (95% CI whiskers) against ``field``, side by side, legend below (BGR)."""
+def sweep_chart(rows: list[dict], field: str, values: list) -> plots.Figure:
+    """SR and SPL (95% CI whiskers) against ``field``, side by side, legend below."""
     panels, labels = [], []
     for key, name, _ in METRICS[:2]:
         series, ticks = sweep_series(rows, field, values, key)
@@ -403,7 +407,7 @@ def sweep_chart(rows: list[dict], field: str, values: list) -> np.ndarray:
                                        xticks=ticks, ylim=_unit_ylim(series)))
         labels = [s["label"] for s in series]
     chart = plots.side_by_side(panels)
-    return np.concatenate([chart, plots.legend_band(labels, chart.shape[1])], axis=0)
+    return plots.stacked([chart, plots.legend_band(labels, chart.width)])
 
 
 def _unit_ylim(series: list[dict]) -> tuple[float, float]:
@@ -414,14 +418,15 @@ def _unit_ylim(series: list[dict]) -> tuple[float, float]:
     return max(0.0, lo - margin), min(1.0, hi + margin)
 
 
-def sweep_point_table(rows: list[dict]) -> str:
-    """Per grid point (and method, split): episodes, SR and SPL with 95% CI."""
+def sweep_point_table(rows: list[dict], name: str) -> Table:
+    """Per grid point (and method, split): episodes, SR and SPL with 95% CI; CSV ``name``."""
     groups = collections.defaultdict(list)
     for r in rows:
         groups[(point_text(r["point"]), r["method"], r["split"])].append(r)
-    body = [[p or "(defaults)", m, s, str(len(g)), format_ci(metric_ci(g, "success")),
-             format_ci(metric_ci(g, "spl"))] for (p, m, s), g in sorted(groups.items())]
-    return markdown_table(["point", "method", "split", "episodes", "SR", "SPL"], body)
+    body = [[p or "(defaults)", m, s, len(g), interval(g, "success"), interval(g, "spl")]
+            for (p, m, s), g in sorted(groups.items())]
+    return Table(name, ["point", "method", "split", "episodes", "SR", "SPL"], body,
+                 intervals=("SR", "SPL"))
 
 
 # --- prompt studies ---------------------------------------------------------------------------
@@ -469,7 +474,7 @@ def paired_differences(rows: list[dict], names: list[str], key: str) -> dict[str
     return against_first({n: _set_rows(rows, n) for n in names}, key, _episode_key)
 
 
-def variant_differences(rows: list[dict]) -> str:
+def variant_differences(rows: list[dict]) -> Table:
     """Per split, every variant minus the split's first (run folders in path order), SR
     and SPL paired over the episodes both ran (matched by episode_id and scene_id): what a
     detector, controller or method changes on the same episodes. Sweep points and prompt sets
@@ -482,13 +487,10 @@ def variant_differences(rows: list[dict]) -> str:
         for key, label, _ in METRICS[:2]:
             for name, d in against_first(groups, key, lambda r: (str(r["episode_id"]),
                                                                   str(r["scene_id"]))).items():
-                body.append([split, f"{name} - {variants[0]}", label, str(d["n"]),
-                             format_ci((d["mean"], d["low"], d["high"])), str(d["wins"]),
-                             str(d["losses"])])
-    if not body:
-        return "_No two variants of a split share episodes._"
-    return markdown_table(["split", "difference", "metric", "paired episodes", "mean [95% CI]",
-                           "wins", "losses"], body)
+                body.append([split, f"{name} - {variants[0]}", label, d["n"], difference(d),
+                             d["wins"], d["losses"]])
+    return Table("paired_differences", ["split", "difference", "metric", "paired episodes",
+                                        "mean", "wins", "losses"], body, intervals=("mean",))
 
 
 def given_differences(study: dict, names: list[str], key: str) -> dict[str, dict]:
@@ -504,8 +506,8 @@ def given_differences(study: dict, names: list[str], key: str) -> dict[str, dict
     return out
 
 
-def prompt_chart(study: dict, names: list[str]) -> np.ndarray:
-    """SR and SPL (95% CI) per prompt set, one bar per method within a set (BGR image)."""
+def prompt_chart(study: dict, names: list[str]) -> plots.Figure:
+    """SR and SPL (95% CI) per prompt set, one bar per method within a set."""
     methods = sorted({r["method"] for r in study["rows"]})
     panels = []
     for key, label, _ in METRICS[:2]:
@@ -519,32 +521,28 @@ def prompt_chart(study: dict, names: list[str]) -> np.ndarray:
                                       f"{label} (95% CI)", xlabel="prompt set",
                                       ylim=(0.0, 1.0)))
     chart = plots.side_by_side(panels)
-    return np.concatenate([chart, plots.legend_band(methods, chart.shape[1])], axis=0)
+    return plots.stacked([chart, plots.legend_band(methods, chart.width)])
 
 
-def prompt_tables(study: dict, names: list[str]) -> str:
-    """Per-set SR/SPL with CIs, then each set minus the first (paired, per episode)."""
-    body = [[n, m, str(len(g)), format_ci(metric_ci(g, "success")),
-             format_ci(metric_ci(g, "spl"))]
+def prompt_tables(study: dict, names: list[str], name: str) -> tuple[Table, Table]:
+    """Per-set SR/SPL with CIs (CSV ``name``), then each set minus the first (paired, per
+    episode; CSV ``name``_differences)."""
+    body = [[n, m, len(g), interval(g, "success"), interval(g, "spl")]
             for n in names
             for (m,), g in group_rows(_set_rows(study["rows"], n), "method").items()]
-    parts = [markdown_table(["prompt set", "method", "episodes", "SR", "SPL"], body)]
     diff_body = []
     for key, label, _ in METRICS[:2]:
         given = given_differences(study, names, key)
         diffs = given or paired_differences(study["rows"], names, key)
         source = "prompts.json" if given else "computed"
-        for name, d in diffs.items():
-            diff_body.append([f"{name} - {names[0]}", label, str(d["n"]),
-                              format_ci((d["mean"], d["low"], d["high"]), 3),
-                              str(d["wins"]), str(d["losses"]), source])
-    if diff_body:
-        parts.append(markdown_table(["difference", "metric", "paired episodes",
-                                     "mean [95% CI]", "wins", "losses", "source"], diff_body))
-    else:
-        parts.append(f"_No episodes shared with the first set ({names[0]}): "
-                     "no paired differences._")
-    return "\n\n".join(parts)
+        for set_name, d in diffs.items():
+            diff_body.append([f"{set_name} - {names[0]}", label, d["n"], difference(d),
+                              d["wins"], d["losses"], source])
+    return (Table(name, ["prompt set", "method", "episodes", "SR", "SPL"], body,
+                  intervals=("SR", "SPL")),
+            Table(f"{name}_differences", ["difference", "metric", "paired episodes", "mean",
+                                          "wins", "losses", "source"], diff_body,
+                  intervals=("mean",)))
 
 
 # --- trajectories -----------------------------------------------------------------------------
@@ -554,10 +552,11 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in text).strip("_") or "run"
 
 
-def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, str]]:
-    """Copies the run's first ``count`` trajectories/*.png (by name) into ``out_dir``; returns
-    [(copied file name, caption)], the caption from the row of the same index when present
-    (episode_XXXX.png is row XXXX of results.jsonl)."""
+def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, str, bool]]:
+    """Copies the run's first ``count`` trajectories/*.png (by name), and the SVG beside each
+    where there is one, into ``out_dir``; returns [(copied PNG's name, caption, SVG copied)],
+    the caption from the row of the same index when present (episode_XXXX.png is row XXXX of
+    results.jsonl)."""
     src = os.path.join(run["path"], "trajectories")
     names = sorted(f for f in os.listdir(src) if f.endswith(".png"))[:max(0, count)] \
         if os.path.isdir(src) else []
@@ -565,6 +564,9 @@ def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, st
     for name in names:
         dest = f"traj_{slug(run['label'])}_{name}"
         shutil.copyfile(os.path.join(src, name), os.path.join(out_dir, dest))
+        svg = os.path.join(src, name[:-len(".png")] + ".svg")
+        if os.path.isfile(svg):
+            shutil.copyfile(svg, os.path.join(out_dir, dest[:-len(".png")] + ".svg"))
         caption = f"{run['label']}: {name}"
         index = name[len("episode_"):-len(".png")]
         if name.startswith("episode_") and index.isdigit() and int(index) < len(run["rows"]):
@@ -572,20 +574,35 @@ def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, st
             caption += (f" - {r['variant']}, goal {r.get('goal_text', r['object_category'])}, "
                         f"success {r['success']}, SPL {float(r['spl']):.2f} "
                         f"({r['failure_mode']})")
-        out.append((dest, caption))
+        out.append((dest, caption, os.path.isfile(svg)))
     return out
 
 
 # --- the report -------------------------------------------------------------------------------
 
-def _image(out_dir: str, name: str, img: np.ndarray, alt: str) -> str:
-    cv2.imwrite(os.path.join(out_dir, name), img)
-    return f"![{alt}]({name})"
+def _image(out_dir: str, name: str, fig: plots.Figure, alt: str) -> str:
+    """Writes ``fig`` as ``name`` (PNG) and its SVG; returns report.md's lines for them."""
+    fig.save(os.path.join(out_dir, name))
+    return f"![{alt}]({name})\n\n{_svg_link(name)}"
+
+
+def _svg_link(png: str) -> str:
+    svg = png[:-len(".png")] + ".svg"
+    return f"Vector: [{svg}]({svg})"
+
+
+def _table(out_dir: str, table: Table, text: str | None = None) -> str:
+    """Writes ``table`` as ``out_dir``/NAME.csv; returns report.md's lines: ``text`` (default
+    the table in Markdown) and a link to the CSV."""
+    table.write_csv(out_dir)
+    text = table.markdown() if text is None else text
+    return f"{text}\n\nCSV: [{table.name}.csv]({table.name}.csv)"
 
 
 def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES_PER_RUN) -> str:
-    """Reads the runs under ``dirs`` and writes ``out_dir``/report.md with its PNGs beside it.
-    Returns report.md's path; UsageError for bad input."""
+    """Reads the runs under ``dirs`` and writes ``out_dir``/report.md with its PNGs beside it,
+    each with its SVG, and every table of it as a CSV (``_table``). Returns report.md's path;
+    UsageError for bad input."""
     runs = load_runs(dirs)
     studies = find_prompt_studies(dirs, runs)
     rows = [r for run in runs for r in run["rows"]]
@@ -596,22 +613,27 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
           f"({stats.RESAMPLES:,} resamples, seed 0) for SPL, SoftSPL and DTG. A method label "
           "carries its agent setup (detector, controller, ... where not the default), prompt "
           "set and sweep point where the runs have them.", "",
-          markdown_table(["run folder", "episodes", "methods", "splits"],
-                         [[run["label"], str(len(run["rows"])),
-                           ", ".join(sorted({r["method"] for r in run["rows"]})),
-                           ", ".join(sorted({r["split"] for r in run["rows"]}))]
-                          for run in runs]), "",
-          "## 1. Success rate and SPL", "", paper_table(rows), "",
-          "### Detailed", "", detailed_table(rows), "",
-          "### Paired, on the same episodes", "", variant_differences(rows), ""]
+          _table(out_dir, Table("runs", ["run folder", "episodes", "methods", "splits"],
+                                [[run["label"], len(run["rows"]),
+                                  ", ".join(sorted({r["method"] for r in run["rows"]})),
+                                  ", ".join(sorted({r["split"] for r in run["rows"]}))]
+                                 for run in runs])), "",
+          "## 1. Success rate and SPL", "", _table(out_dir, paper_table(rows)), "",
+          "### Detailed", "", _table(out_dir, detailed_table(rows)), ""]
+    paired = variant_differences(rows)
+    md += ["### Paired, on the same episodes", "",
+           _table(out_dir, paired, None if paired.rows else
+                  "_No two variants of a split share episodes._"), ""]
     counts = failure_counts(rows)
     md += ["## 2. Failure modes", "",
            "success: habitat success; max_steps: the step limit came; false_positive: STOP at "
            "a confirmed target that is no goal view point; stuck: the step limit came after "
            "moving < 1 m in 100 steps; no_frontiers: the manager ran out of frontiers.", "",
-           failure_table(counts), "",
+           _table(out_dir, failure_table(counts)), "",
            _image(out_dir, "failure_modes.png", failure_chart(counts), "failure modes"), "",
-           "## 3. Per object category", "", category_tables(rows), ""]
+           "## 3. Per object category", ""]
+    categories = category_table(rows)
+    md += [_table(out_dir, categories, category_markdown(categories)), ""]
     md += ["## 4. Sweeps", ""]
     sweeps = [run for run in runs if run["sweep"] is not None
               or len({point_text(r["point"]) for r in run["rows"]}) > 1]
@@ -624,7 +646,8 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
                 name = f"sweep_{slug(run['label'])}_{slug(field)}.png"
                 md += [_image(out_dir, name, sweep_chart(run["rows"], field, values),
                               f"{field} sweep"), ""]
-        md += [sweep_point_table(run["rows"]), ""]
+        md += [_table(out_dir, sweep_point_table(run["rows"], f"sweep_{slug(run['label'])}")),
+               ""]
     if not sweeps:
         md += ["_No sweep folders._", ""]
     md += ["## 5. Prompt study", ""]
@@ -634,15 +657,19 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
         if not names or not study["rows"]:
             md += ["_No runs below prompts.json._", ""]
             continue
-        md += [_image(out_dir, f"prompts_{slug(study['label'])}.png",
-                      prompt_chart(study, names), "prompt sets"), "",
-               prompt_tables(study, names), ""]
+        per_set, diffs = prompt_tables(study, names, f"prompts_{slug(study['label'])}")
+        md += [_image(out_dir, f"{per_set.name}.png", prompt_chart(study, names),
+                      "prompt sets"), "", _table(out_dir, per_set), "",
+               _table(out_dir, diffs, None if diffs.rows else
+                      f"_No episodes shared with the first set ({names[0]}): no paired "
+                      "differences._"), ""]
     if not studies:
         md += ["_No prompt-study folders._", ""]
     md += ["## 6. Trajectories", ""]
     for run in runs:
-        for name, caption in copy_trajectories(run, out_dir, trajectories):
-            md += [f"![{caption}]({name})", "", f"_{caption}_", ""]
+        for name, caption, svg in copy_trajectories(run, out_dir, trajectories):
+            md += [f"![{caption}]({name})", "", f"_{caption}_" + (
+                f" ({_svg_link(name)})" if svg else ""), ""]
     path = os.path.join(out_dir, "report.md")
     with open(path, "w") as f:
         f.write("\n".join(md))

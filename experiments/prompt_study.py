@@ -8,7 +8,8 @@ Each prompt set gets a run folder OUT/<set>/ (an ordinary `ofjax run` folder) wh
 equals the others' but for ``prompt_set``. OUT/prompts.json holds, per set, SR (Wilson 95%
 interval) and SPL (bootstrap 95% interval) and the VLM queue's queries, cache hits and backend
 calls, and per set after the first the paired differences against the first set on the same
-episodes (matched by episode_id, scene_id, vlm, method).
+episodes (matched by episode_id, scene_id, vlm, method); OUT/prompts.csv the table the study
+prints (in fractions, as prompts.json).
 
 Prompt sets only reach a VLM that is asked through ``ofjax.serving``: a real one (run.vlm
 openai or hf) or a simulated one with run.vlm_service=true. The simulated VLM answers from
@@ -36,6 +37,7 @@ import os
 import time
 
 from experiments import configs, stats
+from experiments.tables import Interval, Table
 
 STUDY_FILE = "prompts.json"
 CACHE_DIR = "vlm_cache"
@@ -175,21 +177,35 @@ def _ci(v, scale: float = 100.0, sign: bool = False) -> str:
     return f"{mean:{f}} [{lo:{f}}, {hi:{f}}]"
 
 
-def format_table(study: dict) -> str:
-    """The closing table: per set SR and SPL (percent) with 95% intervals, the paired
-    differences against the first set (percentage points) and the cache hits."""
-    head = (f"{'set':14s} {'SR [95% CI]':>20s} {'SPL [95% CI]':>20s} "
-            f"{'dSR vs ' + study['prompt_sets'][0]:>22s} {'dSPL':>22s} {'cache hits':>14s}")
-    lines = [head]
+def study_table(study: dict) -> Table:
+    """prompts.csv: per set SR and SPL with 95% intervals, the paired differences against the
+    first set (None for the first), all as fractions as in prompts.json, and the cache hits
+    out of the queries."""
+    rows = []
     for name in study["prompt_sets"]:
         s = study["per_set"][name]
         d = study["paired_differences"].get(name)
-        dsr, dspl = (("-", "-") if d is None else
-                     tuple(_ci((d[m]["mean"], d[m]["low"], d[m]["high"]), sign=True)
+        dsr, dspl = ((None, None) if d is None else
+                     tuple(Interval(d[m]["mean"], d[m]["low"], d[m]["high"])
                            for m in ("success", "spl")))
-        hits = f"{s['cache_hits']}/{s['queries']}"
-        lines.append(f"{name:14s} {_ci(s['success_rate']):>20s} {_ci(s['spl']):>20s} "
-                     f"{dsr:>22s} {dspl:>22s} {hits:>14s}")
+        rows.append([name, Interval(*s["success_rate"]), Interval(*s["spl"]), dsr, dspl,
+                     s["cache_hits"], s["queries"]])
+    return Table("prompts", ["set", "SR", "SPL", "dSR", "dSPL", "cache hits", "queries"], rows,
+                 intervals=("SR", "SPL", "dSR", "dSPL"))
+
+
+def format_table(study: dict) -> str:
+    """The closing table (``study_table``): per set SR and SPL (percent) with 95% intervals,
+    the paired differences against the first set (percentage points) and the cache hits."""
+    head = (f"{'set':14s} {'SR [95% CI]':>20s} {'SPL [95% CI]':>20s} "
+            f"{'dSR vs ' + study['prompt_sets'][0]:>22s} {'dSPL':>22s} {'cache hits':>14s}")
+    lines = [head]
+    for name, sr, spl, dsr, dspl, hits, queries in study_table(study).rows:
+        dsr, dspl = (("-", "-") if dsr is None else
+                     tuple(_ci((d.value, d.low, d.high), sign=True) for d in (dsr, dspl)))
+        lines.append(f"{name:14s} {_ci((sr.value, sr.low, sr.high)):>20s} "
+                     f"{_ci((spl.value, spl.low, spl.high)):>20s} {dsr:>22s} {dspl:>22s} "
+                     f"{f'{hits}/{queries}':>14s}")
     return "\n".join(lines)
 
 
@@ -224,6 +240,7 @@ def prompt_study(exp: configs.Experiment, prompt_sets: list[str], out: str,
     with open(tmp, "w") as f:
         json.dump(study, f, indent=1)
     os.replace(tmp, os.path.join(out, STUDY_FILE))
+    study_table(study).write_csv(out)
     print(format_table(study))
     cache = study["vlm_cache"] or "none (the simulated service keeps no cache)"
     print(f"answer cache: {cache}")

@@ -7,6 +7,8 @@ import os
 
 import numpy as np
 
+from experiments.tables import Table
+
 FAILURE_MODES = ("success", "max_steps", "false_positive", "stuck", "no_frontiers")
 STUCK_WINDOW = 100  # steps: a timed-out agent that moved less than STUCK_RADIUS in them is stuck
 STUCK_RADIUS = 1.0  # m
@@ -68,17 +70,19 @@ def summarize(records: list[dict], wall_seconds: float, agent_steps: int, device
     }
 
 
+def metric_rows(summary: dict) -> list[list]:
+    """The closing table's rows: [name ("all", then each category), episodes, SR, SPL,
+    SoftSPL, DTG (m)]."""
+    groups = [("all", summary)] + list(summary["per_category"].items())
+    return [[name, s["episodes"], s["success_rate"], s["spl"], s["soft_spl"],
+             s["distance_to_goal"]] for name, s in groups]
+
+
 def table(summary: dict) -> str:
     """The closing table: overall, per category, failure modes."""
     lines = [f"{'':14s} {'episodes':>8s} {'SR':>6s} {'SPL':>6s} {'SoftSPL':>7s} {'DTG':>6s}"]
-
-    def row(name, n, s):
-        lines.append(f"{name:14s} {n:8d} {s['success_rate']:6.3f} {s['spl']:6.3f} "
-                     f"{s['soft_spl']:7.3f} {s['distance_to_goal']:6.2f}")
-
-    row("all", summary["episodes"], summary)
-    for cat, s in summary["per_category"].items():
-        row(cat, s["episodes"], s)
+    for name, n, sr, spl, soft_spl, dtg in metric_rows(summary):
+        lines.append(f"{name:14s} {n:8d} {sr:6.3f} {spl:6.3f} {soft_spl:7.3f} {dtg:6.2f}")
     lines.append("failure modes: " + ", ".join(f"{m} {n}" for m, n in
                                                summary["failure_modes"].items()))
     lines.append(f"paper-variant SR {summary['paper_success_rate']:.3f}; "
@@ -86,6 +90,18 @@ def table(summary: dict) -> str:
                  f"{summary['agent_steps_per_second']:.0f} agent-steps/s on "
                  f"{summary['device']} ({summary['wall_seconds']:.1f} s)")
     return "\n".join(lines)
+
+
+def write_tables(out_dir: str, parts: dict[str, dict]) -> None:
+    """The closing tables of every method (``parts``: {method label: its summary}) as CSV in
+    the run folder: metrics.csv (method, category ("all" first), episodes, SR, SPL, SoftSPL,
+    DTG in m) and failure_modes.csv (method, episodes of each of FAILURE_MODES)."""
+    Table("metrics", ["method", "category", "episodes", "SR", "SPL", "SoftSPL", "DTG (m)"],
+          [[label, *row] for label, s in parts.items() for row in metric_rows(s)]
+          ).write_csv(out_dir)
+    Table("failure_modes", ["method", *FAILURE_MODES],
+          [[label, *(s["failure_modes"][m] for m in FAILURE_MODES)] for label, s in parts.items()]
+          ).write_csv(out_dir)
 
 
 def append_jsonl(path, records: list[dict]):

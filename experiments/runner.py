@@ -9,7 +9,6 @@ import os
 import subprocess
 import time
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -531,12 +530,12 @@ def write_plots(out_dir, truth, episodes, trajs, mgrs, rows):
                  f"vlm: {r['vlm']}\n"
                  f"success {r['success']}  SPL {r['spl']:.2f}  steps {r['num_steps']}  "
                  f"({r['failure_mode']})")
-        img = plots.draw_episode(
+        fig = plots.draw_episode(
             house, trajs[j][: r["num_steps"] + 1], np.asarray(truth.goal_mask[i]),
             np.asarray(truth.goal_field[i]) == 0.0, np.asarray(truth.grid_origin[i]), res,
             frontiers=m.pos[m.valid], cleared=m.cleared_pos[m.cleared_valid],
             target=m.target if m.has_target else None, title=title)
-        cv2.imwrite(os.path.join(out_dir, "trajectories", f"episode_{i:04d}.png"), img)
+        fig.save(os.path.join(out_dir, "trajectories", f"episode_{i:04d}.png"))  # and .svg
 
 
 def with_variants(truth: EpisodeTruth, start, meta, variants: list[Variant],
@@ -805,6 +804,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
                           for b in timing]
     with open(os.path.join(cfg.out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
+    report.write_tables(cfg.out, parts)
     for label, sub in parts.items():
         print(label)
         print(report.table(sub))

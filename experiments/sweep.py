@@ -10,7 +10,7 @@ results are checked against the side-by-side ones.
 
 The sweep folder holds one run folder per structural value (``all`` when there is none), each
 an ordinary run (results.jsonl rows carry their grid point), and sweep.json: the grid, the run
-folders and the timing.
+folders and the timing; sweep.csv the timing table the sweep prints.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ import json
 import os
 import time
 
-from experiments import configs, report, runner
+from experiments import configs, report, runner, tables
 
 TRACED_RUN = ("run.method", "run.vlm")  # run fields that are per-episode inputs of the loop
 # row fields compared between the one-by-one and the side-by-side runs
@@ -159,13 +159,34 @@ def sweep(exp: configs.Experiment, fields: list[tuple[str, tuple]], out: str,
     with open(index + ".tmp", "w") as f:
         json.dump(result, f, indent=1, sort_keys=True, default=str)
     os.replace(index + ".tmp", index)
-    for r in runs:
-        line = (f"{r['folder']}: {r['variants']} points x {r['episodes'] // r['variants']} "
-                f"episodes in one program: {r['side_by_side']['loop_seconds']:.2f} s")
-        if "speedup" in r:
-            line += (f"; one after another {r['one_by_one']['loop_seconds']:.2f} s "
-                     f"({r['speedup']:.2f}x; {r['speedup_with_compile']:.2f}x with compiles); "
-                     f"results {'identical' if r['identical_results'] else 'DIFFER'}")
-        print(line)
+    timing = timing_table(runs)
+    timing.write_csv(out)
+    print("\n".join(timing_lines(timing)))
     print(f"sweep folder: {out}")
     return result
+
+
+def timing_table(runs: list[dict]) -> tables.Table:
+    """sweep.csv: per run folder (sweep.json's "runs"), its grid points, episodes per point,
+    the side-by-side program's loop seconds and, where each point also ran alone, their loop
+    seconds, the speed-ups (without and with compile time) and whether the results were
+    identical (None where the points did not run alone)."""
+    return tables.Table(
+        "sweep", ["folder", "points", "episodes per point", "side-by-side loop s",
+                  "one-by-one loop s", "speedup", "speedup with compiles", "identical results"],
+        [[r["folder"], r["variants"], r["episodes"] // r["variants"],
+          r["side_by_side"]["loop_seconds"], r.get("one_by_one", {}).get("loop_seconds"),
+          r.get("speedup"), r.get("speedup_with_compile"), r.get("identical_results")]
+         for r in runs])
+
+
+def timing_lines(table: tables.Table) -> list[str]:
+    """``timing_table`` as the lines the sweep prints, one per run folder."""
+    lines = []
+    for folder, points, episodes, side, alone, speedup, with_compile, same in table.rows:
+        line = f"{folder}: {points} points x {episodes} episodes in one program: {side:.2f} s"
+        if speedup is not None:
+            line += (f"; one after another {alone:.2f} s ({speedup:.2f}x; {with_compile:.2f}x "
+                     f"with compiles); results {'identical' if same else 'DIFFER'}")
+        lines.append(line)
+    return lines

@@ -1,18 +1,22 @@
 """`ofjax report` on hand-written run folders (no JAX, no simulation): the paper table's SR and
 its Wilson bounds against stats.proportion_ci on the rows, failure counts, sweep charts that
 cv2 reads back at their documented size, prompt-study paired differences against
-stats.paired_difference, trajectory copies, determinism, and bad DIRs as one-line errors."""
+stats.paired_difference, trajectory copies, determinism, and bad DIRs as one-line errors.
+Every table (the report's, a run's closing table, a sweep's and a prompt study's) has a CSV
+whose numbers are the table's, and every chart an SVG holding its series, points and bars."""
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
+import xml.etree.ElementTree as ET
 
 import cv2
 import numpy as np
 import pytest
 
-from experiments import cli, paper_report, plots, report, stats
+from experiments import cli, paper_report, plots, prompt_study, report, stats, sweep
 from experiments.cli import UsageError
 
 CATEGORIES = ("chair", "bed", "plant")
@@ -53,8 +57,9 @@ def write_run(path, rows, split="hm3d-like", sweep=None, pictures=2, torn=False,
         with open(os.path.join(path, "sweep.json"), "w") as f:
             json.dump(sweep, f)
     for i in range(pictures):
-        img = np.full((30, 40, 3), 40 * i, np.uint8)
-        cv2.imwrite(os.path.join(path, "trajectories", f"episode_{i:04d}.png"), img)
+        fig = plots.Figure(40, 30)
+        fig.rect((0, 0), (39, 29), (40 * i,) * 3)
+        fig.save(os.path.join(path, "trajectories", f"episode_{i:04d}.png"))
 
 
 def table_cells(md: str, first: str) -> list[str]:
@@ -265,3 +270,235 @@ def test_parser_pattern_matches_cli():
     paper_report.add_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["report", "a", "b", "--out", "r"])
     assert (args.dirs, args.out, args.trajectories) == (["a", "b"], "r", 3)
+
+
+# --- CSV beside every table, SVG beside every chart -------------------------------------------
+
+SHARE = r"(\d+) \((\d+\.\d)%\)"
+
+
+def read_csv(path) -> tuple[list[str], list[dict]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    return rows[0], [dict(zip(rows[0], r)) for r in rows[1:]]
+
+
+def md_tables_before_links(md: str) -> dict[str, list[tuple[list[str], list[list[str]]]]]:
+    """{CSV file: the Markdown tables (header, rows) since the previous CSV link}; a table under
+    a bold "**label**" line gets the label as a first "method" cell (categories.csv's column)."""
+    out, tables, label, table = {}, [], None, None
+    for line in md.splitlines():
+        if line.startswith("|"):
+            cells = [c.strip() for c in line.strip().strip("|").split("|")]
+            if table is None:
+                table = (["method"] + cells if label else cells, [])
+                tables.append(table)
+            elif not cells[0].startswith(":---"):
+                table[1].append([label] + cells if label else cells)
+            continue
+        table = None
+        if re.fullmatch(r"\*\*.+\*\*", line):
+            label = line[2:-2]
+        m = re.fullmatch(r"CSV: \[(.+\.csv)\]\(\1\)", line)
+        if m:
+            out[m.group(1)], tables, label = tables, [], None
+    return out
+
+
+def check_cell(cell: str, column: str, csv_row: dict) -> None:
+    """A Markdown cell equals its CSV columns: an interval to its shown decimals, a share's
+    count and percent, anything else as text ("-" an empty CSV cell)."""
+    if f"{column} low" in csv_row:
+        values = [csv_row[column], csv_row[f"{column} low"], csv_row[f"{column} high"]]
+        if cell == "-":
+            assert values == ["", "", ""], (column, values)
+            return
+        m = re.fullmatch(r"(-?\d+\.(\d+)) \[(-?\d+\.\d+), (-?\d+\.\d+)\]", cell)
+        assert m, (column, cell)
+        digits = len(m.group(2))
+        assert [f"{float(v):.{digits}f}" for v in values] == \
+            [m.group(1), m.group(3), m.group(4)], (column, cell, values)
+    elif f"{column} share" in csv_row:
+        m = re.fullmatch(SHARE, cell)
+        assert m, (column, cell)
+        assert csv_row[column] == m.group(1)
+        assert f"{100 * float(csv_row[f'{column} share']):.1f}" == m.group(2)
+    else:
+        assert csv_row[column] == ("" if cell == "-" else cell), (column, cell, csv_row)
+
+
+def test_every_report_table_has_a_csv_with_its_numbers(runs):
+    _, out, md = runs
+    linked = md_tables_before_links(md)
+    names = {"runs.csv", "sr_spl.csv", "detailed.csv", "paired_differences.csv",
+             "failure_modes.csv", "categories.csv", "sweep_sweep.csv", "prompts_prompts.csv",
+             "prompts_prompts_differences.csv"}
+    assert set(linked) == names and names <= set(os.listdir(out))
+    compared = 0
+    for name, tables in linked.items():
+        header, rows = read_csv(out / name)
+        md_rows = [(h, r) for h, body in tables for r in body]
+        assert len(md_rows) == len(rows), name  # each Markdown row is one CSV row, in order
+        for (md_header, cells), csv_row in zip(md_rows, rows):
+            assert [c for c in header if c in md_header] == md_header, name
+            for column, cell in zip(md_header, cells):
+                check_cell(cell, column, csv_row)
+                compared += 1
+    assert compared > 500
+    # the paired-differences table of these runs is a note in report.md, a header-only CSV
+    assert read_csv(out / "paired_differences.csv") == (
+        ["split", "difference", "metric", "paired episodes", "mean", "mean low", "mean high",
+         "wins", "losses"], [])
+    # CSV floats at full precision: the SR of hm3d is 6/10, its Wilson bound unrounded
+    _, sr = read_csv(out / "sr_spl.csv")
+    lo = stats.proportion_ci(HM3D)[1]
+    assert float(sr[0]["hm3d-like SR low"]) == lo and round(lo, 3) != lo
+
+
+def svg(path) -> ET.Element:
+    root = ET.parse(path).getroot()  # well-formed XML, or ParseError
+    assert root.tag == "{http://www.w3.org/2000/svg}svg"
+    return root
+
+
+def elements(root, tag: str, kind: str) -> list[ET.Element]:
+    return [e for e in root.iter(f"{{http://www.w3.org/2000/svg}}{tag}")
+            if e.get("class") == kind]
+
+
+def test_every_chart_has_an_svg_with_its_series(runs):
+    _, out, md = runs
+    for png in re.findall(r"\]\(([^)]+\.png)\)", md):
+        root = svg(out / (png[:-4] + ".svg"))
+        assert f"Vector: [{png[:-4]}.svg]" in md or png.startswith("traj_")
+        img = cv2.imread(str(out / png))
+        assert (int(root.get("width")), int(root.get("height"))) == (img.shape[1], img.shape[0])
+    # sweep of tau (3 values) for k = 1, 2: a series per k in each of the SR and SPL panels
+    root = svg(out / "sweep_sweep_manager.tau_merge.svg")
+    series = elements(root, "g", "series")
+    assert [g.get("data-label") for g in series] == 2 * ["openfrontier | loop.fixed=5, "
+                                                         "manager.k=1", "openfrontier | "
+                                                         "loop.fixed=5, manager.k=2"]
+    assert [len(elements(g, "circle", "point")) for g in series] == [3, 3, 3, 3]
+    # three prompt sets, one method: a bar per set in each panel
+    root = svg(out / "prompts_prompts.svg")
+    assert [len(elements(g, "rect", "bar")) for g in elements(root, "g", "series")] == [3, 3]
+    # a bar per (method, split), a segment per failure mode it has (hm3d: all five)
+    root = svg(out / "failure_modes.svg")
+    rows = paper_report.load_runs([str(out.parent)])
+    counts = paper_report.failure_counts([r for run in rows for r in run["rows"]])
+    bars = elements(root, "g", "series")
+    assert len(bars) == len(counts)
+    assert [len(elements(g, "rect", "bar")) for g in bars] == \
+        [sum(n > 0 for n in c.values()) for c in counts.values()]
+    svg(out / "traj_hm3d_episode_0000.svg")  # the run's trajectory SVG is copied beside its PNG
+    assert "(Vector: [traj_hm3d_episode_0000.svg](traj_hm3d_episode_0000.svg))" in md
+
+
+def test_chart_svg_leaves_out_nan_points_and_bars():
+    lines = plots.line_chart([dict(label="a", x=[0, 1, 2], y=[0.1, np.nan, 0.3]),
+                              dict(label="b", x=[0, 1, 2], y=[0.2, 0.4, 0.5])], "t", "x", "y")
+    root = ET.fromstring(lines.svg())
+    assert [len(elements(g, "circle", "point")) for g in elements(root, "g", "series")] == [2, 3]
+    bars = plots.bar_chart(["p", "q"], [dict(label="m", y=[np.nan, 0.5])], "t", "y")
+    assert len(elements(ET.fromstring(bars.svg()), "rect", "bar")) == 1
+
+
+def parse_closing_table(text: str) -> tuple[list[list[str]], dict[str, str]]:
+    """report.table's text: [[name, episodes, SR, SPL, SoftSPL, DTG]] and {mode: episodes}."""
+    lines = text.splitlines()
+    assert lines[0].split() == ["episodes", "SR", "SPL", "SoftSPL", "DTG"]
+    body = [ln.split() for ln in lines[1:] if not ln.startswith(("failure modes", "paper"))]
+    modes = next(ln for ln in lines if ln.startswith("failure modes: "))
+    return body, dict(m.rsplit(" ", 1) for m in modes[len("failure modes: "):].split(", "))
+
+
+def test_run_closing_tables_csv_equal_the_printed_tables(tmp_path):
+    """runner.run writes report.write_tables(out, {method: summary}) beside what it prints."""
+    parts = {"openfrontier": report.summarize(make_rows(HM3D), 1.0, 1, "cpu", 0),
+             "nearest_frontier": report.summarize(make_rows(MP3D), 1.0, 1, "cpu", 0)}
+    report.write_tables(str(tmp_path), parts)
+    _, metrics = read_csv(tmp_path / "metrics.csv")
+    _, failures = read_csv(tmp_path / "failure_modes.csv")
+    assert [r["method"] for r in failures] == list(parts)
+    for label, summary in parts.items():
+        body, modes = parse_closing_table(report.table(summary))
+        rows = [r for r in metrics if r["method"] == label]
+        assert [r["category"] for r in rows] == [b[0] for b in body] == ["all",
+                                                                          *sorted(CATEGORIES)]
+        for (name, n, sr, spl, soft_spl, dtg), r in zip(body, rows):
+            assert r["episodes"] == n
+            assert [f"{float(r[k]):.3f}" for k in ("SR", "SPL", "SoftSPL")] == [sr, spl,
+                                                                               soft_spl]
+            assert f"{float(r['DTG (m)']):.2f}" == dtg
+        # and the numbers are the summary's, unrounded
+        assert [float(rows[0][k]) for k in ("SR", "SPL", "SoftSPL", "DTG (m)")] == [
+            summary[k] for k in ("success_rate", "spl", "soft_spl", "distance_to_goal")]
+        (f,) = [r for r in failures if r["method"] == label]
+        assert {m: f[m] for m in report.FAILURE_MODES} == modes
+    assert float(metrics[0]["SR"]) == 0.6 and metrics[0]["episodes"] == "10"
+
+
+def test_sweep_timing_csv_equals_the_printed_lines(tmp_path):
+    runs = [dict(folder="all", variants=3, episodes=12, side_by_side=dict(loop_seconds=1.25),
+                 one_by_one=dict(loop_seconds=2.5, compile_seconds=9.0), speedup=2.0,
+                 speedup_with_compile=1.125, identical_results=True),
+            dict(folder="width=64", variants=2, episodes=8,
+                 side_by_side=dict(loop_seconds=0.5))]
+    table = sweep.timing_table(runs)
+    table.write_csv(str(tmp_path))
+    header, rows = read_csv(tmp_path / "sweep.csv")
+    lines = sweep.timing_lines(table)
+    pattern = (r"(\S+): (\d+) points x (\d+) episodes in one program: ([\d.]+) s"
+               r"(?:; one after another ([\d.]+) s \(([\d.]+)x; ([\d.]+)x with compiles\); "
+               r"results (identical|DIFFER))?")
+    for line, r in zip(lines, rows, strict=True):
+        m = re.fullmatch(pattern, line)
+        assert m, line
+        folder, points, episodes, side, alone, speedup, with_compile, same = m.groups()
+        assert (r["folder"], r["points"], r["episodes per point"]) == (folder, points, episodes)
+        assert f"{float(r['side-by-side loop s']):.2f}" == side
+        if alone is None:
+            assert [r[k] for k in header[4:]] == ["", "", "", ""]
+        else:
+            assert [f"{float(r[k]):.2f}" for k in header[4:7]] == [alone, speedup, with_compile]
+            assert r["identical results"] == {"identical": "true", "DIFFER": "false"}[same]
+    assert rows[0]["episodes per point"] == "4"
+
+
+def test_prompt_study_csv_equals_the_printed_table(tmp_path):
+    sets = {"paper@v1": [1, 1, 0, 1, 0, 1], "rephrased@v1": [0, 1, 0, 0, 0, 1]}
+    rows = {n: make_rows(p, vlm="openai", method="openfrontier") for n, p in sets.items()}
+    summary = {"vlm_service": {"queue": {"queries": 10, "cache_hits": 4}}}
+    study = dict(prompt_sets=list(sets),
+                 per_set={n: prompt_study.set_metrics(r, summary) for n, r in rows.items()},
+                 paired_differences={"rephrased@v1": prompt_study.paired(rows["paper@v1"],
+                                                                         rows["rephrased@v1"])})
+    prompt_study.study_table(study).write_csv(str(tmp_path))
+    _, csv_rows = read_csv(tmp_path / "prompts.csv")
+    ci = r"([-+]?\d+\.\d) \[([-+]?\d+\.\d), ([-+]?\d+\.\d)\]"
+    lines = prompt_study.format_table(study).splitlines()[1:]
+    for line, r in zip(lines, csv_rows, strict=True):
+        m = re.fullmatch(rf"(\S+) +{ci} +{ci} +(?:{ci}|-) +(?:{ci}|-) +(\d+)/(\d+)", line)
+        assert m, line
+        g = m.groups()
+        assert g[0] == r["set"] and (g[-2], g[-1]) == (r["cache hits"], r["queries"]) == \
+            ("4", "10")
+        for k, col in enumerate(("SR", "SPL", "dSR", "dSPL")):
+            shown = g[1 + 3 * k: 4 + 3 * k]
+            values = [r[col], r[f"{col} low"], r[f"{col} high"]]
+            if shown[0] is None:
+                assert values == ["", "", ""]
+            else:
+                fmt = "+.1f" if col.startswith("d") else ".1f"
+                assert [f"{100 * float(v):{fmt}}" for v in values] == list(shown), (col, line)
+    assert float(csv_rows[1]["dSR"]) == pytest.approx(-1 / 3)
+
+
+def test_table_cells_of_another_kind_are_refused(tmp_path):
+    from experiments.tables import Interval, Table
+
+    with pytest.raises(TypeError, match="Interval cell in a column of plain"):
+        Table("t", ["a"], [[Interval(0.5, 0.1, 0.9)]]).write_csv(str(tmp_path))
+    with pytest.raises(TypeError, match="str cell in a column of Interval"):
+        Table("t", ["a"], [["0.5"]], intervals=("a",)).write_csv(str(tmp_path))
