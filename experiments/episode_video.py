@@ -10,6 +10,9 @@ episode does not reproduce the row (XLA may compile a vmapped batch to other flo
 than one episode), a device batch of the run's size holding it is stepped vmapped, as the run
 stepped one, and the row is taken from it.
 
+The videos are H.264 MP4s that browsers play (``write_video``), encoded by PyAV (the
+``video`` extra); opencv-python's wheels carry no H.264 encoder.
+
 External-VLM runs (answers from a server through ``ofjax.serving``) cannot be replayed without
 asking the server again: they are refused (ValueError).
 """
@@ -224,7 +227,7 @@ def view_panel(rgb, pix, valid, keyframe: bool, height: int = VIEW_HEIGHT) -> np
 
 def compose_frame(view: np.ndarray, top: np.ndarray, caption: str) -> np.ndarray:
     """The view (BGR) left, the top-down map (BGR) right, on white, the caption under both.
-    Width and height are made even (what most MP4 decoders want). Returns (h, w, 3) uint8."""
+    Width and height are made even (H.264 in yuv420p needs them so). Returns (h, w, 3) uint8."""
     h = max(view.shape[0], top.shape[0])
     w = view.shape[1] + 8 + top.shape[1]
     h, w = h + CAPTION_HEIGHT + (h + CAPTION_HEIGHT) % 2, w + w % 2
@@ -250,7 +253,7 @@ def draw_frames(recs: list[dict], tr, result: dict) -> list[np.ndarray]:
         m = r["manager"]
         top = plots.draw_episode(house, poses[: t + 1], goal_mask, view_mask, origin,
                                  navgrid.NavGridConfig.resolution, frontiers=m["frontiers"],
-                                 cleared=m["cleared"], target=m["target"], title=title)
+                                 cleared=m["cleared"], target=m["target"], title=title).img
         key = f"keyframe ({int(np.count_nonzero(r['valid']))} marks)" if r["keyframe"] else ""
         caption = "   ".join(x for x in (f"step {t}/{len(recs) - 1}",
                                          f"goal: {result.get('goal_text', '?')}",
@@ -259,25 +262,34 @@ def draw_frames(recs: list[dict], tr, result: dict) -> list[np.ndarray]:
     return frames
 
 
-def write_video(frames: list[np.ndarray], out_path: str, fps: int = FPS) -> dict:
-    """Writes BGR ``frames`` (all one size) as an MP4 (OpenCV, fourcc "mp4v"). Where this
-    OpenCV build cannot open that writer, writes PNG frames into ``out_path`` without its
-    extension + "_frames/" instead. Returns {"path", "format": "mp4" | "png_frames", "note"}."""
+def video_encoder():
+    """PyAV, the H.264 encoder (the ``video`` extra: its wheels bundle FFmpeg with libx264,
+    which opencv-python's do not). ValueError (one line) naming the extra where it is missing."""
+    try:
+        import av
+    except ImportError:
+        raise ValueError("episode videos need PyAV for H.264: pip install 'ofjax[video]' "
+                         "(or pip install av)") from None
+    return av
+
+
+def write_video(frames: list[np.ndarray], out_path: str, fps: int = FPS) -> None:
+    """Writes BGR ``frames`` ((H, W, 3) uint8, all one size, H and W even) as an MP4 that
+    browsers play: H.264 (libx264) in yuv420p at ``fps`` frames/s, the index (moov) before the
+    frames ("faststart": playback starts before the download ends). ValueError (one line)
+    without PyAV or for an odd frame size (4:2:0 chroma halves both)."""
+    av = video_encoder()
     h, w = frames[0].shape[:2]
+    if h % 2 or w % 2:
+        raise ValueError(f"H.264 in yuv420p needs an even frame size, got {w}x{h}")
     os.makedirs(os.path.dirname(os.path.abspath(out_path)), exist_ok=True)
-    writer = cv2.VideoWriter(out_path, cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if writer.isOpened():
+    with av.open(out_path, "w", format="mp4", options={"movflags": "+faststart"}) as out:
+        stream = out.add_stream("libx264", rate=int(fps))
+        stream.width, stream.height, stream.pix_fmt = w, h, "yuv420p"
         for f in frames:
-            writer.write(f)
-        writer.release()
-        return dict(path=out_path, format="mp4", note="")
-    writer.release()
-    folder = os.path.splitext(out_path)[0] + "_frames"
-    os.makedirs(folder, exist_ok=True)
-    for t, f in enumerate(frames):
-        cv2.imwrite(os.path.join(folder, f"frame_{t:04d}.png"), f)
-    return dict(path=folder, format="png_frames",
-                note="this OpenCV build cannot write mp4v; PNG frames written instead")
+            out.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(f),
+                                                             format="bgr24")))
+        out.mux(stream.encode())  # the frames the encoder still holds
 
 
 def episode_video(run_dir: str, row: int, out_path: str, fps: int = FPS) -> dict:
@@ -288,11 +300,13 @@ def episode_video(run_dir: str, row: int, out_path: str, fps: int = FPS) -> dict
     set and target after that step, and a caption (step, goal, action, keyframe).
 
     Returns {"path", "frames", "size": (width, height) px, "steps", "matches_results",
-    "replay": "single" | "batch", "format", "note"}: ``matches_results`` says the replay ends
+    "replay": "single" | "batch"}: ``matches_results`` says the replay ends
     with the row's num_steps, success and path_length (to 1e-4 m); "batch" where the single
     episode did not and the row's vmapped device batch was replayed instead. ValueError (one
-    line) for a folder without config.json, a row not in results.jsonl or an external-VLM run.
+    line) for a folder without config.json, a row not in results.jsonl, an external-VLM run
+    or without PyAV (``write_video``).
     """
+    video_encoder()  # before the (slow) replay
     cfg, result = _load(run_dir, int(row))
     steps = int(result["num_steps"])
     recs, fin, tr = replay_single(cfg, int(row), steps)
@@ -301,11 +315,10 @@ def episode_video(run_dir: str, row: int, out_path: str, fps: int = FPS) -> dict
         recs, fin, tr = replay_batch(cfg, int(row), steps)
         replay = "batch"
     frames = draw_frames(recs, tr, result)
-    out = write_video(frames, out_path, fps)
+    write_video(frames, out_path, fps)
     h, w = frames[0].shape[:2]
-    return dict(path=out["path"], frames=len(frames), size=(w, h), steps=steps,
-                matches_results=_matches(fin, result), replay=replay, format=out["format"],
-                note=out["note"])
+    return dict(path=out_path, frames=len(frames), size=(w, h), steps=steps,
+                matches_results=_matches(fin, result), replay=replay)
 
 
 # --- the report's videos --------------------------------------------------------------------
@@ -322,7 +335,8 @@ def parse_rows(text: str) -> list[int]:
 
 
 def check_rows(runs: list[dict], rows: list[int]) -> None:
-    """ValueError (one line) unless every run holds every row of ``rows``."""
+    """ValueError (one line) unless every run holds every row of ``rows`` and PyAV is there."""
+    video_encoder()
     for run in runs:
         bad = [r for r in rows if r >= len(run["rows"])]
         if bad:
@@ -342,11 +356,10 @@ def report_videos(runs: list[dict], out_dir: str, rows: list[int]) -> list[str]:
         for r in rows:
             name = f"video_{slug(run['label'])}_episode_{r:04d}.mp4"
             v = episode_video(run["path"], r, os.path.join(out_dir, name))
-            link = os.path.relpath(v["path"], out_dir)
             res = run["rows"][r]
             check = "matches results.jsonl" if v["matches_results"] else \
                 "DOES NOT match results.jsonl"
-            md += [f"- [{run['label']} row {r}]({link}): goal {res.get('goal_text', '?')}, "
+            md += [f"- [{run['label']} row {r}]({name}): goal {res.get('goal_text', '?')}, "
                    f"success {res['success']}, {v['steps']} steps, {v['frames']} frames "
-                   f"({check}){'; ' + v['note'] if v['note'] else ''}"]
+                   f"({check})"]
     return md + [""]

@@ -3,8 +3,8 @@
 * `ofjax run`: the compiled episode loop runs exactly twice in this file (two identical tiny
   runs into two folders, module-scoped fixture): exit status, results.jsonl rows (exact types,
   ranges, habitat metric formulas), summary.json against the rows, config.json, the trajectory
-  picture, the progress bar and the closing table, and byte-identical results.jsonl for the
-  same seed and config.
+  picture and its SVG, the progress bar and the closing table with its CSVs, and byte-identical
+  results.jsonl for the same seed and config.
 * Bad input (unknown category, bad resolution, bad --vlm, unknown flag, negative --episodes, a
   pose without yaw): non-zero exit, one `error:` line naming the bad value, no traceback, no
   output folder (they fail before any compilation).
@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import collections
+import csv
 import dataclasses
 import gzip
 import json
@@ -25,6 +26,7 @@ import re
 import shutil
 import subprocess
 import sys
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import cv2
@@ -473,6 +475,32 @@ def test_trajectory_picture(run_out):
     assert img is not None and img.ndim == 3 and min(img.shape[:2]) >= 64
     assert img.std() > 5.0
     assert len(np.unique(img.reshape(-1, 3), axis=0)) > 8, "a near-blank picture"
+
+
+def test_closing_table_csv_and_trajectory_svg(run_out):
+    """metrics.csv and failure_modes.csv hold the printed closing table's numbers; the
+    trajectory picture has its SVG beside it, with the path drawn."""
+    d, lines = run_out.dirs["a"], run_out.results["a"].stdout.splitlines()
+    with open(d / "metrics.csv", newline="") as f:
+        metrics = list(csv.DictReader(f))
+    header = next(k for k, ln in enumerate(lines) if "SoftSPL" in ln)
+    assert {r["method"] for r in metrics} == {lines[header - 1]}  # the label above the table
+    assert [r["category"] for r in metrics] == ["all"] + sorted(
+        {r["object_category"] for r in run_out.rows})
+    for r in metrics:
+        shown = next(ln.split() for ln in lines[header:] if ln.split()[:1] == [r["category"]])
+        assert shown[1:] == [r["episodes"]] + [f"{float(r[k]):.3f}" for k in
+                                               ("SR", "SPL", "SoftSPL")] + [
+            f"{float(r['DTG (m)']):.2f}"]
+    assert float(metrics[0]["SR"]) == run_out.summary["success_rate"]
+    with open(d / "failure_modes.csv", newline="") as f:
+        (modes,) = list(csv.DictReader(f))
+    assert {m: int(modes[m]) for m in FAILURE_MODES} == run_out.summary["failure_modes"]
+    (svg,) = (d / "trajectories").glob("*.svg")
+    assert (d / "trajectories" / (svg.stem + ".png")).is_file()
+    root = ET.parse(svg).getroot()
+    assert [e.get("class") for e in root.iter("{http://www.w3.org/2000/svg}polyline")].count(
+        "path") == 1
 
 
 def test_progress_bar_and_closing_table(run_out):

@@ -1,16 +1,20 @@
-"""Episode videos (experiments/episode_video.py) of a tiny run folder: the MP4 reads back with
-its frame count and size, the replay reproduces the results.jsonl row, the camera moves, and
-``ofjax report --videos`` writes and links the video; a bad row is a one-line error."""
+"""Episode videos (experiments/episode_video.py) of a tiny run folder: the MP4 is H.264 in
+yuv420p with its index first (what browsers play) and reads back with its frame count and
+size, the replay reproduces the results.jsonl row, the camera moves, and ``ofjax report
+--videos`` writes and links the video; a bad row or a missing PyAV is a one-line error."""
 from __future__ import annotations
 
 import json
 import os
+import struct
+import sys
 
+import av
 import cv2
 import numpy as np
 import pytest
 
-from experiments import cli, episode_video
+from experiments import cli, episode_video, report
 from experiments.runner import RunConfig, run
 
 
@@ -42,8 +46,65 @@ def read_frames(path: str) -> list[np.ndarray]:
     return frames
 
 
+def top_level_boxes(path: str) -> list[str]:
+    """The MP4's top-level box types in file order (ISO/IEC 14496-12: 32-bit size, type)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    boxes, at = [], 0
+    while at + 8 <= len(data):
+        size, kind = struct.unpack(">I4s", data[at:at + 8])
+        if size == 1:  # 64-bit size after the type
+            size = struct.unpack(">Q", data[at + 8:at + 16])[0]
+        boxes.append(kind.decode())
+        at += size if size else len(data)
+    return boxes
+
+
+def stream_info(path: str) -> dict:
+    """Codec, pixel format, size and the decoded frames (RGB) of the MP4's video stream."""
+    with av.open(path) as c:
+        s = c.streams.video[0]
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(s)]
+        return dict(codec=s.codec_context.name, pix_fmt=s.codec_context.pix_fmt,
+                    size=(s.codec_context.width, s.codec_context.height), frames=frames)
+
+
+def test_write_video_is_h264_a_browser_plays(tmp_path):
+    """Synthetic frames (no episode): H.264, yuv420p, moov before mdat, every frame back."""
+    frames = []
+    for t in range(9):  # a grey ramp with a moving dark square, BGR
+        f = np.tile(np.linspace(60, 220, 64, dtype=np.uint8)[None, :, None], (48, 1, 3))
+        f[10:26, 4 * t:4 * t + 16] = (20, 40, 200)
+        frames.append(f)
+    path = str(tmp_path / "v.mp4")
+    episode_video.write_video(frames, path, fps=6)
+    info = stream_info(path)
+    assert (info["codec"], info["pix_fmt"], info["size"]) == ("h264", "yuv420p", (64, 48))
+    assert len(info["frames"]) == len(frames)
+    for got, want in zip(info["frames"], frames):
+        assert np.abs(got.astype(int) - want[..., ::-1].astype(int)).mean() < 4.0
+    boxes = top_level_boxes(path)
+    assert boxes.index("moov") < boxes.index("mdat"), boxes  # faststart
+    with pytest.raises(ValueError, match="even frame size, got 63x48"):
+        episode_video.write_video([f[:, :63] for f in frames], str(tmp_path / "odd.mp4"))
+
+
+def test_missing_pyav_is_a_one_line_error(tmp_path, capsys, monkeypatch):
+    run = tmp_path / "run"
+    run.mkdir()
+    report.append_jsonl(str(run / "results.jsonl"), [dict(
+        episode_id="0", scene_id="s", object_category="chair", success=1, spl=0.5,
+        soft_spl=0.5, distance_to_goal=0.0, failure_mode="success", vlm="oracle")])
+    monkeypatch.setitem(sys.modules, "av", None)  # `import av` raises ImportError
+    out = tmp_path / "report"
+    assert cli.main(["report", str(run), "--out", str(out), "--videos", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("ofjax: error: episode videos need PyAV") and "\n" not in err
+    assert "pip install 'ofjax[video]'" in err
+    assert not out.exists()  # refused before report.md is written
+
+
 def test_video_reads_back(video, run_dir):
-    assert video["format"] == "mp4", video["note"]
     assert os.path.isfile(video["path"])
     with open(os.path.join(run_dir, "results.jsonl")) as f:
         row = [json.loads(line) for line in f][1]
@@ -53,6 +114,9 @@ def test_video_reads_back(video, run_dir):
     assert len(frames) == video["frames"]
     w, h = video["size"]
     assert all(f.shape == (h, w, 3) for f in frames)
+    info = stream_info(video["path"])
+    assert (info["codec"], info["pix_fmt"], info["size"]) == ("h264", "yuv420p", (w, h))
+    assert len(info["frames"]) == video["frames"] and w % 2 == h % 2 == 0
 
 
 def test_replay_matches_results(video):
