@@ -1,6 +1,7 @@
 """`ofjax prompts`: one run per prompt set on the same episodes, intervals, paired differences,
 the shared answer cache, and bad input refused in one line."""
 import json
+import sqlite3
 
 import pytest
 
@@ -82,7 +83,7 @@ def test_cache_key_is_the_request():
 def test_shared_queries_are_asked_once(tmp_path, capsys):
     """paper and paper_history (no history images) send identical requests: the second set is
     answered from the cache. A rerun of the study against the first study's cache asks the
-    server nothing."""
+    server nothing but the check before each run."""
     with ChatServer() as server:
         real = TINY + ["--set", "run.vlm=openai", "--set", f"run.vlm_url={server.url}",
                        "--set", "run.vlm_model=sim-vlm"]
@@ -92,7 +93,9 @@ def test_shared_queries_are_asked_once(tmp_path, capsys):
         cache = tmp_path / "a" / "vlm_cache"
         assert cli.main(["prompts", "hm3d-like", *sets, "--out", str(tmp_path / "b"),
                       "--set", f"run.vlm_cache={cache}"] + real) == 0
-        assert len(server.log) == calls  # the rerun asked the server nothing
+        # the rerun asked the server nothing but each run's server check (its first request)
+        check = server.log[0][1]
+        assert [digest for _, digest, _ in server.log[calls:]] == [check, check]
     capsys.readouterr()
     a, b = _study(tmp_path / "a"), _study(tmp_path / "b")
     assert a["vlm_cache"] == b["vlm_cache"] == str(cache)
@@ -103,7 +106,9 @@ def test_shared_queries_are_asked_once(tmp_path, capsys):
     for s in b["per_set"].values():
         assert s["cache_hits"] == s["queries"] > 0 and s["calls"] == 0
     assert _rows(tmp_path / "a" / "paper") == _rows(tmp_path / "b" / "paper")
-    assert 0 < len(list(cache.rglob("*.json"))) <= first["queries"]
+    with sqlite3.connect(cache / "answers.sqlite3") as db:  # one store, an answer per request
+        stored = db.execute("SELECT COUNT(*) FROM answers").fetchone()[0]
+    assert 0 < stored <= first["queries"] and not list(cache.rglob("*.json"))
     assert a["per_set"]["paper_history"]["spl"] == a["per_set"]["paper"]["spl"]
 
 
