@@ -327,24 +327,27 @@ class Batches:
         return ({f: getattr(model, f) for f in HOUSE_FIELDS},
                 tr.replace(mesh=None), s, params.manager, jnp.asarray(at)) + new
 
-    def compile_admit(self, model, tr, s, params):
+    def compile_admit(self, model, tr, s, params, ahead: bool = False):
         """``admit``'s program for inputs shaped like ``inputs_of``'s, compiled once (a run
-        compiles it beside the chunk program; otherwise ``admit``'s first call does)."""
+        compiles it beside the chunk program; otherwise ``admit``'s first call does).
+        ``ahead``: see ``program_cache.compile``."""
         if self._admit is None:
             args = self._admit_args(model, tr, s, params, slots=[self.slots], eps=[0])
             static = ("admit", self.lcfg, jax.tree.flatten(self.axes, is_leaf=lambda x: x is None))
             self._admit = program_cache.compile(
                 functools.partial(_admit, self._world, self.lcfg), args, args[:4], static,
-                enabled=None if self._put is None else False)
+                enabled=None if self._put is None else False, ahead=ahead)
         return self._admit
 
-    def compile(self, model, tr, s, params):
+    def compile(self, model, tr, s, params, ahead: bool = False):
         """(chunk program, its memory plan per device) for inputs shaped like ``inputs``'.
         On one device its trace comes from ``program_cache`` (the chunk returns (state, poses);
-        the key holds the loop config and the model's axes, what the program closes over)."""
+        the key holds the loop config and the model's axes, what the program closes over).
+        ``ahead``: see ``program_cache.compile``."""
         if self._put is None:
             static = (self.lcfg, jax.tree.flatten(self.axes, is_leaf=lambda x: x is None))
-            program = program_cache.compile(self._chunk, (model, tr, s, params), (s, 0), static)
+            program = program_cache.compile(self._chunk, (model, tr, s, params), (s, 0), static,
+                                            ahead=ahead)
             return program, program_memory(program, self.slots)
         program = self._chunk.lower(model, tr, s, params).compile()
         memory = program_memory(program, self.slots // len(self.devices))

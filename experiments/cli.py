@@ -205,8 +205,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="share of goals with a relation: 'plant in the bathroom', 'chair near "
                           "a tv monitor', 'the red sofa' (success counts only those instances)")
     run.add_argument("--batch", type=_positive, default=None,
-                     help="episodes in the device batch at once (default: all, at most 1024); "
-                     "more stream through its slots")
+                     help="episodes in the device batch at once (default: all, at most 1024; "
+                          "on a CPU 2, where a slot costs time); more stream through its slots")
     run.add_argument("--plots", type=int, default=4, help="trajectory pictures to write")
     run.add_argument("--no-progress", action="store_true")
     run.add_argument("--scene", default="",
@@ -499,6 +499,9 @@ def main(argv=None) -> int:
     import jax
     jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
     jax.config.update("jax_compilation_cache_max_size", COMPILE_CACHE_BYTES)
+    # every program, not only those that took a second to compile: a run's dozens of small
+    # ones (episode generation, reset, hand-over) otherwise compile again in every process
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     import_mjx_quietly()
     handlers = {"run": _cmd_run, "sweep": _cmd_sweep, "world": _cmd_world, "bench": _cmd_bench,
                 "pointnav": pointnav_cli.handle, "frontiernet": frontiernet_cli.handle,

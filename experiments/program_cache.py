@@ -22,12 +22,14 @@ directly instead, with a warning.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import functools
 import hashlib
 import importlib.metadata
 import os
 import tempfile
+import threading
 import warnings
 from typing import Any
 
@@ -179,8 +181,25 @@ class Program:
         return self.compiled.memory_analysis()
 
 
+# XLA's GPU compiler emits a program's kernels as one LLVM module and compiles it on one thread
+# unless told otherwise; split, the episode loop's kernels compile on all the host's cores. The
+# kernels themselves are the same.
+GPU_COMPILE_OPTIONS = {"xla_gpu_enable_llvm_module_compilation_parallelism": True}
+
+
+def compile_lowered(lowered: jax.stages.Lowered) -> jax.stages.Compiled:
+    """``lowered.compile()``, on a GPU with ``GPU_COMPILE_OPTIONS`` where this XLA knows them."""
+    if jax.default_backend() == "gpu":
+        try:
+            return lowered.compile(compiler_options=GPU_COMPILE_OPTIONS)
+        except jax.errors.JaxRuntimeError as e:
+            if "No such compile option" not in str(e):
+                raise
+    return lowered.compile()
+
+
 def compile(fn, args: tuple, out_like, static_key, enabled: bool | None = None,
-            directory: str | None = None) -> Program:
+            directory: str | None = None, ahead: bool = False) -> Program:
     """``fn`` (jitted or not) compiled for ``args``, its trace read from or written to the cache.
 
     Args:
@@ -190,6 +209,9 @@ def compile(fn, args: tuple, out_like, static_key, enabled: bool | None = None,
       static_key: what ``fn`` closes over that changes its trace (its configs, say): any
         value ``stable_text`` prints the same in every process.
       enabled: None reads ``OFJAX_PROGRAM_CACHE``; False compiles directly.
+      ahead: compiled ahead of its use (in another thread, while the inputs are being made):
+        the next compile of the same entry in this process returns this program, waiting for
+        it if need be, instead of compiling or reading it again.
     Returns:
       A Program: called on inputs of the same tree, shapes and dtypes, it returns the output
       pytree.
@@ -204,7 +226,7 @@ def compile(fn, args: tuple, out_like, static_key, enabled: bool | None = None,
         return jax.tree.leaves(out)
 
     def program(lowered) -> Program:
-        return Program(lowered.compile(), in_tree, out_tree)
+        return Program(compile_lowered(lowered), in_tree, out_tree)
 
     if not (enabled_by_env() if enabled is None else enabled):
         return program(jax.jit(flat_fn).lower(*flat))
@@ -214,6 +236,35 @@ def compile(fn, args: tuple, out_like, static_key, enabled: bool | None = None,
         warnings.warn(f"compiling without the program cache: {e}")
         return program(jax.jit(flat_fn).lower(*flat))
     path = os.path.join(directory or cache_dir(), name + ".jaxexport")
+    if ahead:
+        made = concurrent.futures.Future()
+        with _AHEAD_LOCK:
+            _AHEAD[path] = made
+        try:
+            prog = _compile_cached(flat, flat_fn, path, program)
+        except BaseException as e:
+            made.set_exception(e)
+            raise
+        made.set_result(prog)
+        return prog
+    with _AHEAD_LOCK:
+        made = _AHEAD.pop(path, None)
+    if made is not None:
+        try:
+            return made.result()  # waits while the thread still compiles it
+        except Exception:  # noqa: BLE001 - its compile failed: compiled here instead
+            pass
+    return _compile_cached(flat, flat_fn, path, program)
+
+
+# Programs compiled ahead (``ahead=True``, in a thread: ``runner.compile_ahead``), by entry path,
+# each until the first compile of the same entry takes it.
+_AHEAD: dict[str, concurrent.futures.Future] = {}
+_AHEAD_LOCK = threading.Lock()
+
+
+def _compile_cached(flat, flat_fn, path: str, program) -> Program:
+    """``program`` of the trace in ``path``, or of a new trace written there."""
     exported = _read(path)
     if exported is None:
         try:

@@ -11,14 +11,16 @@ import json
 import os
 import shutil
 import subprocess
+import threading
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments import distributed, loop, methods, plots, report, vlm_loop
+from experiments import distributed, loop, methods, plots, program_cache, report, vlm_loop
 from experiments.batches import Batches, episode_devices, sim_batch, sim_stream
 from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
@@ -35,11 +37,15 @@ from policies.pointnav_convert import load_params
 from sims import episode_cache
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid
-from sims.house import CATEGORIES
+from sims.house import CATEGORIES, House, empty_house
 from sims.splits import load_split
 from sims.render import Camera
 
 MAX_BATCH = 1024
+# A CPU's step costs about in proportion to its slots, so a wide batch only pays for the slots
+# that wait on the longest episodes; the default CPU job's loop took 3.1 s through 2 slots and
+# 18.0 s through 16, the same rows (BENCHMARKS.md). Streamed runs on a CPU default to this.
+CPU_STREAM_SLOTS = 2
 FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.vlm_loop)
 HF_MODULES = ("torch", "transformers", "PIL")  # what --vlm hf loads (pyproject's hf extra)
@@ -423,8 +429,14 @@ def make_queue(cfg: RunConfig, backend, cache) -> VLMQueue:
 
 
 def batch_size(cfg: RunConfig, n: int) -> int:
-    """Episodes per device batch of a run of ``n`` episodes (all VLM kinds together)."""
-    return min(cfg.batch or MAX_BATCH, n)
+    """Episodes per device batch of a run of ``n`` episodes (all VLM kinds together): --batch,
+    else all (at most MAX_BATCH), or on a CPU, where episodes stream through the slots,
+    CPU_STREAM_SLOTS."""
+    if cfg.batch:
+        return min(cfg.batch, n)
+    if cfg.refill and not cfg.external and jax.default_backend() == "cpu":
+        return min(CPU_STREAM_SLOTS, n)
+    return min(MAX_BATCH, n)
 
 
 def network_weights(cfg: RunConfig) -> tuple:
@@ -751,6 +763,55 @@ def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
     return RunInputs(truth, start, keys, manager, meta, variants, excluded)
 
 
+def standin_inputs(cfg: RunConfig) -> RunInputs:
+    """Inputs of one episode per variant with the shapes and dtypes ``prepare(cfg)``'s have
+    (an empty house of the split's capacities on its navigation grid), made without generating
+    any: what a program needs to compile before the episodes exist."""
+    layout = load_split(cfg.split).layout
+    house = House(**{k: v[None] for k, v in empty_house(layout.spec).items()})
+    truth = EpisodeTruth(
+        house=house, goal_field=np.zeros((1, *layout.nav.shape), np.float32),
+        grid_origin=house.bounds[:, :2], goal=np.zeros(1, np.int32),
+        goal_mask=np.zeros((1, layout.spec.max_objects), bool), goal_room=np.full(1, -1, np.int32),
+        vlm_kind=np.zeros(1, np.int32))
+    meta = [dict(point={})]
+    truth, start, meta, manager = with_variants(truth, np.zeros((1, 3), np.float32), meta,
+                                                cfg.variants(), cfg.manager_params())
+    keys = np.zeros((len(meta), 2), np.uint32)
+    return RunInputs(truth, start, keys, manager, meta, cfg.variants(), 0)
+
+
+def compile_ahead(cfg: RunConfig) -> threading.Thread | None:
+    """Starts compiling the run's episode loop (its chunk and, streaming, its admission
+    program) in a thread, from ``standin_inputs``, so that the compile overlaps generating the
+    episodes: the run's own compile then takes the programs (``program_cache``'s ``ahead``).
+    Returns the thread, or None where the run compiles another way (a mesh scene, an external
+    VLM, several devices or processes, the program cache off). A failure here only warns: the
+    run then compiles as it would have."""
+    if (cfg.scene or cfg.external or not program_cache.enabled_by_env()
+            or distributed.process()[1] > 1 or len(episode_devices()) > 1):
+        return None
+
+    def work():
+        try:
+            inp = standin_inputs(cfg)
+            batches = Batches(inp.truth, inp.start, inp.keys, inp.manager,
+                              cfg.loop_config(inp.truth.goal_field.shape[-2:]),
+                              batch_size(cfg, cfg.episodes * len(inp.variants)),
+                              network_weights(cfg))
+            model, tr, s, params = batches.inputs_of(np.arange(1))
+            batches.compile(model, tr, s, params, ahead=True)
+            if cfg.refill:
+                batches.compile_admit(model, tr, s, params, ahead=True)
+        except Exception as e:  # noqa: BLE001 - the run's own compile reports real errors
+            warnings.warn(f"compiling the episode loop ahead failed ({type(e).__name__}: {e}); "
+                          f"it compiles after the episodes instead")
+
+    thread = threading.Thread(target=work, name="ofjax-compile-ahead", daemon=True)
+    thread.start()
+    return thread
+
+
 def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     """Evaluates ``cfg.episodes`` episodes (under each of ``cfg.vlm``) and writes the run
     folder: each episode's trajectory picture and then its results.jsonl row as it ends,
@@ -769,8 +830,12 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
         raise ValueError("a multi-process run asks the simulated VLMs inside the loop only")
     check_out(cfg.out, resume)
     vlm = external_vlm(cfg) if cfg.external else None  # before the run folder is written
+    ahead = compile_ahead(cfg)
     inp = prepare(cfg, inputs)
     prepared_s = time.perf_counter() - t_start
+    if ahead is not None:  # what the compile took beyond the episodes counts as compiling
+        ahead.join()
+    ahead_s = time.perf_counter() - t_start - prepared_s
     truth, start, keys, manager, meta = inp.truth, inp.start, inp.keys, inp.manager, inp.meta
     variants, excluded = inp.variants, inp.excluded
     lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
@@ -867,14 +932,15 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     summary["resumed_episodes"] = done
     summary["environment"] = env
     summary["loop_seconds"] = loop_s
-    summary["compile_seconds"] = compile_s
+    summary["compile_seconds"] = compile_s + ahead_s  # the run's wait for its programs
+    summary["compiled_ahead"] = ahead is not None
     # where the wall time went: episodes generated or read and stacked, the batches' own set-up
     # (inputs to the device, compile-cache reads, small programs), compilation, the loop, and
     # the rest (results file in order, summary)
     summary["phase_seconds"] = dict(
-        episodes=prepared_s, compile=compile_s, loop=loop_s,
+        episodes=prepared_s, compile=compile_s + ahead_s, loop=loop_s,
         batch_setup=batches_s - compile_s - loop_s,
-        finish=wall - prepared_s - batches_s)
+        finish=wall - prepared_s - ahead_s - batches_s)
     summary["program_memory"] = memory
     if queue is not None:
         summary["vlm_service"] = dict(
