@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import threading
 import time
 import warnings
@@ -831,9 +832,15 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     check_out(cfg.out, resume)
     vlm = external_vlm(cfg) if cfg.external else None  # before the run folder is written
     ahead = compile_ahead(cfg)
+    if cfg.progress:  # the bar starts with the loop; until then this says what the wait is
+        print(f"{cfg.episodes} episodes: generating or reading them"
+              + (", compiling the episode loop beside" if ahead is not None else ""),
+              file=sys.stderr, flush=True)
     inp = prepare(cfg, inputs)
     prepared_s = time.perf_counter() - t_start
     if ahead is not None:  # what the compile took beyond the episodes counts as compiling
+        if ahead.is_alive() and cfg.progress:
+            print("compiling the episode loop…", file=sys.stderr, flush=True)
         ahead.join()
     ahead_s = time.perf_counter() - t_start - prepared_s
     truth, start, keys, manager, meta = inp.truth, inp.start, inp.keys, inp.manager, inp.meta

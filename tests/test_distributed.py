@@ -40,7 +40,7 @@ TIMEOUT_S = 900
 ERROR_LINE = re.compile(r"^ofjax: error: \S")
 # fields of summary.json that are timings (or the machine), free to differ between the runs
 TIMING = {"wall_seconds", "agent_steps_per_second", "loop_seconds", "compile_seconds",
-          "batches", "environment", "program_memory"}
+          "phase_seconds", "compiled_ahead", "batches", "environment", "program_memory"}
 EPISODES, FIRST_BATCH = 7, 3
 POLL_S = 0.05
 
@@ -175,7 +175,8 @@ def _same_run(base: Path, out: Path, resumed: bool = False) -> None:
     over)."""
     assert (out / "results.jsonl").read_bytes() == (base / "ref" / "results.jsonl").read_bytes()
     assert sorted(p.name for p in out.iterdir()) == [
-        "config.json", "results.jsonl", "summary.json", "trajectories"]  # no part files left
+        "config.json", "failure_modes.csv", "metrics.csv", "results.jsonl", "summary.json",
+        "trajectories"]  # no part files left
     assert (out / "config.json").read_text() == (base / "ref" / "config.json").read_text(
         ).replace(str(base / "ref"), str(out)).replace('"processes": 1', '"processes": 2')
     one, two = _summary(base / "ref"), _summary(out)

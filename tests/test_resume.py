@@ -129,7 +129,7 @@ def test_a_start_that_fails_before_its_first_row_leaves_nothing_in_the_way(
     """Ctrl-C while the episode loop compiles: the run folder holds no config.json after it, so
     the same command then runs (into a folder it made: gone; into the user's: left as it was).
     In this process, with the progress bar on: it says when it is compiling."""
-    from experiments import batches, cli
+    from experiments import batches, cli, runner
 
     def interrupted(*_):
         raise KeyboardInterrupt
@@ -140,6 +140,7 @@ def test_a_start_that_fails_before_its_first_row_leaves_nothing_in_the_way(
     (mine / "notes.txt").write_text("the user's")
     with monkeypatch.context() as m:
         m.setattr(batches.Batches, "compile", interrupted)
+        m.setattr(runner, "compile_ahead", lambda cfg: None)  # the run's own compile is hit
         for out in (new, mine):
             assert cli.main(flags + ["--out", str(out)]) == 130
     assert "compiling the episode loop" in capsys.readouterr().err
