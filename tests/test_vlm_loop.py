@@ -33,7 +33,8 @@ def test_lockstep_runs_agree_and_replay_from_the_cache(tmp_path, capsys):
         fresh = len(server.log) - calls
         assert cli.main(args + ["--out", str(tmp_path / "c"),
                                 "--vlm-cache", str(tmp_path / "cache")]) == 0
-        assert len(server.log) == calls + fresh  # the third run asked the server nothing
+        # the third run asked the server nothing but its check (each run's first request)
+        assert {d for _, d, _ in server.log[calls + fresh:]} == {server.log[0][1]}
     a, b, c = (_rows(tmp_path / x) for x in "abc")
     assert a == b == c  # same episodes, same answers: the same results, bit for bit
     assert all(r["prompt_set"] == "paper@v1" and r["vlm_model"] == "sim-vlm" for r in a)

@@ -1,14 +1,17 @@
 #!/usr/bin/env bash
-# Time to the first result on the device machine: the 2,000-episode hm3d-like evaluation
+# Time to the first result: the 2,000-episode hm3d-like evaluation
 # (`ofjax run --episodes benchmark`) from fresh caches (cold) and again from the caches it
 # filled (warm), with summary.json's phase_seconds; the warm run also under cProfile (the top
 # of its cumulative table). BASELINE=DIR (an export of another commit's packages) runs the same
 # two runs with that tree first, in the same call, and the results files are compared.
-# Repo root, mujoco wheels in .whl/ (LOCAL=1: already installed); results in $OUT.
+# Run from the repo root. On the device machine the mujoco wheels in .whl/ are installed first
+# (LOCAL=1: already installed, PYTHON the interpreter that has them, an absolute path, e.g. $PWD/.venv/bin/python with
+# JAX_PLATFORMS=cpu RUN_ARGS=--no-progress for the default CPU job); results in $OUT.
 # RUN_ARGS overrides the run's flags (default: semantic VLM, one batch of 2,000 slots).
 # JAX_LOG_COMPILES=1 puts each program's compile time in the runs' logs ($OUT/LABEL-PASS.log).
 set -o pipefail
-[ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
+py=${PYTHON:-python3}
+[ -n "$LOCAL" ] || $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
   --upgrade --target /tmp/site .whl/*.whl || exit 1
 export PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/first_result}; mkdir -p "$out"
@@ -24,12 +27,12 @@ both() {  # $1: tree, $2: label
     local prof=()  # PROFILE_COLD=1: the cold pass under cProfile too (slower, for attribution)
     [ "$pass" = cold ] && [ -n "$PROFILE_COLD" ] && prof=(-m cProfile -o "$out/$label-cold.prof")
     (cd "$tree" && XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD \
-      python3 "${prof[@]}" -m experiments.cli run $args --out "/tmp/run-$label-$pass" \
+      $py "${prof[@]}" -m experiments.cli run $args --out "/tmp/run-$label-$pass" \
       > "$out/$label-$pass.log" 2>&1)
     echo "$label $pass: process $(python3 -c "import time;print(round(time.time()-$t0,1))") s"
     phases "/tmp/run-$label-$pass"
   done
-  (cd "$tree" && XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD python3 -m cProfile -o \
+  (cd "$tree" && XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD $py -m cProfile -o \
     "$out/$label-warm.prof" -m experiments.cli run $args --out "/tmp/run-$label-prof" \
     > /dev/null 2>&1)
   for p in "$out/$label"-*.prof; do
@@ -38,8 +41,8 @@ both() {  # $1: tree, $2: label
   done
 }
 {
-  date -u; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
-  python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
+  date -u; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || nproc
+  $py -c "import jax; print('jax', jax.__version__, jax.devices())"
   [ -n "$BASELINE" ] && both "$BASELINE" base
   both "$PWD" new
   if [ -n "$BASELINE" ]; then
