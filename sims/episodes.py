@@ -158,30 +158,49 @@ def _house_grids(houses: House, cfg: navgrid.NavGridConfig):
     return jax.vmap(one)(jax.tree.map(jnp.asarray, houses))
 
 
-@functools.partial(jax.jit, static_argnums=3)
+@functools.partial(jax.jit, static_argnums=2)
+def _geodesic_fields(nav, sources, res):
+    """(N, Hg, Wg) float32 geodesic distance to each grid's sources (``navgrid.geodesic``).
+
+    nav, sources: (N, Hg, Wg) bool. The goal fields and the start-to-instance distances both go
+    through this one program: its relaxation loop is most of episode generation's compile."""
+    return jax.vmap(lambda n, src: navgrid.geodesic(n, src, res))(nav, sources)
+
+
+@jax.jit
+def _goal_sources(vp, goal_mask):
+    """(N, Hg, Wg) the view points of each episode's goal instances; vp (N, O, Hg, Wg),
+    goal_mask (N, O) bool."""
+    return jnp.any(vp & goal_mask[:, :, None, None], axis=1)
+
+
 def _episode_fields(nav, vp, goal_mask, res):
-    """(N, Hg, Wg) DistanceToGoal field of each episode: to the view points of its goal instances.
-
-    nav: (N, Hg, Wg); vp: (N, O, Hg, Wg); goal_mask: (N, O) bool.
-    """
-    def one(nav, vp, mask):
-        return goal_field(nav, jnp.any(vp & mask[:, None, None], axis=0), res)
-
-    return jax.vmap(one)(nav, vp, goal_mask)
+    """(N, Hg, Wg) DistanceToGoal field of each episode: to the view points of its goal instances
+    (``goal_field``). nav: (N, Hg, Wg); vp: (N, O, Hg, Wg); goal_mask: (N, O) bool."""
+    return _geodesic_fields(nav, _goal_sources(vp, goal_mask), res)
 
 
-@functools.partial(jax.jit, static_argnums=3)
+@jax.jit
+def _start_sources(nav, start_cell):
+    """(N, Hg, Wg) bool each grid's start cell alone; start_cell (N, 2) int32 [i, j]."""
+    rows = jnp.arange(nav.shape[1])[None, :, None] == start_cell[:, 0, None, None]
+    cols = jnp.arange(nav.shape[2])[None, None, :] == start_cell[:, 1, None, None]
+    return rows & cols
+
+
+@jax.jit
+def _nearest_view_point(vp, d):
+    """(N, O) the least of the distances d (N, Hg, Wg) over each object's view points vp
+    (N, O, Hg, Wg); inf for an object without one."""
+    return jnp.min(jnp.where(vp, d[:, None], jnp.inf), axis=(2, 3))
+
+
 def _instance_distances(nav, vp, start_cell, res):
     """(N, O) geodesic distance from each start cell to each object's nearest view point.
 
     nav: (N, Hg, Wg); vp: (N, O, Hg, Wg); start_cell: (N, 2) int32 [i, j].
     """
-    def one(nav, vp, ij):
-        src = jnp.zeros(nav.shape, bool).at[ij[0], ij[1]].set(True)
-        d = navgrid.geodesic(nav, src, res)
-        return jnp.min(jnp.where(vp, d, jnp.inf), axis=(1, 2))
-
-    return jax.vmap(one)(nav, vp, start_cell)
+    return _nearest_view_point(vp, _geodesic_fields(nav, _start_sources(nav, start_cell), res))
 
 
 def _chunked(fn, args, size):
