@@ -31,6 +31,7 @@ from ofjax import frontiernet_convert, learned_frontiers
 from ofjax.manager import ManagerParams, default_params
 from ofjax.prompts import available_prompt_sets, load_prompt_set
 from ofjax.serving.cache import AnswerCache
+from ofjax.serving.query import ServiceUnusable
 from ofjax.serving.queue import QueueConfig, VLMQueue
 from policies import mapping_planner as planner
 from policies import pointnav_controller
@@ -416,7 +417,10 @@ def external_vlm(cfg: RunConfig) -> tuple:
             print(f"VLM server {cfg.vlm_url}: {change}")
     else:
         from ofjax.serving.hf_backend import HFBackend
-        backend = HFBackend(cfg.vlm_model, max_batch=cfg.vlm_concurrency)
+        try:
+            backend = HFBackend(cfg.vlm_model, max_batch=cfg.vlm_concurrency)
+        except OSError as e:  # no such folder, not a saved model: the user's path
+            raise ServiceUnusable(f"--vlm hf --vlm-model: {e}") from None
     cache = (AnswerCache(os.path.expanduser(cfg.vlm_cache), int(cfg.vlm_cache_gb * 2 ** 30))
              if cfg.vlm_cache else None)
     return backend, cache

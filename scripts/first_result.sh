@@ -8,7 +8,9 @@
 # (LOCAL=1: already installed, PYTHON the interpreter that has them, an absolute path, e.g. $PWD/.venv/bin/python with
 # JAX_PLATFORMS=cpu RUN_ARGS=--no-progress for the default CPU job); results in $OUT.
 # RUN_ARGS overrides the run's flags (default: semantic VLM, one batch of 2,000 slots).
-# JAX_LOG_COMPILES=1 puts each program's compile time in the runs' logs ($OUT/LABEL-PASS.log).
+# JAX_LOG_COMPILES=1 puts each program's compile time in the runs' logs ($OUT/LABEL-PASS.log);
+# NEW_XLA_FLAGS replaces XLA_FLAGS for this tree's runs only (BASELINE=$PWD compares flags);
+# NO_PROFILE=1 skips the profiled warm runs.
 set -o pipefail
 py=${PYTHON:-python3}
 [ -n "$LOCAL" ] || $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
@@ -26,12 +28,14 @@ both() {  # $1: tree, $2: label
     local t0=$(date +%s.%N)
     local prof=()  # PROFILE_COLD=1: the cold pass under cProfile too (slower, for attribution)
     [ "$pass" = cold ] && [ -n "$PROFILE_COLD" ] && prof=(-m cProfile -o "$out/$label-cold.prof")
-    (cd "$tree" && XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD \
+    local flags=$XLA_FLAGS; [ "$label" = new ] && flags=${NEW_XLA_FLAGS:-$XLA_FLAGS}
+    (cd "$tree" && XLA_FLAGS=$flags XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD \
       $py "${prof[@]}" -m experiments.cli run $args --out "/tmp/run-$label-$pass" \
       > "$out/$label-$pass.log" 2>&1)
     echo "$label $pass: process $(python3 -c "import time;print(round(time.time()-$t0,1))") s"
     phases "/tmp/run-$label-$pass"
   done
+  [ -n "$NO_PROFILE" ] && return
   (cd "$tree" && XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD $py -m cProfile -o \
     "$out/$label-warm.prof" -m experiments.cli run $args --out "/tmp/run-$label-prof" \
     > /dev/null 2>&1)

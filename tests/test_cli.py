@@ -160,6 +160,12 @@ ERROR_CASES = {
     "unknown_flag": (["run", "--frobnicate", "3"], "--frobnicate"),
     "negative_episodes": (["run", "--episodes", "-3"], "-3"),
     "pose_without_yaw": (["world", "render", "--seed", "0", "--pose", "1,2"], "1,2"),
+    "hf_model_not_a_folder": (["run", "--vlm", "hf", "--vlm-model", "/no/such/model"],
+                              "/no/such/model"),
+    "vlm_server_closed": (["run", "--vlm", "openai", "--vlm-url", "http://127.0.0.1:9/v1",
+                           "--vlm-model", "m"], "127.0.0.1:9"),
+    "sweep_unknown_grid_field": (["sweep", "hm3d-like", "--grid", "no_such_field=1,2"],
+                                 "no_such_field"),
 }
 
 
