@@ -181,23 +181,6 @@ class Program:
         return self.compiled.memory_analysis()
 
 
-# XLA's GPU compiler emits a program's kernels as one LLVM module and compiles it on one thread
-# unless told otherwise; split, the episode loop's kernels compile on all the host's cores. The
-# kernels themselves are the same.
-GPU_COMPILE_OPTIONS = {"xla_gpu_enable_llvm_module_compilation_parallelism": True}
-
-
-def compile_lowered(lowered: jax.stages.Lowered) -> jax.stages.Compiled:
-    """``lowered.compile()``, on a GPU with ``GPU_COMPILE_OPTIONS`` where this XLA knows them."""
-    if jax.default_backend() == "gpu":
-        try:
-            return lowered.compile(compiler_options=GPU_COMPILE_OPTIONS)
-        except jax.errors.JaxRuntimeError as e:
-            if "No such compile option" not in str(e):
-                raise
-    return lowered.compile()
-
-
 def compile(fn, args: tuple, out_like, static_key, enabled: bool | None = None,
             directory: str | None = None, ahead: bool = False) -> Program:
     """``fn`` (jitted or not) compiled for ``args``, its trace read from or written to the cache.
@@ -226,7 +209,7 @@ def compile(fn, args: tuple, out_like, static_key, enabled: bool | None = None,
         return jax.tree.leaves(out)
 
     def program(lowered) -> Program:
-        return Program(compile_lowered(lowered), in_tree, out_tree)
+        return Program(lowered.compile(), in_tree, out_tree)
 
     if not (enabled_by_env() if enabled is None else enabled):
         return program(jax.jit(flat_fn).lower(*flat))
