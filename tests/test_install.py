@@ -15,6 +15,7 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.specifiers import SpecifierSet
 
 from experiments import configs, runner
 from ofjax import prompts
@@ -112,3 +113,17 @@ def test_the_installed_package_loads_its_data_from_another_folder(installed, tmp
     assert Path(path).relative_to(installed) == Path(runner.SHIPPED_POINTNAV).relative_to(REPO)
     assert policy == json.loads((Path(runner.SHIPPED_POINTNAV) / "config.json").read_text())
     assert size > 10**6  # the ResNet-18 policy's parameters, not an empty tree
+
+
+def test_the_gpu_extras_bring_cuda_jax_in_the_supported_range():
+    """`pip install '.[cuda12]'` (the README's GPU line) asks for jax's own CUDA extra over
+    exactly the jax versions the project supports, and CI's constraints pin a jax in them."""
+    deps = PYPROJECT["project"]["dependencies"]
+    (jax_dep,) = [d for d in deps if d.startswith("jax")]
+    supported = jax_dep[len("jax"):]
+    extras = PYPROJECT["project"]["optional-dependencies"]
+    for cuda in ("cuda12", "cuda13"):
+        assert extras[cuda] == [f"jax[{cuda}]{supported}"]
+    pins = (REPO / "constraints" / "ci.txt").read_text().splitlines()
+    (pinned,) = [p for p in pins if p.startswith("jax==")]
+    assert pinned[len("jax=="):] in SpecifierSet(supported)
