@@ -150,3 +150,25 @@ def test_static_arrays_are_keyed_by_content(tmp_path):
         p = pc.compile(make_fn([]), args, (args[0], 0), Opaque(), enabled=True,
                        directory=tmp_path)
     assert not entries(tmp_path) and int(p(*args)[0].count) == 1
+
+
+def test_a_program_compiled_ahead_is_handed_over_once(tmp_path):
+    """The next compile of an entry compiled ahead gets that very program (no trace, no read);
+    the one after reads the entry as usual. An ahead compile that failed leaves the next
+    compile to do its own."""
+    args = inputs()
+    ahead = pc.compile(make_fn([]), args, (args[0], 0), "k", enabled=True, directory=tmp_path,
+                       ahead=True)
+    again = []
+    taken = pc.compile(make_fn(again), args, (args[0], 0), "k", enabled=True, directory=tmp_path)
+    assert taken is ahead and not again
+    read = pc.compile(make_fn(again), args, (args[0], 0), "k", enabled=True, directory=tmp_path)
+    assert read is not ahead and not again and pc._AHEAD == {}
+    with pytest.raises(pc.OutputTreeError):  # a failing ahead compile (a wrong out_like)
+        pc.compile(make_fn([]), args, (0, 0), "other", enabled=True, directory=tmp_path,
+                   ahead=True)
+    traces = []
+    p = pc.compile(make_fn(traces), args, (args[0], 0), "other", enabled=True,
+                   directory=tmp_path)
+    assert traces and pc._AHEAD == {}
+    np.testing.assert_array_equal(np.asarray(p(*args)[1]), np.asarray(ahead(*args)[1]))
