@@ -514,6 +514,9 @@ def main(argv=None) -> int:
     except CommandFailed as e:
         print(f"ofjax: error: {e}", file=sys.stderr)
         return 1
+    except OSError as e:  # a folder that cannot be written, a disk that is full: named, no trace
+        print(f"ofjax: error: {e}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("ofjax: interrupted", file=sys.stderr)
         return 130

@@ -195,6 +195,17 @@ def test_bad_input_is_one_clear_error(error_results, case):
     assert not out.exists(), f"{case}: created its output folder before failing"
 
 
+def test_a_folder_that_cannot_be_written_is_one_line(capsys):
+    """An OSError from the user's file system (here: an --out under /proc) is a one-line error
+    naming the path, exit status 1, no traceback."""
+    from experiments import cli
+
+    assert cli.main(["world", "export", "--seed", "0", "--out", "/proc/no/such/dir"]) == 1
+    err = capsys.readouterr().err
+    assert ERROR_LINE.match(err) and "/proc/no" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
 # ---------------------------------------------------------------------------------------------
 # world export and render
 
