@@ -34,6 +34,7 @@ import collections
 import hashlib
 import json
 import re
+import socket
 import threading
 import time
 
@@ -99,6 +100,16 @@ def answer_text(parts, fault: str | None) -> str:
             probs = {k: (p + 1.2 if i % 2 else -p - 0.1) for i, (k, p) in enumerate(probs.items())}
         text = json.dumps({k: {"probability": p, "reason": "simulated"} for k, p in probs.items()})
     return text[: max(1, len(text) // 2)] if fault == "truncated" else text
+
+
+def closed_port_url() -> str:
+    """An OpenAI-style base URL on a loopback port that nothing listens on (bound, then
+    released): a dead server, for tests of what a run does when it cannot connect."""
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    return f"http://127.0.0.1:{port}/v1"
 
 
 def _error(status: int, message: str, code: str, param: str | None = None):

@@ -1,11 +1,10 @@
 """`ofjax run` with a real VLM backend: the loopback chat server, the cache, both modes, hf."""
 import json
-import socket
 
 import pytest
 
 from experiments import cli
-from experiments.chat_server import ChatServer
+from experiments.chat_server import ChatServer, closed_port_url
 
 RUN = ["run", "--episodes", "3", "--max-steps", "24", "--plots", "0", "--no-progress",
        "--resolution", "64x48"]
@@ -89,13 +88,6 @@ def test_external_vlm_flags_are_checked(capsys):
     assert "paper_history" in capsys.readouterr().err
 
 
-def _closed_port_url():
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()  # nothing listens there now
-    return f"http://127.0.0.1:{port}/v1"
-
 
 def test_a_server_that_cannot_answer_stops_the_run_before_it_starts(tmp_path, capsys,
                                                                      monkeypatch):
@@ -105,7 +97,7 @@ def test_a_server_that_cannot_answer_stops_the_run_before_it_starts(tmp_path, ca
     out = tmp_path / "run"
     openai = lambda url, model="sim-vlm": RUN + [  # noqa: E731
         "--vlm", "openai", "--vlm-url", url, "--vlm-model", model, "--out", str(out)]
-    closed = _closed_port_url()
+    closed = closed_port_url()
     with ChatServer(models=("sim-vlm",)) as listed, ChatServer(api_key="k") as keyed:
         cases = [(openai(closed), f"VLM server {closed}: unreachable (Connection refused)"),
                  (openai(listed.url, "nope"), f"VLM server {listed.url}: does not serve model "

@@ -5,7 +5,6 @@ import json
 import multiprocessing
 import os
 import signal
-import socket
 import sqlite3
 import time
 
@@ -13,8 +12,8 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments.chat_server import (FAULTS, ChatServer, expected_frontier_answer,
-                                     expected_presence)
+from experiments.chat_server import (FAULTS, ChatServer, closed_port_url,
+                                     expected_frontier_answer, expected_presence)
 from ofjax.serving.cache import FORMAT, AnswerCache, cache_key
 from ofjax.serving.openai_backend import (OpenAIBackend, OpenAIConfig, check_server,
                                           error_message, refused_parameter, retry_after_seconds)
@@ -294,13 +293,6 @@ def test_a_killed_writer_leaves_a_readable_store(tmp_path):
     assert cache.get("f" * 64) == "after"
 
 
-def _closed_port_url():
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()  # nothing listens there now
-    return f"http://127.0.0.1:{port}/v1"
-
 
 def _check(url, model="sim-vlm", key_env="OFJAX_TEST_KEY"):
     return check_server(OpenAIBackend(OpenAIConfig(url, model, api_key_env=key_env,
@@ -308,7 +300,7 @@ def _check(url, model="sim-vlm", key_env="OFJAX_TEST_KEY"):
 
 
 def test_check_names_the_url_and_why_a_server_cannot_be_used(monkeypatch):
-    url = _closed_port_url()
+    url = closed_port_url()
     with pytest.raises(ServiceUnusable, match=rf"^VLM server {url}: unreachable \(Connection "
                                               r"refused\)$"):
         _check(url)
