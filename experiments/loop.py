@@ -83,7 +83,7 @@ class LoopConfig:
         smaller program; beyond any batch: the benchmarks' reference path).
       sparse_levels, sparse_ratio: the block sizes the skipping of finished episodes chooses
         from (the batch, 1/ratio of it, ...: ``sparse_batch.tiers``; keyframe detection has
-        its own, in ``_observe``). Episodes end over hundreds of steps with ~10% running to
+        its own, in ``observe``). Episodes end over hundreds of steps with ~10% running to
         the step limit; halving blocks keep a step's cost within 2x of its running episodes'
         down to 1/4 of the batch (blocks of 1/8: up to 8x), at one more copy of a step in the
         compiled program per level (BENCHMARKS.md, 2026-12-22).
@@ -190,21 +190,10 @@ def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
             cfg: LoopConfig) -> Observation:
     """Render, detect on keyframes, and decide which questions this step asks. A finished
     episode observes nothing (all zeros: no keyframe, no question)."""
-    return sparse_batch.cond(~s.done, functools.partial(_observe, cfg=cfg), truth, s, params,
-                             **_sparse(cfg))
-
-
-def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
-             cfg: LoopConfig) -> Observation:
+    frame, T_wc, keyframe, wanted = sparse_batch.cond(
+        ~s.done, functools.partial(_look, cfg=cfg), truth, s, params, **_sparse(cfg))
     mp = params.manager
-    cam = cfg.camera
-    K = jnp.asarray(intrinsics(cam))
-    T_wc = camera_pose(s.pose, cam)
-    # The named scopes label the compiled ops: experiments/profile_loop.py groups time by them.
-    with jax.named_scope("render"):
-        frame = (render(truth.house, s.pose, cam) if truth.mesh is None
-                 else render_mesh(truth.mesh, s.pose, cam))
-    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
+    K = jnp.asarray(intrinsics(cfg.camera))
 
     def detect(rgb, depth, T_wc, K, agent, mp, net):
         return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
@@ -213,15 +202,31 @@ def _observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     # step all of them, and the steps between hold only the few that face an emergency
     # rotation: FrontierNet, whose cost is all per frame, runs on the keyframes in groups of
     # the frames it sees at once instead (one copy of it in the program; at most a group's
-    # frames wasted a step, not a quarter of the batch).
+    # frames wasted a step, not a quarter of the batch). Outside the cond over running
+    # episodes above (a finished one has no keyframe), so that the program holds one copy of
+    # each detection block, not one per block size of that cond.
     group = cfg.agent.learned.network_frames if cfg.agent.frontiers == "learned" else 0
     with jax.named_scope("detect"):
         fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
                                params.frontiers, min_batch=cfg.sparse_min_batch, levels=2,
                                ratio=4, group=group)
-    wanted = ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
+
+
+def _look(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
+          cfg: LoopConfig):
+    """A running episode's (frame, T_wc, keyframe, presence wanted): ``observe`` before
+    detection."""
+    mp = params.manager
+    cam = cfg.camera
+    T_wc = camera_pose(s.pose, cam)
+    # The named scopes label the compiled ops: experiments/profile_loop.py groups time by them.
+    with jax.named_scope("render"):
+        frame = (render(truth.house, s.pose, cam) if truth.mesh is None
+                 else render_mesh(truth.mesh, s.pose, cam))
+    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
+    return frame, T_wc, keyframe, ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
 
 
 def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
@@ -261,8 +266,10 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
                 cfg.pointnav, jax.random.fold_in(key, 7))
         else:
             ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
+            # a batch under sparse_min_batch steps its finished episodes too (results
+            # dropped): their fields are not relaxed
             ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw,
-                                             cfg.planner)
+                                             cfg.planner, live=~s.done)
     stop = ofa.wants_stop(agent_state)
     action = jnp.where(stop, STOP, action)
 

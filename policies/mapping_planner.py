@@ -433,8 +433,13 @@ def steer(error, tolerance):
     return jnp.where(jnp.abs(error) < tolerance, MOVE_FORWARD, turn)
 
 
-def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfig):
+def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfig,
+        live=True):
     """One controller step toward ``goal_xy`` (2,) m, then (if ``use_yaw``) ``goal_yaw`` rad.
+
+    ``live``: () bool, False for an episode whose step is computed only to be thrown away (a
+    finished one in a batch stepped as a whole): its field is not relaxed, so that under vmap
+    the relaxation's sparse loop leaves it out.
 
     Returns:
       state, action () int32 (never STOP), info dict: ``arrived`` () bool (within
@@ -452,7 +457,8 @@ def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfi
         blocked = inflate(state.obstacle, cfg).at[agent_ij[0], agent_ij[1]].set(False)
     goal_ij, goal_ok = snap_goal(blocked, goal_xy, state.origin, cfg)
     # without a goal cell the cache stays as it was
-    state, iters, converged = refresh_field(state, blocked, goal_ij, agent_ij, goal_ok, cfg)
+    state, iters, converged = refresh_field(state, blocked, goal_ij, agent_ij, goal_ok & live,
+                                            cfg)
     path_dist = jnp.where(goal_ok, state.dist[agent_ij[0], agent_ij[1]], jnp.inf)
 
     snapped = jnp.any(goal_ij != world_to_cell(goal_xy, state.origin, cfg))

@@ -7,10 +7,12 @@ geodesic goal field per episode) is most of a run's set-up: 0.5-0.7 s per episod
 
 Entries are keyed by a SHA-256 of those arguments, of every source file of ``sims`` (its
 ``*.py`` and data files) and of the numpy and jax versions, so an edit to the simulator or an
-upgrade never reads episodes an older version made. Entries are zlib-compressed pickles (the
-view-point masks compress ~20x: about 25 KB per episode of hm3d-like) written whole (a
-temporary file renamed into place), so processes side by side can share the directory; one
-that cannot be read is made again and replaced.
+upgrade never reads episodes an older version made. Entries are zlib-compressed pickles of the
+Episodes' fields, their bool arrays (the view-point masks, 70% of the bytes) bit-packed first:
+inflating is what reading costs (2,000 hm3d-like episodes: 56 MB on disk, 970 MB unpacked), and
+packing cuts those bytes 8x for the masks. An entry is written whole (a temporary file renamed
+into place), so processes side by side can share the directory; one that cannot be read is made
+again and replaced.
 
 The directory is $OFJAX_EPISODE_CACHE if set (empty: no cache), else
 $XDG_CACHE_HOME/ofjax/episodes (~/.cache/ofjax/episodes).
@@ -75,10 +77,9 @@ def make_episodes(split: str, seed: int, house_indices,
     path = os.path.join(directory, key(split, seed, house_indices, cfg) + ".episodes")
     try:
         with open(path, "rb") as f:
-            eps = pickle.loads(zlib.decompress(f.read()))
-        if isinstance(eps, ep_lib.Episodes):
-            return eps
-    except (OSError, zlib.error, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+            return _unpack(pickle.loads(zlib.decompress(f.read())))
+    except (OSError, zlib.error, pickle.UnpicklingError, EOFError, AttributeError, ValueError,
+            TypeError, KeyError):
         pass  # none yet, or a damaged entry: made (again) below
     eps = ep_lib.make_episodes(split, seed, house_indices, cfg)
     os.makedirs(directory, exist_ok=True)
@@ -86,9 +87,26 @@ def make_episodes(split: str, seed: int, house_indices,
     try:
         with os.fdopen(fd, "wb") as f:
             # level 1: nearly the best ratio here, at a tenth of a second per 64 episodes
-            f.write(zlib.compress(pickle.dumps(eps, protocol=pickle.HIGHEST_PROTOCOL), 1))
+            f.write(zlib.compress(pickle.dumps(_pack(eps), protocol=pickle.HIGHEST_PROTOCOL), 1))
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
         raise
     return eps
+
+
+def _pack(eps: ep_lib.Episodes) -> dict:
+    """The fields of ``eps``, each bool array as ("bits", shape, np.packbits of it)."""
+    return {k: ("bits", v.shape, np.packbits(v, axis=None))
+            if isinstance(v, np.ndarray) and v.dtype == bool else v
+            for k, v in vars(eps).items()}
+
+
+def _unpack(fields: dict) -> ep_lib.Episodes:
+    """``_pack``'s inverse (TypeError for what ``_pack`` did not make)."""
+    def unpack(v):
+        if isinstance(v, tuple) and len(v) == 3 and v[0] == "bits":
+            shape, bits = v[1], v[2]
+            return np.unpackbits(bits, count=int(np.prod(shape))).reshape(shape).view(bool)
+        return v
+    return ep_lib.Episodes(**{k: unpack(v) for k, v in fields.items()})

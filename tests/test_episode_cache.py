@@ -1,6 +1,8 @@
 """sims.episode_cache: generated episodes read back from disk equal freshly generated ones."""
 import dataclasses
 import os
+import pickle
+import zlib
 
 import numpy as np
 import pytest
@@ -18,6 +20,7 @@ def _same(a: ep_lib.Episodes, b: ep_lib.Episodes):
             for g in dataclasses.fields(x):
                 np.testing.assert_array_equal(getattr(x, g.name), getattr(y, g.name), g.name)
         elif isinstance(x, np.ndarray):
+            assert (x.dtype, x.shape) == (y.dtype, y.shape), f.name
             np.testing.assert_array_equal(x, y, f.name)
         else:
             assert x == y, f.name
@@ -44,6 +47,19 @@ def test_a_cached_entry_is_the_generated_episodes(tmp_path, fresh, monkeypatch):
     with pytest.raises(AssertionError, match="generated again"):
         episode_cache.make_episodes("hm3d-like", 3, [5, 6], dataclasses.replace(CFG, context=0.5),
                                     str(tmp_path))
+
+
+def test_an_entry_holds_bool_arrays_as_bits_and_an_old_style_entry_is_made_again(tmp_path,
+                                                                                   fresh):
+    episode_cache.make_episodes("hm3d-like", 3, [5, 6], CFG, str(tmp_path))
+    (entry,) = tmp_path.glob("*.episodes")
+    fields = pickle.loads(zlib.decompress(entry.read_bytes()))
+    kind, shape, bits = fields["view_points"]
+    assert kind == "bits" and shape == fresh.view_points.shape
+    assert bits.nbytes == -(-fresh.view_points.size // 8)
+    entry.write_bytes(zlib.compress(pickle.dumps(fresh)))  # a whole pickled Episodes
+    _same(episode_cache.make_episodes("hm3d-like", 3, [5, 6], CFG, str(tmp_path)), fresh)
+    assert isinstance(pickle.loads(zlib.decompress(entry.read_bytes())), dict)
 
 
 def test_a_damaged_entry_is_made_again_and_no_directory_means_no_cache(tmp_path, fresh):

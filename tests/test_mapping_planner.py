@@ -368,3 +368,18 @@ def test_inactive_refresh_keeps_the_cache():
     for a, b in zip(jax.tree.leaves(after), jax.tree.leaves(state)):
         np.testing.assert_array_equal(a, b)
     assert int(iters) == 0 and not bool(converged)
+
+
+def test_act_of_a_finished_episode_relaxes_nothing():
+    """live False (a finished episode stepped with its batch): the field cache stays and no
+    sweep is spent, where the same call live relaxes it."""
+    cfg = SMALL
+    state = mp.init(jnp.zeros(3), cfg)
+    act = jax.jit(mp.act, static_argnums=5)
+    goal = jnp.asarray([1.5, 0.5])
+    live, _, info = act(state, jnp.zeros(3), goal, 0.0, False, cfg, True)
+    assert int(info["iters"]) > 0 and np.isfinite(info["path_dist"])
+    dead, _, info = act(state, jnp.zeros(3), goal, 0.0, False, cfg, False)
+    assert int(info["iters"]) == 0
+    for name in ("dist", "dist_exact", "dist_goal", "dist_blocked"):
+        np.testing.assert_array_equal(getattr(dead, name), getattr(state, name))
