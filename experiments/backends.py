@@ -114,6 +114,8 @@ class EpisodeTruth:
       goal_room: () int32 the ROOM_TYPES index an in_room goal names, -1 otherwise.
       vlm_kind: () int32 index into VLM_KINDS of the simulated VLM answering this episode
         (traced, so one compiled program runs a backend comparison side by side).
+      driver: () int32 index into ``experiments.methods.DRIVERS``: who chooses the episode's
+        actions (0: the method's agent; a reference agent of ``sims.reference_agents``).
       mesh: None for a procedural house (the camera sees ``house``'s boxes); for a mesh scene
         (``sims.mesh_scene``) the TriMesh the camera sees, while ``house`` holds its collision
         boxes, rooms and objects. Its presence is static: it picks the renderer at trace time.
@@ -127,6 +129,7 @@ class EpisodeTruth:
     goal_mask: jax.Array
     goal_room: jax.Array
     vlm_kind: jax.Array
+    driver: jax.Array
     mesh: TriMesh | None = None
 
 

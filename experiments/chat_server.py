@@ -31,6 +31,7 @@ import argparse
 import asyncio
 import base64
 import collections
+import contextlib
 import hashlib
 import json
 import re
@@ -102,14 +103,15 @@ def answer_text(parts, fault: str | None) -> str:
     return text[: max(1, len(text) // 2)] if fault == "truncated" else text
 
 
-def closed_port_url() -> str:
-    """An OpenAI-style base URL on a loopback port that nothing listens on (bound, then
-    released): a dead server, for tests of what a run does when it cannot connect."""
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    port = sock.getsockname()[1]
-    sock.close()
-    return f"http://127.0.0.1:{port}/v1"
+@contextlib.contextmanager
+def closed_port_url():
+    """An OpenAI-style base URL on a loopback port that nothing listens on: a dead server, for
+    tests of what a run does when it cannot connect. The port stays bound (without listening:
+    a connection is refused) until the block ends, so that no server started meanwhile, in
+    this process or beside it, is given it."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        yield f"http://127.0.0.1:{sock.getsockname()[1]}/v1"
 
 
 def _error(status: int, message: str, code: str, param: str | None = None):

@@ -27,12 +27,14 @@ from flax import struct
 
 import sparse_batch
 from experiments.backends import EpisodeTruth, SimSegmenter, SimVLM
+from experiments.methods import DRIVERS
 from ofjax import agent as ofa
 from ofjax.frontiers import Frontiers
 from ofjax.manager import ManagerParams
 from policies import mapping_planner as planner
 from policies import pointnav_controller
 from sims import metrics as nav_metrics
+from sims import reference_agents
 from sims import world as sim_world
 from sims.navgrid import distance_at
 from sims.render import (Camera, Frame, camera_pose, intrinsics, render,
@@ -134,6 +136,8 @@ class EpisodeState:
       collisions: () int32 blocked forward steps.
       sweeps: () int32 the map controller's relaxation sweeps so far (its cost; 0 for the
         pointnav controller).
+      goal_seen: () bool an instance of the goal has been in view (a pixel of it in a frame):
+        from then on the ``gt_semantics`` reference agent drives to the goal.
       key: PRNG key of the episode's simulated-backend noise.
     """
 
@@ -148,6 +152,7 @@ class EpisodeState:
     paper_success: jax.Array
     collisions: jax.Array
     sweeps: jax.Array
+    goal_seen: jax.Array
     key: jax.Array
 
 
@@ -161,7 +166,7 @@ def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState
               else planner.init(start_pose, cfg.planner)),
         arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
         metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
-        collisions=jnp.int32(0), sweeps=jnp.int32(0), key=key)
+        collisions=jnp.int32(0), sweeps=jnp.int32(0), goal_seen=jnp.bool_(False), key=key)
 
 
 @struct.dataclass
@@ -270,25 +275,37 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
             # dropped): their fields are not relaxed
             ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw,
                                              cfg.planner, live=~s.done)
-    stop = ofa.wants_stop(agent_state)
-    action = jnp.where(stop, STOP, action)
+    action = jnp.where(ofa.wants_stop(agent_state), STOP, action)
+    house = truth.house
+    visible = visible_instances(frame.inst, house.obj_valid.shape[0])
+    goals = truth.goal_mask & house.obj_valid
+    goal_seen = s.goal_seen | jnp.any(visible & goals)
+    with jax.named_scope("reference"):
+        # gt_path always, gt_semantics once a goal instance has been in view (the method's
+        # agent explores until then); controllers never return STOP, so STOP is the driver's
+        shortest = reference_agents.gt_path_action(model, truth.goal_field, truth.grid_origin,
+                                                   cfg.grid_res, s.pose, cfg.success_distance)
+        driver = truth.driver
+        ref = jnp.where(driver == DRIVERS.index("random_actions"),
+                        reference_agents.random_action(jax.random.fold_in(key, 11)), shortest)
+        own = (driver == DRIVERS.index("agent")) | (
+            (driver == DRIVERS.index("gt_semantics")) & ~goal_seen)
+        action = jnp.where(own, action, ref)
+    stop = action == STOP
 
     with jax.named_scope("physics"):
         pose, blocked = sim_world.step_pose(model, s.pose, action)
     with jax.named_scope("metrics"):
         dtg = distance_at(truth.goal_field, pose[:2], truth.grid_origin, cfg.grid_res)
         metrics = nav_metrics.update(s.metrics, pose[:2], dtg, stop)
-        house = truth.house
-        visible = visible_instances(frame.inst, house.obj_valid.shape[0])
-        paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb,
-                                          truth.goal_mask & house.obj_valid, visible)
+        paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb, goals, visible)
     t = s.t + 1
     new = EpisodeState(
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,
         arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
         paper_success=jnp.asarray(paper, bool),
         collisions=s.collisions + blocked.astype(jnp.int32),
-        sweeps=s.sweeps + info.get("iters", jnp.int32(0)), key=key)
+        sweeps=s.sweeps + info.get("iters", jnp.int32(0)), goal_seen=goal_seen, key=key)
     return new
 
 
@@ -321,7 +338,7 @@ def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
 # Every EpisodeTruth field has a leading episode axis except a mesh scene's TriMesh: all
 # episodes of a scene share it, so it is passed once (unmapped) instead of once per episode.
 TRUTH_AXES = EpisodeTruth(house=0, goal_field=0, grid_origin=0, goal=0, goal_mask=0,
-                          goal_room=0, vlm_kind=0, mesh=None)
+                          goal_room=0, vlm_kind=0, driver=0, mesh=None)
 
 
 def batched(model_axes, cfg: LoopConfig, params_axis=None):

@@ -1,9 +1,13 @@
-"""The named methods of issue 7: the paper's method, its baselines and ablations, as values.
+"""The named methods: the paper's method, its baselines and ablations, and reference agents, as
+values.
 
 Each method is overrides of traced ``ManagerParams`` fields, and for the baselines that need one
 the simulated VLM answering (``experiments.vlm_kinds.VLM_KINDS``; None: the run's own VLM, which
 may be a real one), never different code: all of them, and threshold sweeps on top,
-run in one vmapped program over (method x episode) compiled once, on identical episodes.
+run in one vmapped program over (method x episode) compiled once, on identical episodes. A
+reference agent (``driver`` other than "agent") takes its actions from the simulator's ground
+truth instead (``sims.reference_agents``), traced too (``EpisodeTruth.driver``), so it runs in
+the same program on the same episodes; the method's agent still steps beside it, unheard.
 ``manager_params`` builds one method's parameters, ``stack_params`` the leading method axis.
 """
 from __future__ import annotations
@@ -20,14 +24,19 @@ if TYPE_CHECKING:
 # are then cheap for the `ofjax` command's parser.
 
 
+# Who chooses an episode's actions; ``EpisodeTruth.driver`` indexes these.
+DRIVERS = ("agent", "gt_path", "gt_semantics", "random_actions")
+
+
 @dataclasses.dataclass(frozen=True)
 class Method:
     """vlm: a simulated backend of VLM_KINDS, or None for the run's VLM; manager: ManagerParams
-    field -> value; doc."""
+    field -> value; doc; driver: one of DRIVERS."""
 
     vlm: str | None
     manager: dict
     doc: str
+    driver: str = "agent"
 
 
 METHODS: dict[str, Method] = {
@@ -51,9 +60,20 @@ METHODS: dict[str, Method] = {
                            "episode"),
     "oracle_vlm": Method("oracle", {}, "upper bound: the VLM knows the geodesic progress "
                                        "toward the goal each frontier offers"),
+    "gt_path": Method("constant", {}, "reference: the shortest path to the nearest view point "
+                                      "of a goal instance, then STOP (SR about 1: a check of "
+                                      "episodes, view points and metrics)", driver="gt_path"),
+    "gt_semantics": Method(None, {}, "reference: the method explores until an instance of the "
+                                     "goal has been in view, then takes the shortest path to "
+                                     "the goal's nearest view point (of any instance, seen or "
+                                     "not) and STOPs (ground-truth semantics with a planner)",
+                           driver="gt_semantics"),
+    "random_actions": Method("constant", {}, "reference: uniformly random habitat actions, "
+                                             "STOP included (the floor)",
+                             driver="random_actions"),
 }
 
-assert all(m.vlm in VLM_KINDS + (None,) for m in METHODS.values())
+assert all(m.vlm in VLM_KINDS + (None,) and m.driver in DRIVERS for m in METHODS.values())
 
 
 def method(name: str) -> Method:

@@ -361,7 +361,7 @@ def episode_inputs(chunks, rows):
     fields = np.stack([chunks[c].goal_field[i] for c, i in rows])
     truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2], goal=cat,
                          goal_mask=np.stack([chunks[c].goal_mask[i] for c, i in rows]),
-                         goal_room=room, vlm_kind=np.zeros_like(cat))
+                         goal_room=room, vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat))
     start = np.stack([chunks[c].start_pose[i] for c, i in rows])
     meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
                  object_category=CATEGORIES[chunks[c].object_category[i]],
@@ -393,7 +393,8 @@ def scene_inputs(cfg: RunConfig):
     truth = EpisodeTruth(house=house, goal_field=eps.goal_field[rows],
                          grid_origin=house.bounds[:, :2], goal=cat, goal_mask=goal_mask,
                          goal_room=np.full_like(cat, -1),
-                         vlm_kind=np.zeros_like(cat), mesh=scene.mesh)  # shared: loop.TRUTH_AXES
+                         vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
+                         mesh=scene.mesh)  # shared: loop.TRUTH_AXES
     meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
                  object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
                  geodesic_distance=float(eps.d0[i]))
@@ -564,9 +565,12 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
 
 
 def records(fin, trajs, meta) -> list[dict]:
-    """One results.jsonl row per episode."""
+    """One results.jsonl row per episode. A reference agent's row (``methods.DRIVERS``) reads
+    its failure mode from the outcome only: the method's agent stepping beside it decides
+    nothing, so its frontiers and targets say nothing of why the episode ended."""
     rows = []
     for i, m in enumerate(meta):
+        agent = methods.method(m["method"]).driver == "agent"
         steps = int(fin["num_steps"][i])
         poses = trajs[i][: steps + 1]
         success = bool(fin["success"][i] > 0.5)
@@ -579,8 +583,8 @@ def records(fin, trajs, meta) -> list[dict]:
             collisions=int(fin["collisions"][i]), vlm_queries=int(fin["vlm_queries"][i]),
             planner_sweeps=int(fin["planner_sweeps"][i]),
             failure_mode=report.failure_mode(
-                success, bool(fin["called_stop"][i]), bool(fin["has_target"][i]),
-                int(fin["failure"][i]) == FAILURE_CODE_NO_FRONTIERS, poses)))
+                success, bool(fin["called_stop"][i]), bool(fin["has_target"][i]) or not agent,
+                agent and int(fin["failure"][i]) == FAILURE_CODE_NO_FRONTIERS, poses)))
     return rows
 
 
@@ -614,8 +618,10 @@ def with_variants(truth: EpisodeTruth, start, meta, variants: list[Variant],
     tile = lambda v: np.concatenate([v] * len(variants))  # noqa: E731
     # an external VLM's episodes carry the oracle's kind: the simulated answers go unused
     kinds = [VLM_KINDS.index(v.vlm) if v.vlm in VLM_KINDS else 0 for v in variants]
+    drivers = [methods.DRIVERS.index(methods.method(v.method).driver) for v in variants]
     truth = jax.tree.map(tile, truth.replace(mesh=None)).replace(
-        mesh=truth.mesh, vlm_kind=np.repeat(kinds, n).astype(np.int32))
+        mesh=truth.mesh, vlm_kind=np.repeat(kinds, n).astype(np.int32),
+        driver=np.repeat(drivers, n).astype(np.int32))
     meta = [dict(m, **v.tags()) for v in variants for m in meta]
     params = jax.tree.map(lambda *xs: np.repeat(np.stack(xs), n, 0),
                           *[jax.tree.map(np.asarray, v.params(base)) for v in variants])
@@ -778,7 +784,7 @@ def standin_inputs(cfg: RunConfig) -> RunInputs:
         house=house, goal_field=np.zeros((1, *layout.nav.shape), np.float32),
         grid_origin=house.bounds[:, :2], goal=np.zeros(1, np.int32),
         goal_mask=np.zeros((1, layout.spec.max_objects), bool), goal_room=np.full(1, -1, np.int32),
-        vlm_kind=np.zeros(1, np.int32))
+        vlm_kind=np.zeros(1, np.int32), driver=np.zeros(1, np.int32))
     meta = [dict(point={})]
     truth, start, meta, manager = with_variants(truth, np.zeros((1, 3), np.float32), meta,
                                                 cfg.variants(), cfg.manager_params())

@@ -21,7 +21,7 @@ def episode():
     truth = EpisodeTruth(house=house, goal_field=jnp.asarray(eps.goal_field[i]),
                          grid_origin=house.bounds[:2], goal=jnp.int32(cat),
                          goal_mask=jnp.asarray(eps.goal_mask[i]), goal_room=jnp.int32(-1),
-                         vlm_kind=jnp.int32(0))
+                         vlm_kind=jnp.int32(0), driver=jnp.int32(0))
     return truth, eps.start_pose[i]
 
 

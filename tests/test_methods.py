@@ -31,8 +31,12 @@ def _selected(method, s, pose=(0.0, 0.0, 0.0)):
 
 def test_every_method_builds_with_field_dtypes_and_a_known_vlm():
     expected = {"openfrontier", "exploration_only", "nearest_frontier", "random_frontier",
-                "no_gain", "no_verification", "no_emergency", "oracle_vlm"}
+                "no_gain", "no_verification", "no_emergency", "oracle_vlm", "gt_path",
+                "gt_semantics", "random_actions"}
     assert set(METHODS) == expected
+    # the reference agents drive their episodes themselves; every other method is the agent
+    assert {n for n, m in METHODS.items() if m.driver != "agent"} == {
+        "gt_path", "gt_semantics", "random_actions"}
     for name, m in METHODS.items():
         p = manager_params(name)
         assert (m.vlm is None or m.vlm in VLM_KINDS) and m.doc

@@ -97,8 +97,8 @@ def test_a_server_that_cannot_answer_stops_the_run_before_it_starts(tmp_path, ca
     out = tmp_path / "run"
     openai = lambda url, model="sim-vlm": RUN + [  # noqa: E731
         "--vlm", "openai", "--vlm-url", url, "--vlm-model", model, "--out", str(out)]
-    closed = closed_port_url()
-    with ChatServer(models=("sim-vlm",)) as listed, ChatServer(api_key="k") as keyed:
+    with closed_port_url() as closed, ChatServer(models=("sim-vlm",)) as listed, \
+            ChatServer(api_key="k") as keyed:
         cases = [(openai(closed), f"VLM server {closed}: unreachable (Connection refused)"),
                  (openai(listed.url, "nope"), f"VLM server {listed.url}: does not serve model "
                                               f"'nope' (it lists: sim-vlm;"),

@@ -300,9 +300,8 @@ def _check(url, model="sim-vlm", key_env="OFJAX_TEST_KEY"):
 
 
 def test_check_names_the_url_and_why_a_server_cannot_be_used(monkeypatch):
-    url = closed_port_url()
-    with pytest.raises(ServiceUnusable, match=rf"^VLM server {url}: unreachable \(Connection "
-                                              r"refused\)$"):
+    with closed_port_url() as url, pytest.raises(
+            ServiceUnusable, match=rf"^VLM server {url}: unreachable \(Connection refused\)$"):
         _check(url)
     monkeypatch.setenv("OFJAX_TEST_KEY", "s3cret")
     with ChatServer(models=("sim-vlm", "other")) as server:
