@@ -282,12 +282,12 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
     goal_seen = s.goal_seen | jnp.any(visible & goals)
     with jax.named_scope("reference"):
         # gt_path always, gt_semantics once a goal instance has been in view (the method's
-        # agent explores until then); controllers never return STOP, so STOP is the driver's
-        shortest = reference_agents.gt_path_action(model, truth.goal_field, truth.grid_origin,
-                                                   cfg.grid_res, s.pose, cfg.success_distance)
+        # agent explores until then); controllers never return STOP, so STOP is the driver's.
+        # Only where a reference agent drives: a batch of methods alone skips it.
         driver = truth.driver
-        ref = jnp.where(driver == DRIVERS.index("random_actions"),
-                        reference_agents.random_action(jax.random.fold_in(key, 11)), shortest)
+        ref = sparse_batch.cond(driver != DRIVERS.index("agent"),
+                                functools.partial(_reference_action, cfg=cfg), model, truth,
+                                s.pose, key, min_batch=cfg.sparse_min_batch, levels=1)
         own = (driver == DRIVERS.index("agent")) | (
             (driver == DRIVERS.index("gt_semantics")) & ~goal_seen)
         action = jnp.where(own, action, ref)
@@ -307,6 +307,15 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
         collisions=s.collisions + blocked.astype(jnp.int32),
         sweeps=s.sweeps + info.get("iters", jnp.int32(0)), goal_seen=goal_seen, key=key)
     return new
+
+
+def _reference_action(model, truth: EpisodeTruth, pose, key, cfg: LoopConfig):
+    """The action of the reference agent ``truth.driver`` names (``sims.reference_agents``):
+    random for random_actions, else the shortest path's."""
+    shortest = reference_agents.gt_path_action(model, truth.goal_field, truth.grid_origin,
+                                               cfg.grid_res, pose, cfg.success_distance)
+    return jnp.where(truth.driver == DRIVERS.index("random_actions"),
+                     reference_agents.random_action(jax.random.fold_in(key, 11)), shortest)
 
 
 def step(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
