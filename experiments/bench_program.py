@@ -10,8 +10,9 @@ op and while-loop counts, the lowering and XLA compile times, the optimized modu
 count, and the serialized executable's size and load time (what a warm run reads from the
 persistent compile cache).
 
-Usage: ``python -m experiments.bench_program --batch 2000`` (on a CPU, ``--batch 64`` has the
-same block structure as any batch of at least ``sparse_min_batch`` x 4).
+Usage: ``python -m experiments.bench_program --batch 2000``. On a CPU ``--batch 128`` has the
+block structure of any larger batch: its smallest block (a quarter) still holds
+``sparse_min_batch`` episodes, so every nested cond and loop is as sparse as at 2,000.
 """
 from __future__ import annotations
 
@@ -55,7 +56,7 @@ def stage_counts(jaxpr) -> collections.Counter:
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--split", default="hm3d-like")
-    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--batch", type=int, default=128)
     p.add_argument("--resolution", default="160x120")
     p.add_argument("--no-compile", action="store_true", help="count only (no XLA compile)")
     a = p.parse_args(argv)
