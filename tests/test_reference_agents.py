@@ -37,8 +37,9 @@ def test_gt_path_reaches_every_goal_without_bumping():
         return pose, done, steps.sum(), blocked.any(), distance_at(field, pose[:2], origin, res)
 
     run = jax.jit(jax.vmap(follow, in_axes=(axes, 0, 0, 0)))
+    origin = eps.houses.bounds[eps.house_index[ok], :2]
     pose, done, length, bumped, dtg = (np.asarray(x) for x in run(
-        model, jnp.asarray(eps.goal_field[ok]), jnp.asarray(eps.houses.bounds[eps.house_index[ok], :2]),
+        model, jnp.asarray(eps.goal_field[ok]), jnp.asarray(origin),
         jnp.asarray(eps.start_pose[ok])))
     assert done.all() and (dtg <= SUCCESS).all() and not bumped.any(), (done, dtg, bumped)
     d0 = eps.d0[ok]
@@ -55,8 +56,8 @@ def test_random_action_is_uniform_over_the_four_actions():
 def test_the_reference_agents_as_methods_of_a_run(tmp_path):
     """Through ``ofjax run``'s loop beside the method: gt_path succeeds on every episode and
     stops by itself; gt_semantics (the method until a goal is in view, then the shortest path)
-    succeeds wherever the method does; a random agent's failures are read from its outcome, not from the frontiers
-    of the agent stepping unheard beside it."""
+    succeeds wherever the method does; a random agent's failures are read from its outcome,
+    not from the frontiers of the agent stepping unheard beside it."""
     from experiments import report, runner
 
     cfg = runner.RunConfig(episodes=4, method=("gt_path", "random_actions", "gt_semantics",
