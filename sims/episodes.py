@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 import zlib
 
 import jax
@@ -47,8 +48,11 @@ class EpisodeConfig:
       house_batch: houses per device call (the last call is padded): one compilation for any
         number of houses from house_batch on (fewer go in one call of their size), and bounded
         device memory (the view-point rays of a house hold ~0.2 GB of hit distances). None:
-        8 on a CPU, 64 on an accelerator, where each call's geodesic sweeps are a chain of
-        small kernels whose launches a larger batch shares (the episodes do not depend on it).
+        8 on a CPU, 64 on an accelerator (the episodes do not depend on it).
+      field_batch: episodes per geodesic-field call (the last call padded likewise). None:
+        E * house_batch on a CPU, 1,024 on an accelerator, where a call's relaxation sweeps are
+        a long chain of small kernels whose launches a larger batch shares: 2,000 hm3d-like
+        episodes' fields take 2.3 s in calls of 1,024 against 3.4 s in calls of 256 (H200).
       nav: grid settings.  house: house capacities. None (the default) takes each from the
         split's layout (``for_split``): a split's houses decide the grid and the capacities.
     """
@@ -58,16 +62,19 @@ class EpisodeConfig:
     context: float = 0.0
     max_tries: int = 64
     house_batch: int | None = None
+    field_batch: int | None = None
     nav: navgrid.NavGridConfig | None = None
     house: HouseSpec | None = None
 
     def for_split(self, split: str) -> EpisodeConfig:
         """This config with ``nav`` and ``house`` filled in from the split's layout where None,
-        and ``house_batch`` from the backend."""
+        and ``house_batch`` and ``field_batch`` from the backend."""
         lay = load_split(split).layout
-        batch = self.house_batch or (8 if jax.default_backend() == "cpu" else 64)
+        cpu = jax.default_backend() == "cpu"
+        batch = self.house_batch or (8 if cpu else 64)
+        fields = self.field_batch or (self.episodes_per_house * batch if cpu else 1024)
         return dataclasses.replace(self, nav=self.nav or lay.nav, house=self.house or lay.spec,
-                                   house_batch=batch)
+                                   house_batch=batch, field_batch=fields)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -217,6 +224,20 @@ def _chunked(fn, args, size):
     return jax.tree.map(lambda *o: np.concatenate(o)[:n], *outs)
 
 
+def _stopwatch(timings: dict | None):
+    """A ``lap(name)`` that adds the seconds since the previous lap to ``timings[name]``
+    (nothing when ``timings`` is None)."""
+    last = [time.perf_counter()]
+
+    def lap(name):
+        now = time.perf_counter()
+        if timings is not None:
+            timings[name] = timings.get(name, 0.0) + now - last[0]
+        last[0] = now
+
+    return lap
+
+
 def _draw_goal(rng, house: House, reachable, goal_ids, context: float, synonym: bool):
     """One episode's (task id, Goal, goal mask (O,)) for one house, or (-1, None, None).
 
@@ -264,7 +285,7 @@ def _closest_goals(batch: House, nav, vp, row, goal_mask, ij, xy, ok, cfg: Episo
       closest: (N,) int32 object index, -1 when infeasible.  euclid: (N,) float32 m, inf then.
     """
     inst_d = _chunked(lambda *a: _instance_distances(*a, cfg.nav.resolution),
-                      (nav[row], vp[row], ij), cfg.house_batch * cfg.episodes_per_house)
+                      (nav[row], vp[row], ij), cfg.field_batch)
     goal = goal_mask & ok[:, None]
     closest = np.where(ok, np.argmin(np.where(goal, inst_d, np.inf), axis=1), -1)
     aabb = batch.obj_aabb[row, np.maximum(closest, 0)]
@@ -275,7 +296,7 @@ def _closest_goals(batch: House, nav, vp, row, goal_mask, ij, xy, ok, cfg: Episo
 
 
 def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = EpisodeConfig(),
-                  houses: list[House] | None = None) -> Episodes:
+                  houses: list[House] | None = None, timings: dict | None = None) -> Episodes:
     """Episodes of the given houses of a split; the same arguments give identical episodes.
 
     Args:
@@ -285,6 +306,8 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
       cfg: EpisodeConfig.
       houses: the houses themselves (one per index); None generates house k from
         ``house_seed(split, seed, k)``. Tests pass hand-made houses here.
+      timings: a dict that receives each stage's wall time, s (houses, grids, goals, fields,
+        starts, closest), for ``experiments.bench_episodes``.
     Returns:
       Episodes with N = len(house_indices) * cfg.episodes_per_house rows.
     """
@@ -292,10 +315,13 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     goal_ids = definition.goal_ids
     cfg = cfg.for_split(split)
     ks = [int(k) for k in house_indices]
+    lap = _stopwatch(timings)
     if houses is None:
         houses = generate_houses([house_seed(split, seed, k) for k in ks], cfg.house, split)
     batch = stack_houses(houses)
+    lap("houses")
     nav, vp = _chunked(lambda h: _house_grids(h, cfg.nav), (batch,), cfg.house_batch)
+    lap("grids")
     res, wg, e = cfg.nav.resolution, cfg.nav.shape[1], cfg.episodes_per_house
 
     # Stream 1 of each house's seed triple: episodes never share draws with the house itself.
@@ -307,8 +333,10 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     task = np.array([t for t, _, _ in drawn], np.int32)
     no_goal = np.zeros(batch.obj_valid.shape[1], bool)
     mask = np.stack([m if m is not None else no_goal for _, _, m in drawn])
+    lap("goals")
     fields = _chunked(lambda *a: _episode_fields(*a, res), (nav[row], vp[row], mask),
-                      cfg.house_batch * e)
+                      cfg.field_batch)
+    lap("fields")
     starts = [_draw_start(rngs[b], nav[b], fields[n], cfg) if task[n] >= 0 else (-1, 0.0, False)
               for n, b in enumerate(row)]
     cell, yaw, ok = (np.array(x) for x in zip(*starts))
@@ -318,8 +346,10 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
     n = len(row)
     d0 = np.where(ok, fields[np.arange(n), ij[:, 0], ij[:, 1]], np.inf)
 
+    lap("starts")
     obj_cat = np.where(task >= 0, np.asarray(goal_ids)[np.maximum(task, 0)], -1)
     closest, euclid = _closest_goals(batch, nav, vp, row, mask, ij, xy, ok, cfg)
+    lap("closest")
     return Episodes(
         house_index=row.astype(np.int32), category=task, object_category=obj_cat.astype(np.int32),
         start_pose=start.astype(np.float32), d0=d0.astype(np.float32),

@@ -441,16 +441,35 @@ def _generate_one(args) -> House:
     return generate_house(*args)
 
 
+CGROUP_CPU_MAX = "/sys/fs/cgroup/cpu.max"  # cgroup v2: "QUOTA PERIOD" (µs) or "max PERIOD"
+
+
+def usable_cpus() -> int:
+    """CPUs this process may run on: its affinity mask, capped by a cgroup v2 CPU quota (a
+    container's ``--cpus``). ``os.cpu_count()`` counts the host's CPUs, so in a container it
+    may start many more workers than there are CPUs to run them."""
+    n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    try:
+        with open(CGROUP_CPU_MAX) as f:
+            quota, period = f.read().split()[:2]
+        if quota != "max":
+            n = min(n, max(1, -(-int(quota) // int(period))))
+    except (OSError, ValueError):
+        pass  # no cgroup v2 quota
+    return n
+
+
 def generate_houses(seeds, spec: HouseSpec | None = None, split: str = "hm3d-like",
                     workers: int | None = None) -> list[House]:
     """``[generate_house(s, spec, split) for s in seeds]``, in worker processes for large lists.
 
     A house takes ~20 ms of Python, so 4,096 of them would idle a GPU for over a minute; each
     house depends on its seed only, so the result is the same with any number of workers.
-    workers: processes (None: one per CPU; lists under 256 houses stay in this process).
+    workers: processes (None: one per usable CPU, at most one per 32 houses, since a worker's
+    start imports the package, ~1 s; lists under 256 houses stay in this process).
     """
     jobs = [(int(s), spec, split) for s in seeds]
-    workers = workers or os.cpu_count() or 1
+    workers = workers or max(1, min(usable_cpus(), len(jobs) // 32))
     if len(jobs) < 256 or workers == 1:
         return [_generate_one(j) for j in jobs]
     # spawn, not fork: the parent usually has JAX's threads running

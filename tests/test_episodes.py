@@ -21,7 +21,13 @@ def eps():
 
 
 def test_same_arguments_same_episodes(eps):
-    again = episodes.make_episodes("hm3d-like", 7, [0, 3], CFG)
+    """Also in other device batches (3 fields a call: the last call padded) and with the
+    stages timed."""
+    timings = {}
+    again = episodes.make_episodes("hm3d-like", 7, [0, 3], dataclasses.replace(CFG, field_batch=3),
+                                   timings=timings)
+    assert set(timings) == {"houses", "grids", "goals", "fields", "starts", "closest"}
+    assert all(t >= 0 for t in timings.values())
     for f in dataclasses.fields(episodes.Episodes):
         a, b = getattr(eps, f.name), getattr(again, f.name)
         if f.name == "houses":

@@ -1,5 +1,6 @@
 """Procedural houses: determinism, capacities, layout rules, furniture rules, navigability."""
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -188,3 +189,16 @@ def test_corridor_fits_the_narrowest_house_that_gets_one():
             assert min(x1 - x0, y1 - y0) >= (1.3 if hall else MIN_ROOM) - 1e-9
             corridors += hall
     assert corridors > 20  # the corridor branch really ran
+
+
+@pytest.mark.parametrize("text, want", [("max 100000", None), ("150000 100000", 2),
+                                        ("50000 100000", 1), ("garbage", None)])
+def test_usable_cpus_follows_the_cgroup_quota(tmp_path, monkeypatch, text, want):
+    """A container's CPU quota caps the workers (os.cpu_count() counts the host's CPUs); no
+    quota, or a file that cannot be read, leaves the affinity mask's count."""
+    from sims import generator
+    path = tmp_path / "cpu.max"
+    path.write_text(text + "\n")
+    monkeypatch.setattr(generator, "CGROUP_CPU_MAX", str(path))
+    mask = len(os.sched_getaffinity(0))
+    assert generator.usable_cpus() == (mask if want is None else min(mask, want))
