@@ -6,10 +6,17 @@ open-vocabulary segmenter would return, so the whole episode loop stays one comp
 
 - ``oracle``: a frontier's probability grows with the geodesic progress it offers toward the
   nearest goal view point (it knows where the goal is).
-- ``semantic``: the prior of the goal category given the type of the room that lies behind the
-  frontier, with calibrated logit noise (it knows what kind of room lies there, not where the
-  object is). The prior is the generator's own placement prior.
+- ``semantic``: what a VLM can read from the marked image: the objects in view around each
+  frontier's mark (those in the room the frontier lies in, or within ``cue_radius`` of it) tell
+  the room type, and the goal's prior in rooms of that type is the answer, with logit noise; a
+  goal instance in view there makes it near 1, and a frontier with nothing recognisable around
+  it gets 0.5. It never reads the map behind a frontier. The priors are the generator's own.
 - ``constant``: 0.5 for every frontier (pure exploration).
+
+How good each part of the simulated perception is (the VLM's quality ``q``, the segmenter's
+misses, false detections and mask noise, the verification's false accepts and rejects) is a
+``PerceptionParams`` of traced values per episode, so that a sweep over any of them is one
+compiled program; docs/PERCEPTION.md gives each default's source.
 """
 from __future__ import annotations
 
@@ -101,6 +108,55 @@ def lookalike_matrix() -> np.ndarray:
 
 
 @struct.dataclass
+class PerceptionParams:
+    """The simulated perception's quality, for one episode (every field a traced float32 ()).
+
+    Attributes:
+      vlm_quality: q in [0, 1], how much of the simulated VLM's evidence reaches its frontier
+        answers: the answer's logit is ``q * L + 2 sqrt(q (1 - q)) * quality_noise * N(0, 1)``
+        for the backend's logit L, so q = 0 answers 0.5 for every frontier (exploration only),
+        q = 1 the backend itself (for the oracle backend: the oracle), and between the answer
+        is both weaker and noisier.
+      seg_miss: per frame, the probability that the segmenter misses a visible goal instance.
+      seg_false: per frame, the probability that it returns a visible look-alike instance
+        (``lookalike_matrix``) as the goal: the false positives that reach verification.
+      seg_mask_shift: each returned mask is shifted by up to this fraction of the image width
+        (uniform per mask and axis, at most ``SimSegmenter.max_shift`` of it), so that its
+        pixels spill onto what lies beside the object (the target's position errs).
+      verify_false_accept: the probability that the presence query answers yes with no goal
+        instance in view.
+      verify_false_reject: the probability that it answers no with one in view.
+    """
+
+    vlm_quality: jax.Array
+    seg_miss: jax.Array
+    seg_false: jax.Array
+    seg_mask_shift: jax.Array
+    verify_false_accept: jax.Array
+    verify_false_reject: jax.Array
+
+
+# The defaults and where each comes from: docs/PERCEPTION.md.
+PERCEPTION_DEFAULTS = dict(vlm_quality=1.0, seg_miss=0.1, seg_false=0.02, seg_mask_shift=0.0,
+                           verify_false_accept=0.0, verify_false_reject=0.0)
+
+
+def perception_params(**overrides) -> PerceptionParams:
+    """``PERCEPTION_DEFAULTS`` with ``overrides`` (ValueError for an unknown field or a value
+    outside [0, 1])."""
+    fields = tuple(f.name for f in dataclasses.fields(PerceptionParams))
+    bad = [k for k in overrides if k not in fields]
+    if bad:
+        raise ValueError(f"unknown perception field {bad[0]!r}; known fields: "
+                         f"{', '.join(fields)}")
+    values = {**PERCEPTION_DEFAULTS, **overrides}
+    for k, v in values.items():
+        if not 0.0 <= float(v) <= 1.0:
+            raise ValueError(f"perception.{k} = {v} is not in [0, 1]")
+    return PerceptionParams(**{k: np.float32(v) for k, v in values.items()})
+
+
+@struct.dataclass
 class EpisodeTruth:
     """Ground truth a simulated backend may read, for one episode.
 
@@ -116,6 +172,8 @@ class EpisodeTruth:
         (traced, so one compiled program runs a backend comparison side by side).
       driver: () int32 index into ``experiments.methods.DRIVERS``: who chooses the episode's
         actions (0: the method's agent; a reference agent of ``sims.reference_agents``).
+      perception: the simulated perception's quality (``PerceptionParams``; traced, like
+        ``vlm_kind``, so variants of it run side by side).
       mesh: None for a procedural house (the camera sees ``house``'s boxes); for a mesh scene
         (``sims.mesh_scene``) the TriMesh the camera sees, while ``house`` holds its collision
         boxes, rooms and objects. Its presence is static: it picks the renderer at trace time.
@@ -130,19 +188,24 @@ class EpisodeTruth:
     goal_room: jax.Array
     vlm_kind: jax.Array
     driver: jax.Array
+    perception: PerceptionParams
     mesh: TriMesh | None = None
 
 
 @dataclasses.dataclass(frozen=True)
 class SimVLM:
     """A simulated VLM answering the paper's two queries; ``EpisodeTruth.vlm_kind`` picks which of
-    ``VLM_KINDS`` answers the frontier query.
+    ``VLM_KINDS`` answers the frontier query, ``EpisodeTruth.perception`` how well.
 
     Attributes:
       progress_scale: oracle's softness, m of geodesic progress per logit unit.
       noise_logit: semantic's logit noise std (calibration noise).
-      lookahead: m beyond a frontier at which the semantic backend reads the room type.
-      presence_error: probability that the presence answer is flipped (all kinds).
+      cue_radius: m; semantic reads a frontier's cues from the objects in view in its room or
+        within this distance of it (what lies around its mark in the image).
+      cue_stride: semantic sees an object when it covers a pixel of the frame subsampled by
+        this stride on both axes (about stride^2 pixels: a VLM does not name a speck).
+      goal_in_view: semantic's answer for a frontier with a goal instance among its cues.
+      quality_noise: logit noise std at q = 1/2 (``PerceptionParams.vlm_quality``).
       presence_pixels: fraction of the image a goal instance must cover to count as present.
       grid_res: m per cell of ``goal_field``.
       split: whose room priors the semantic backend believes (``room_category_prior``).
@@ -151,92 +214,162 @@ class SimVLM:
 
     progress_scale: float = 0.5
     noise_logit: float = 0.75
-    lookahead: float = 0.75
-    presence_error: float = 0.0
+    cue_radius: float = 2.0
+    cue_stride: int = 4
+    goal_in_view: float = 0.95
+    quality_noise: float = 1.0
     presence_pixels: float = 0.002
     grid_res: float = 0.1
     split: str = "hm3d-like"
     other_room_prior: float = 0.02
 
-    def frontier_probs(self, key, truth: EpisodeTruth, robot_xy, pos, heading, valid):
+    def frontier_probs(self, key, truth: EpisodeTruth, robot_xy, pos, valid, inst):
         """Probability per frontier slot that moving there leads to the goal.
 
-        Args: key PRNG key; robot_xy (2,); pos (K, 3); heading (K,) rad; valid (K,) bool.
+        Args: key PRNG key; robot_xy (2,); pos (K, 3) m; valid (K,) bool; inst (H, W) int32
+          the frame's instance ids (the marked image's content).
         Returns: (K,) float32 in [0, 1], 0.5 on invalid slots (the paper's "unseen" value).
         """
-        answers = jnp.stack([self._oracle(truth, robot_xy, pos),
-                             self._semantic(key, truth, pos, heading),
-                             jnp.full(pos.shape[:1], 0.5)])  # in VLM_KINDS order
-        p = answers[truth.vlm_kind]
+        k_sem, k_q = jax.random.split(key)
+        logits = jnp.stack([self._oracle(truth, robot_xy, pos),
+                            self._semantic(k_sem, truth, pos, inst),
+                            jnp.zeros(pos.shape[:1])])  # in VLM_KINDS order
+        q = truth.perception.vlm_quality
+        noise = jax.random.normal(k_q, pos.shape[:1])
+        logit = q * logits[truth.vlm_kind] + 2.0 * jnp.sqrt(q * (1.0 - q)) * (
+            self.quality_noise * noise)
+        p = jnp.where(truth.vlm_kind == VLM_KINDS.index("constant"), 0.5, jax.nn.sigmoid(logit))
         return jnp.where(valid, p, 0.5).astype(jnp.float32)
 
     def _oracle(self, truth: EpisodeTruth, robot_xy, pos):
         at = lambda xy: distance_at(truth.goal_field, xy, truth.grid_origin, self.grid_res)  # noqa: E731
         d_front = jax.vmap(at)(pos[:, :2])
         progress = jnp.where(jnp.isfinite(d_front), at(robot_xy) - d_front, -10.0)
-        return jax.nn.sigmoid(progress / self.progress_scale)
+        return progress / self.progress_scale
 
-    def _semantic(self, key, truth: EpisodeTruth, pos, heading):
-        ahead = pos[:, :2] + self.lookahead * jnp.stack([jnp.cos(heading), jnp.sin(heading)], -1)
-        room = jax.vmap(lambda xy: room_at(truth.house, xy))(ahead)
-        prior = jnp.asarray(room_category_prior(self.split))
-        room_type = truth.house.room_type[room]
-        prior = prior[room_type, truth.goal]
-        # "plant in the bathroom": a reader of the goal text believes only bathrooms hold it
-        named = (truth.goal_room < 0) | (room_type == truth.goal_room)
-        prior = jnp.where(named, prior, self.other_room_prior)
-        logit = jnp.log(prior + 1e-3) - jnp.log1p(-prior + 1e-3)
-        noise = self.noise_logit * jax.random.normal(key, logit.shape)
-        return jnp.where(room >= 0, jax.nn.sigmoid(logit + noise), 0.5)
+    def _semantic(self, key, truth: EpisodeTruth, pos, inst):
+        """(K,) logits from the objects in view around each frontier (``semantic_evidence``),
+        with logit noise."""
+        p = semantic_evidence(truth, pos, inst, self.split, self.cue_radius, self.cue_stride,
+                              self.goal_in_view, self.other_room_prior)
+        logit = jnp.log(p + 1e-3) - jnp.log1p(-p + 1e-3)
+        return logit + self.noise_logit * jax.random.normal(key, logit.shape)
 
     def presence(self, key, truth: EpisodeTruth, inst, depth):
         """Probability that a goal instance is in view within 5 m (the verification query): an
         instance of the category that breaks the goal's relation (a plant in the kitchen when
-        the goal is "plant in the bathroom") does not count.
+        the goal is "plant in the bathroom") does not count. Wrong with the episode's
+        ``verify_false_reject`` when one is, ``verify_false_accept`` when none is.
 
         Args: inst (H, W) int32 instance ids; depth (H, W) m.
-        Returns: () float32, near 1 when present, near 0 when absent.
+        Returns: () float32, 0.95 for yes, 0.05 for no.
         """
         is_goal = jnp.concatenate([jnp.zeros(1, bool), truth.goal_mask & truth.house.obj_valid])
         hit = is_goal[inst] & (depth > 0.0) & (depth <= 5.0)
         present = jnp.mean(hit) >= self.presence_pixels
-        flip = jax.random.uniform(key) < self.presence_error
-        return jnp.where(present != flip, 0.95, 0.05).astype(jnp.float32)
+        u = jax.random.uniform(key)
+        per = truth.perception
+        yes = jnp.where(present, u >= per.verify_false_reject, u < per.verify_false_accept)
+        return jnp.where(yes, 0.95, 0.05).astype(jnp.float32)
+
+
+@functools.lru_cache(maxsize=None)
+def room_type_given_category(split: str = "hm3d-like") -> np.ndarray:
+    """P(room type | an instance of category c is in the room), (C, R_types) float32: the
+    room types' ``room_category_prior`` column for c, normalised (room types equally likely a
+    priori); a category no room holds gives zeros."""
+    prior = room_category_prior(split).T.astype(np.float64)
+    total = prior.sum(1, keepdims=True)
+    return np.where(total > 0, prior / np.maximum(total, 1e-12), 0.0).astype(np.float32)
+
+
+def semantic_evidence(truth: EpisodeTruth, pos, inst, split: str, cue_radius: float,
+                      stride: int, goal_in_view: float, other_room_prior: float):
+    """What the marked image tells about each frontier, before noise: (K,) float32 P(goal).
+
+    A frontier's cues are the valid objects in view (a pixel of ``inst[::stride, ::stride]``)
+    that lie in the room holding the frontier or within ``cue_radius`` m of it (xy, box
+    centre). Each cue votes for the room types with ``room_type_given_category``; the answer
+    is the goal's ``room_category_prior`` under the mean vote (for an in_room goal,
+    ``other_room_prior`` in rooms of another type), or ``goal_in_view`` when a goal instance is
+    among the cues, or 0.5 without any cue.
+
+    Args: pos (K, 3) m; inst (H, W) int32 instance ids (0 background, k + 1 object k).
+    """
+    house = truth.house
+    n_obj = house.obj_category.shape[0]
+    seen = visible_instances(inst[::stride, ::stride], n_obj) & house.obj_valid  # (O,)
+    centre = 0.5 * (house.obj_aabb[:, :2] + house.obj_aabb[:, 3:5])  # (O, 2)
+    room = jax.vmap(lambda xy: room_at(house, xy))(pos[:, :2])  # (K,)
+    near = jnp.linalg.norm(centre[None] - pos[:, None, :2], axis=-1) <= cue_radius
+    same_room = (house.obj_room[None] == room[:, None]) & (room[:, None] >= 0)
+    cues = seen[None] & (near | same_room)  # (K, O)
+    votes = jnp.asarray(room_type_given_category(split))[house.obj_category]  # (O, R)
+    count = cues.sum(1)
+    p_type = (cues.astype(jnp.float32) @ votes) / jnp.maximum(count, 1)[:, None]  # (K, R)
+    prior = jnp.asarray(room_category_prior(split))[:, truth.goal]  # (R,)
+    types = jnp.arange(prior.shape[0])
+    named = (truth.goal_room < 0) | (types == truth.goal_room)
+    p = p_type @ jnp.where(named, prior, other_room_prior)
+    goal_cue = jnp.any(cues & truth.goal_mask[None], axis=1)
+    p = jnp.where(goal_cue, goal_in_view, p)
+    return jnp.where(count > 0, p, 0.5)
 
 
 @dataclasses.dataclass(frozen=True)
 class SimSegmenter:
     """An open-vocabulary segmenter (image + goal text -> instance masks) from the semantic channel.
 
-    Noise model: each visible goal instance is missed with ``p_miss`` per frame; each visible
-    look-alike instance is returned as the goal with ``p_confuse`` per frame, so false
-    positives reach the VLM verification step.
+    Noise model (``EpisodeTruth.perception``): each visible goal instance is missed with
+    ``seg_miss`` per frame; each visible look-alike instance is returned as the goal with
+    ``seg_false`` per frame, so false positives reach the VLM verification step; each returned
+    mask is shifted by up to ``seg_mask_shift`` of the image width.
 
     Attributes:
       max_masks: M, masks per frame (label image values 1..M).
-      p_miss, p_confuse: per-frame, per-instance probabilities.
+      max_shift: the largest mask shift, as a fraction of the image width (it sizes the
+        padding, so it is static; ``seg_mask_shift`` beyond it is clipped to it).
     """
 
     max_masks: int = 4
-    p_miss: float = 0.1
-    p_confuse: float = 0.02
+    max_shift: float = 0.125
 
     def __call__(self, key, truth: EpisodeTruth, inst):
         """Label image of target masks: (H, W) int32, 0 = background, m in 1..M = mask m."""
         house = truth.house
+        per = truth.perception
         n_obj = house.obj_category.shape[0]
         visible = visible_instances(inst, n_obj) & house.obj_valid
         is_goal = house.obj_category == truth.goal
         looks = jnp.asarray(lookalike_matrix())[truth.goal]
         looks = looks[house.obj_category]
         k_miss, k_conf = jax.random.split(key)
-        keep = jax.random.uniform(k_miss, (n_obj,)) >= self.p_miss
-        conf = jax.random.uniform(k_conf, (n_obj,)) < self.p_confuse
+        keep = jax.random.uniform(k_miss, (n_obj,)) >= per.seg_miss
+        conf = jax.random.uniform(k_conf, (n_obj,)) < per.seg_false
         detected = visible & ((is_goal & keep) | (looks & conf))
         rank = jnp.cumsum(detected) * detected  # 1..n for detected objects, 0 otherwise
         rank = jnp.where(rank <= self.max_masks, rank, 0)
         table = jnp.concatenate([jnp.zeros(1, jnp.int32), rank.astype(jnp.int32)])
-        return table[inst]
+        labels = table[inst]
+        # a stream of its own: the misses and false detections draw as without the shift
+        return self._shift(jax.random.fold_in(key, 2), labels, per.seg_mask_shift)
+
+    def _shift(self, key, labels, fraction):
+        """Each mask m of ``labels`` moved by its own uniform integer offset of at most
+        ``fraction`` of the width on each axis (pixels moved past the edge are dropped, a
+        moved mask covers another's pixels only where that one has none)."""
+        h, w = labels.shape
+        cap = max(1, int(round(self.max_shift * w)))
+        reach = jnp.clip(jnp.round(fraction * w), 0, cap)
+        offsets = jnp.round(jax.random.uniform(key, (self.max_masks, 2), minval=-1.0,
+                                               maxval=1.0) * reach).astype(jnp.int32)
+        padded = jnp.pad(labels, cap)
+        out = jnp.zeros_like(labels)
+        for m in range(1, self.max_masks + 1):
+            di, dj = offsets[m - 1, 0], offsets[m - 1, 1]
+            moved = jax.lax.dynamic_slice(padded, (cap - di, cap - dj), (h, w)) == m
+            out = jnp.where(moved & (out == 0), m, out)
+        return out
 
 
 def room_at(house: House, xy):

@@ -99,7 +99,7 @@ def _prepare(truth, s: loop.EpisodeState, params, cfg: loop.LoopConfig) -> dict:
     frame = render(truth.house, s.pose, cam)
     _, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
     fr = ofa.perceive(frame.rgb, frame.depth, T_wc, K, s.agent, cfg.agent, params)
-    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
+    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.valid, frame.inst)
     labels = cfg.segmenter(k_seg, truth, frame.inst)
     presence = cfg.vlm.presence(k_pres, truth, frame.inst, frame.depth)
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, params)
@@ -124,7 +124,8 @@ def _programs(cfg: loop.LoopConfig, model_axes):
 
     def vlm_probs(m, tr, s, pa, p):
         fr = p["fr"]
-        return cfg.vlm.frontier_probs(p["k_vlm"], tr, s.pose[:2], fr.pos, fr.heading, fr.valid)
+        return cfg.vlm.frontier_probs(p["k_vlm"], tr, s.pose[:2], fr.pos, fr.valid,
+                                      p["frame"].inst)
 
     def presence_seg(m, tr, s, pa, p):
         inst, depth = p["frame"].inst, p["frame"].depth

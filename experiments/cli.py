@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import dataclasses
 import io
 import os
 import sys
@@ -347,20 +348,17 @@ def experiment(args, flags: tuple[str, ...], given: set[str]) -> configs.Experim
     for dest in flags:
         if dest in given or not args.config:
             run.update(_flag_fields(args, dest))
-    exp = configs.Experiment(run, exp.manager).with_overrides(
+    exp = dataclasses.replace(exp, run=run).with_overrides(
         dict(configs.parse_override(o) for o in args.set))
     if "episodes" in exp.run:
-        exp = configs.Experiment(
-            dict(exp.run, episodes=episode_count(exp.run["episodes"],
-                                                 exp.run.get("split", "hm3d-like"))),
-            exp.manager)
+        exp = dataclasses.replace(exp, run=dict(exp.run, episodes=episode_count(
+            exp.run["episodes"], exp.run.get("split", "hm3d-like"))))
     return exp
 
 
 def run_config_kwargs(args, given: set[str]) -> dict:
     """RunConfig keyword arguments of an `ofjax run` invocation (``experiment``)."""
-    exp = experiment(args, RUN_FLAGS, given)
-    return dict(exp.run, manager=exp.manager)
+    return experiment(args, RUN_FLAGS, given).run_kwargs()
 
 
 def _cmd_run(args):

@@ -1,8 +1,10 @@
 """Experiment config files (TOML) and `section.field=value` overrides.
 
-A config file has two tables: ``[run]`` holds `runner.RunConfig` fields (split, episodes,
-VLM, sensor, ...) and ``[manager]`` the frontier manager's thresholds (`ofjax.manager.
-ManagerParams`, the paper's symbols). `experiments/configs/*.toml` give the paper's setup per
+A config file has three tables: ``[run]`` holds `runner.RunConfig` fields (split, episodes,
+VLM, sensor, ...), ``[manager]`` the frontier manager's thresholds (`ofjax.manager.
+ManagerParams`, the paper's symbols) and ``[perception]`` the simulated perception's quality
+(`experiments.backends.PerceptionParams`: the VLM's q, the segmenter's and the verification's
+error rates). `experiments/configs/*.toml` give the paper's setup per
 split; `ofjax run --config NAME` takes a name from there or a path. Overrides use the same
 dotted names, typed by the field they replace: ``run.episodes=100``, ``manager.tau_merge=2``,
 or a bare field name that only one section has: ``tau_merge=2``.
@@ -17,7 +19,7 @@ import tomllib
 # are needed, so the config names (``available``) are cheap for the `ofjax` command's parser.
 
 CONFIG_DIR = os.path.join(os.path.dirname(__file__), "configs")
-SECTIONS = ("run", "manager")
+SECTIONS = ("run", "manager", "perception")
 
 
 def available() -> list[str]:
@@ -41,7 +43,7 @@ def run_fields() -> dict:
     grid (`ofjax sweep --grid`)."""
     from experiments.runner import RunConfig
     return {f.name: f.default for f in dataclasses.fields(RunConfig)
-            if f.name not in ("out", "manager", "grid", "tags")}
+            if f.name not in ("out", "manager", "perception", "grid", "tags")}
 
 
 def manager_fields() -> dict:
@@ -54,13 +56,22 @@ def manager_fields() -> dict:
     return {f.name: np.asarray(getattr(p, f.name)) for f in dataclasses.fields(ManagerParams)}
 
 
+def perception_fields() -> dict:
+    """PerceptionParams' fields and their default values (NumPy float32 scalars)."""
+    import numpy as np
+
+    from experiments.backends import PERCEPTION_DEFAULTS
+
+    return {k: np.asarray(v, np.float32) for k, v in PERCEPTION_DEFAULTS.items()}
+
+
 def _coerce(key: str, default, value):
     """``value`` (TOML-typed, or a command-line string) as the type of ``default``."""
     import numpy as np
 
     text = isinstance(value, str)
     try:
-        if isinstance(default, np.ndarray):  # a manager threshold
+        if isinstance(default, np.ndarray):  # a manager threshold or a perception rate
             kind = int if default.dtype.kind == "i" else float
             if isinstance(value, bool) or (kind is int and isinstance(value, float)):
                 raise ValueError
@@ -104,7 +115,8 @@ def _field(key: str) -> tuple[str, str, object]:
 
 
 def _fields_of(section: str) -> dict:
-    return run_fields() if section == "run" else manager_fields()
+    return {"run": run_fields, "manager": manager_fields,
+            "perception": perception_fields}[section]()
 
 
 def qualified(key: str) -> str:
@@ -139,19 +151,26 @@ def coerce(key: str, value):
 
 @dataclasses.dataclass(frozen=True)
 class Experiment:
-    """A resolved config: ``run`` RunConfig keyword arguments and ``manager`` threshold
-    overrides ({field: value}), both plain Python values."""
+    """A resolved config: ``run`` RunConfig keyword arguments, ``manager`` threshold and
+    ``perception`` overrides ({field: value}), all plain Python values."""
 
     run: dict
     manager: dict
+    perception: dict = dataclasses.field(default_factory=dict)
 
     def with_overrides(self, overrides) -> "Experiment":
         """A copy with ``overrides`` ({dotted key: value}, values typed or strings) applied."""
-        run, manager = dict(self.run), dict(self.manager)
+        tables = dict(run=dict(self.run), manager=dict(self.manager),
+                      perception=dict(self.perception))
         for key, value in overrides.items():
             section, name, _ = _field(key)
-            (run if section == "run" else manager)[name] = coerce(key, value)
-        return Experiment(run, manager)
+            tables[section][name] = coerce(key, value)
+        return Experiment(**tables)
+
+    def run_kwargs(self) -> dict:
+        """RunConfig keyword arguments: ``run`` with the ``manager`` and ``perception``
+        overrides."""
+        return dict(self.run, manager=self.manager, perception=self.perception)
 
 
 def load(name: str, overrides=()) -> Experiment:

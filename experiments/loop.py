@@ -363,7 +363,8 @@ def step(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     key, k_vlm, k_seg, k_pres = jax.random.split(s.key, 4)
     fr = obs.frontiers
     with jax.named_scope("vlm_segmenter"):
-        probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
+        probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.valid,
+                                        obs.frame.inst)
         labels = cfg.segmenter(k_seg, truth, obs.frame.inst)
         presence = cfg.vlm.presence(k_pres, truth, obs.frame.inst, obs.frame.depth)
     with jax.named_scope("act"):
@@ -384,7 +385,8 @@ def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
 # Every EpisodeTruth field has a leading episode axis except a mesh scene's TriMesh: all
 # episodes of a scene share it, so it is passed once (unmapped) instead of once per episode.
 TRUTH_AXES = EpisodeTruth(house=0, goal_field=0, grid_origin=0, goal=0, goal_mask=0,
-                          goal_room=0, vlm_kind=0, driver=0, mesh=None)
+                          goal_room=0, vlm_kind=0, driver=0, perception=0,
+                          mesh=None)
 
 
 def batched(model_axes, cfg: LoopConfig, params_axis=None):

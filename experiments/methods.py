@@ -31,12 +31,20 @@ DRIVERS = ("agent", "gt_path", "gt_semantics", "random_actions")
 @dataclasses.dataclass(frozen=True)
 class Method:
     """vlm: a simulated backend of VLM_KINDS, or None for the run's VLM; manager: ManagerParams
-    field -> value; doc; driver: one of DRIVERS."""
+    field -> value; doc; driver: one of DRIVERS; perception: ``backends.PerceptionParams``
+    field -> value, over the run's (an upper bound's perfect perception)."""
 
     vlm: str | None
     manager: dict
     doc: str
     driver: str = "agent"
+    perception: dict = dataclasses.field(default_factory=dict)
+
+
+# No misses, false detections, mask noise or verification errors, and the VLM's full answer.
+PERFECT_PERCEPTION = {"vlm_quality": 1.0, "seg_miss": 0.0, "seg_false": 0.0,
+                      "seg_mask_shift": 0.0, "verify_false_accept": 0.0,
+                      "verify_false_reject": 0.0}
 
 
 METHODS: dict[str, Method] = {
@@ -59,7 +67,8 @@ METHODS: dict[str, Method] = {
                            "ablation: no emergency rotation; an empty frontier set ends the "
                            "episode"),
     "oracle_vlm": Method("oracle", {}, "upper bound: the VLM knows the geodesic progress "
-                                       "toward the goal each frontier offers"),
+                                       "toward the goal each frontier offers, and perception "
+                                       "is perfect", perception=PERFECT_PERCEPTION),
     "gt_path": Method("constant", {}, "reference: the shortest path to the nearest view point "
                                       "of a goal instance, then STOP (SR about 1: a check of "
                                       "episodes, view points and metrics)", driver="gt_path"),

@@ -114,7 +114,7 @@ def study_configs(exp: configs.Experiment, names: list[str], out: str) -> list:
     from experiments.cli import UsageError, episode_count
 
     _check_sets(names)
-    kwargs = dict(exp.run, manager=exp.manager)
+    kwargs = exp.run_kwargs()
     if "episodes" in kwargs:
         try:
             kwargs["episodes"] = episode_count(kwargs["episodes"],

@@ -23,7 +23,8 @@ from tqdm import tqdm
 
 from experiments import distributed, loop, methods, plots, program_cache, report, vlm_loop
 from experiments.batches import Batches, episode_devices, sim_batch, sim_stream
-from experiments.backends import VLM_KINDS, EpisodeTruth, SimVLM
+from experiments.backends import (PERCEPTION_DEFAULTS, VLM_KINDS, EpisodeTruth,
+                                  PerceptionParams, SimVLM, perception_params)
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
 from ofjax import frontiernet as fnet
@@ -61,24 +62,39 @@ SHIPPED_POINTNAV = str(importlib.resources.files("policies") / "weights" / "poin
 class Variant:
     """One way the episodes run, beside the others in the same compiled program: a method
     (``experiments.methods``), the simulated VLM kind answering, and a grid point of manager
-    thresholds ((field, value) pairs), which wins over the method's own settings."""
+    thresholds and perception rates ((field, value) pairs, bare field names: none is in both),
+    which wins over the method's own settings."""
 
     method: str
     vlm: str
     point: tuple = ()
 
     def params(self, base: ManagerParams) -> ManagerParams:
-        return methods.manager_params(self.method, base, **dict(self.point))
+        return methods.manager_params(self.method, base, **self._section("manager"))
+
+    def perception(self, run: dict) -> PerceptionParams:
+        """The run's perception overrides ``run``, then the method's, then the point's."""
+        return perception_params(**{**dict(run), **methods.method(self.method).perception,
+                                    **self._section("perception")})
+
+    def _section(self, section: str) -> dict:
+        return {k: v for k, v in self.point if _section_of(k) == section}
 
     def tags(self) -> dict:
         """The fields that tell this variant's results.jsonl rows apart."""
         return dict(method=self.method, vlm=self.vlm,
-                    point={f"manager.{k}": v for k, v in self.point})
+                    point={f"{_section_of(k)}.{k}": v for k, v in self.point})
 
     @property
     def label(self) -> str:
         return " ".join([self.method, f"vlm={self.vlm}"]
                         + [f"{k}={v:g}" for k, v in self.point])
+
+
+def _section_of(field: str) -> str:
+    """"perception" for a PerceptionParams field, else "manager" (``manager_params`` rejects
+    a name that is neither)."""
+    return "perception" if field in PERCEPTION_DEFAULTS else "manager"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -135,8 +151,11 @@ class RunConfig:
     network_frames: int = learned_frontiers.LearnedFrontierConfig().network_frames
     network_dtype: str = "float32"  # learned: FrontierNet's computation dtype, or "bfloat16"
     manager: tuple = ()  # (field, value) pairs: ManagerParams thresholds other than the paper's
+    # (field, value) pairs: PerceptionParams other than the defaults (docs/PERCEPTION.md)
+    perception: tuple = ()
     method: tuple = ("openfrontier",)  # experiments.methods; several run side by side
-    # grid points, each (key, value) pairs with keys manager fields, "method" or "vlm": all of
+    # grid points, each (key, value) pairs with keys manager or perception fields, "method"
+    # or "vlm": all of
     # them run side by side (x method x vlm where a point leaves those out)
     grid: tuple = ()
     tags: tuple = ()  # (key, value) pairs added to every row's point: a sweep's fixed values
@@ -146,6 +165,8 @@ class RunConfig:
             object.__setattr__(self, "vlm", tuple(self.vlm.split(",")))
         if isinstance(self.manager, dict):
             object.__setattr__(self, "manager", tuple(sorted(self.manager.items())))
+        if isinstance(self.perception, dict):
+            object.__setattr__(self, "perception", tuple(sorted(self.perception.items())))
         if isinstance(self.method, str):
             object.__setattr__(self, "method", tuple(self.method.split(",")))
         object.__setattr__(self, "grid", tuple(tuple(sorted(dict(p).items())) for p in self.grid))
@@ -158,8 +179,9 @@ class RunConfig:
             raise ValueError("run.network_frames must be positive")
         if self.network_dtype not in fnet.DTYPES:
             raise ValueError(f"run.network_dtype must be one of {', '.join(fnet.DTYPES)}")
-        for v in self.variants():  # unknown methods and fields fail here
+        for v in self.variants():  # unknown methods and fields, bad rates fail here
             v.params(self.manager_params())
+            v.perception(dict(self.perception))
         known = VLM_KINDS + EXTERNAL_VLMS
         bad = [v for v in self.vlm if v not in known] or ([] if self.vlm else [""])
         if bad:
@@ -350,6 +372,12 @@ def _select_episodes(split: str, seed: int, episodes: int, categories: tuple,
     return houses, rows, excluded
 
 
+def default_perception(n: int) -> PerceptionParams:
+    """The default perception for each of n episodes (leading axis n): what a truth batch
+    holds until ``with_variants`` gives each variant its own."""
+    return jax.tree.map(lambda v: np.full(n, v), perception_params())
+
+
 def episode_inputs(chunks, rows):
     """Per-episode device inputs: (EpisodeTruth batch, start poses (N, 3), metadata list)."""
     house = jax.tree.map(lambda *xs: np.stack(xs), *[
@@ -361,7 +389,8 @@ def episode_inputs(chunks, rows):
     fields = np.stack([chunks[c].goal_field[i] for c, i in rows])
     truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2], goal=cat,
                          goal_mask=np.stack([chunks[c].goal_mask[i] for c, i in rows]),
-                         goal_room=room, vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat))
+                         goal_room=room, vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
+                         perception=default_perception(len(rows)))
     start = np.stack([chunks[c].start_pose[i] for c, i in rows])
     meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
                  object_category=CATEGORIES[chunks[c].object_category[i]],
@@ -394,6 +423,7 @@ def scene_inputs(cfg: RunConfig):
                          grid_origin=house.bounds[:, :2], goal=cat, goal_mask=goal_mask,
                          goal_room=np.full_like(cat, -1),
                          vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
+                         perception=default_perception(len(rows)),
                          mesh=scene.mesh)  # shared: loop.TRUTH_AXES
     meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
                  object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
@@ -609,22 +639,25 @@ def write_plots(out_dir, truth, episodes, trajs, mgrs, rows):
 
 
 def with_variants(truth: EpisodeTruth, start, meta, variants: list[Variant],
-                  base: ManagerParams):
+                  base: ManagerParams, perception: dict | None = None):
     """The same episodes once per variant (variant-major), for a side-by-side comparison.
 
-    Returns (truth, start, meta with each variant's tags, manager params stacked per episode:
-    NumPy leaves with a leading (len(variants) * n) axis)."""
+    ``perception``: the run's perception overrides ({field: value}), under each variant's own.
+    Returns (truth with each variant's VLM kind, driver and perception, start, meta with each
+    variant's tags, manager params stacked per episode: NumPy leaves with a leading
+    (len(variants) * n) axis)."""
     n = len(meta)
     tile = lambda v: np.concatenate([v] * len(variants))  # noqa: E731
+    per_variant = lambda xs: jax.tree.map(lambda *x: np.repeat(np.stack(x), n, 0), *xs)  # noqa: E731
     # an external VLM's episodes carry the oracle's kind: the simulated answers go unused
     kinds = [VLM_KINDS.index(v.vlm) if v.vlm in VLM_KINDS else 0 for v in variants]
     drivers = [methods.DRIVERS.index(methods.method(v.method).driver) for v in variants]
-    truth = jax.tree.map(tile, truth.replace(mesh=None)).replace(
+    truth = jax.tree.map(tile, truth.replace(mesh=None, perception=None)).replace(
         mesh=truth.mesh, vlm_kind=np.repeat(kinds, n).astype(np.int32),
-        driver=np.repeat(drivers, n).astype(np.int32))
+        driver=np.repeat(drivers, n).astype(np.int32),
+        perception=per_variant([v.perception(perception or {}) for v in variants]))
     meta = [dict(m, **v.tags()) for v in variants for m in meta]
-    params = jax.tree.map(lambda *xs: np.repeat(np.stack(xs), n, 0),
-                          *[jax.tree.map(np.asarray, v.params(base)) for v in variants])
+    params = per_variant([jax.tree.map(np.asarray, v.params(base)) for v in variants])
     return truth, tile(start), meta, params
 
 
@@ -766,7 +799,7 @@ def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
     n_eps = len(meta)
     variants = cfg.variants()
     truth, start, meta, manager = with_variants(truth, start, meta, variants,
-                                                cfg.manager_params())
+                                                cfg.manager_params(), dict(cfg.perception))
     for i, m in enumerate(meta):  # index: the episode's place in the run (results.jsonl's order)
         m.update(index=i, split=cfg.split, point={**dict(cfg.tags), **m["point"]})
     keys = np.asarray(jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i))(
@@ -784,10 +817,12 @@ def standin_inputs(cfg: RunConfig) -> RunInputs:
         house=house, goal_field=np.zeros((1, *layout.nav.shape), np.float32),
         grid_origin=house.bounds[:, :2], goal=np.zeros(1, np.int32),
         goal_mask=np.zeros((1, layout.spec.max_objects), bool), goal_room=np.full(1, -1, np.int32),
-        vlm_kind=np.zeros(1, np.int32), driver=np.zeros(1, np.int32))
+        vlm_kind=np.zeros(1, np.int32), driver=np.zeros(1, np.int32),
+        perception=default_perception(1))
     meta = [dict(point={})]
     truth, start, meta, manager = with_variants(truth, np.zeros((1, 3), np.float32), meta,
-                                                cfg.variants(), cfg.manager_params())
+                                                cfg.variants(), cfg.manager_params(),
+                                                dict(cfg.perception))
     keys = np.zeros((len(meta), 2), np.uint32)
     return RunInputs(truth, start, keys, manager, meta, cfg.variants(), 0)
 

@@ -67,7 +67,7 @@ def sim_answers(truth, s: loop.EpisodeState, obs: loop.Observation, cfg: loop.Lo
     """(frontier probs (K,), presence ()) the in-loop simulated VLM gives this step."""
     _, k_vlm, _, k_pres = jax.random.split(s.key, 4)  # as loop.step splits it
     fr = obs.frontiers
-    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.heading, fr.valid)
+    probs = cfg.vlm.frontier_probs(k_vlm, truth, s.pose[:2], fr.pos, fr.valid, obs.frame.inst)
     presence = cfg.vlm.presence(k_pres, truth, obs.frame.inst, obs.frame.depth)
     return probs, presence
 

@@ -1,7 +1,7 @@
 """`ofjax sweep CONFIG --grid FIELD=v1,v2 ...`: a grid of config values on the same episodes.
 
-Manager thresholds (``manager.*``), the method (``run.method``) and the simulated VLM
-(``run.vlm``) are traced inputs of the episode loop: all of their grid points run side by side
+Manager thresholds (``manager.*``), the simulated perception's quality (``perception.*``), the
+method (``run.method``) and the simulated VLM (``run.vlm``) are traced inputs of the episode loop: all of their grid points run side by side
 in ONE compiled program over (point x episode) (``runner.RunConfig.grid``). Any other ``run.*``
 field changes shapes or static settings, so each of its values gets its own run folder and its
 own compile. With ``compare`` every traced point also runs alone, one after another, in the same
@@ -29,7 +29,7 @@ COMPARED = ("episode_id", "scene_id", "method", "vlm", "point", "success", "spl"
 
 
 def traced(key: str) -> bool:
-    return key.startswith("manager.") or key in TRACED_RUN
+    return key.startswith(("manager.", "perception.")) or key in TRACED_RUN
 
 
 def parse_grid(texts: list[str]) -> list[tuple[str, tuple]]:
@@ -67,8 +67,8 @@ def grid_points(fields: list[tuple[str, tuple]], listed: bool = False) -> list[d
 
 
 def _loop_point(point: dict) -> tuple:
-    """A grid point's traced part as RunConfig.grid wants it: manager fields by their bare
-    names, and "method" / "vlm"."""
+    """A grid point's traced part as RunConfig.grid wants it: manager and perception fields by
+    their bare names (no field name is in both), and "method" / "vlm"."""
     return tuple((k.split(".", 1)[1], v) for k, v in point.items() if traced(k))
 
 
@@ -85,9 +85,9 @@ def groups(exp: configs.Experiment, points: list[dict], out: str, progress: bool
         by_fixed.setdefault(fixed, []).append(_loop_point(p))
     out_groups = []
     for fixed, loop_points in by_fixed.items():
-        kwargs = {**exp.run, **{k.split(".", 1)[1]: v for k, v in fixed}}
+        kwargs = {**exp.run_kwargs(), **{k.split(".", 1)[1]: v for k, v in fixed}}
         name = _folder_name(dict(fixed))
-        cfg = runner.RunConfig(**kwargs, manager=exp.manager,
+        cfg = runner.RunConfig(**kwargs,
                                grid=tuple(p for p in loop_points if p), tags=fixed,
                                out=os.path.join(out, name), progress=progress)
         out_groups.append((name, dict(fixed), cfg))

@@ -17,6 +17,27 @@ def test_shipped_configs_hold_the_papers_setup(name):
         assert value == pytest.approx(float(np.asarray(getattr(paper, field)))), field
     assert {"tau_merge", "r_clear", "r_near", "t_stall", "eps_stall", "p_presence",
             "g_min"} <= set(exp.manager)
+    from experiments.backends import PERCEPTION_DEFAULTS
+    assert exp.perception == pytest.approx(PERCEPTION_DEFAULTS)  # every field, the defaults
+
+
+def test_perception_overrides_reach_the_run_and_its_variants():
+    """A bare perception field resolves to its section; the run's value reaches each variant
+    under the method's own (oracle_vlm: perfect perception) and a grid point's wins."""
+    exp = configs.load("hm3d-like", ["seg_miss=0.3", "perception.verify_false_accept=0.1"])
+    assert exp.perception["seg_miss"] == 0.3 and exp.perception["verify_false_accept"] == 0.1
+    cfg = runner.RunConfig(**dict(exp.run_kwargs(), episodes=4),
+                           method=("openfrontier", "oracle_vlm"),
+                           grid=({"seg_false": 0.5},))
+    got = {v.method: v.perception(dict(cfg.perception)) for v in cfg.variants()}
+    assert float(got["openfrontier"].seg_miss) == pytest.approx(0.3)
+    assert float(got["openfrontier"].seg_false) == pytest.approx(0.5)
+    assert float(got["oracle_vlm"].seg_miss) == 0.0
+    assert float(got["oracle_vlm"].seg_false) == pytest.approx(0.5)  # the point wins
+    v = cfg.variants()[0]
+    assert v.tags()["point"] == {"perception.seg_false": 0.5}
+    with pytest.raises(ValueError, match="not in"):
+        runner.RunConfig(episodes=4, perception={"seg_miss": 2.0})
 
 
 def test_overrides_are_typed_by_their_field():

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.backends import EpisodeTruth, SimVLM
+from experiments.backends import EpisodeTruth, SimVLM, perception_params
 from sims import episodes as ep_lib
 from sims import goals
 from sims.furniture import COLOURED_PARTS
@@ -128,7 +128,8 @@ def test_presence_follows_the_relation(houses):
     house = jax.tree.map(jnp.asarray, h)
     truth = EpisodeTruth(house=house, goal_field=jnp.zeros((4, 4)), grid_origin=jnp.zeros(2),
                          goal=jnp.int32(plant), goal_mask=jnp.asarray(goals.satisfies(h, goal)),
-                         goal_room=jnp.int32(r_in), vlm_kind=jnp.int32(0), driver=jnp.int32(0))
+                         goal_room=jnp.int32(r_in), vlm_kind=jnp.int32(0), driver=jnp.int32(0),
+                         perception=perception_params())
     vlm, key = SimVLM(), jax.random.PRNGKey(0)
     depth = jnp.full((30, 40), 2.0)
     for k, want in ((k_in, True), (k_out, False)):
