@@ -7,8 +7,8 @@ empty cache directory: the first time generates them and writes the cache, the s
 
 ``--stages [--batches 64:256,64:1024]``: generates the houses of ``--episodes`` episodes without
 the cache, twice per (houses per grid call : episodes per field call) in one process (the
-first pass compiles, the second does not), and prints each stage's seconds (``sims.episodes.make_episodes``'s ``timings``): where a cold run's
-episode set-up goes.
+first pass compiles, the second does not), and prints each stage's seconds
+(``sims.episodes.make_episodes``'s ``timings``): where a cold run's episode set-up goes.
 """
 from __future__ import annotations
 

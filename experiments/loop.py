@@ -277,8 +277,9 @@ class _Thought(NamedTuple):
     visible: jax.Array  # (O,) bool instances in this frame (``visible_instances``)
 
 
-def _think(truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers, probs, merge, labels,
-           presence, key, params: LoopParams, cfg: LoopConfig) -> _Thought:
+def _think(truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
+           probs, merge, labels, presence, key, params: LoopParams,
+           cfg: LoopConfig) -> _Thought:
     K = jnp.asarray(intrinsics(cfg.camera))
     frame, T_wc = obs.frame, obs.T_wc
     with jax.named_scope("agent"):

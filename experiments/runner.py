@@ -648,7 +648,9 @@ def with_variants(truth: EpisodeTruth, start, meta, variants: list[Variant],
     (len(variants) * n) axis)."""
     n = len(meta)
     tile = lambda v: np.concatenate([v] * len(variants))  # noqa: E731
-    per_variant = lambda xs: jax.tree.map(lambda *x: np.repeat(np.stack(x), n, 0), *xs)  # noqa: E731
+    def per_variant(trees):  # one tree per variant -> leaves (len(variants) * n, ...)
+        return jax.tree.map(lambda *x: np.repeat(np.stack(x), n, 0), *trees)
+
     # an external VLM's episodes carry the oracle's kind: the simulated answers go unused
     kinds = [VLM_KINDS.index(v.vlm) if v.vlm in VLM_KINDS else 0 for v in variants]
     drivers = [methods.DRIVERS.index(methods.method(v.method).driver) for v in variants]

@@ -1,11 +1,12 @@
 """`ofjax sweep CONFIG --grid FIELD=v1,v2 ...`: a grid of config values on the same episodes.
 
 Manager thresholds (``manager.*``), the simulated perception's quality (``perception.*``), the
-method (``run.method``) and the simulated VLM (``run.vlm``) are traced inputs of the episode loop: all of their grid points run side by side
-in ONE compiled program over (point x episode) (``runner.RunConfig.grid``). Any other ``run.*``
-field changes shapes or static settings, so each of its values gets its own run folder and its
-own compile. With ``compare`` every traced point also runs alone, one after another, in the same
-process: the speed-up of the side-by-side program is measured, not assumed, and the one-by-one
+method (``run.method``) and the simulated VLM (``run.vlm``) are traced inputs of the episode
+loop: all of their grid points run side by side in ONE compiled program over (point x
+episode) (``runner.RunConfig.grid``). Any other ``run.*`` field changes shapes or static
+settings, so each of its values gets its own run folder and its own compile. With ``compare``
+every traced point also runs alone, one after another, in the same process: the speed-up of
+the side-by-side program is measured, not assumed, and the one-by-one
 results are checked against the side-by-side ones.
 
 The sweep folder holds one run folder per structural value (``all`` when there is none), each
