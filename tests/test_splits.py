@@ -139,6 +139,26 @@ def test_split_stats_agree_with_the_episodes():
     assert sum(s["categories"].values()) == len(d0)
     assert sum(s["room_types"].values()) == int(eps.houses.room_valid.sum())
     assert f"hm3d-like v{splits.load_split('hm3d-like').version}" in format_stats(s)
+    h = eps.houses
+    objects = h.obj_valid.sum(1)
+    assert s["figures"]["objects_per_room"][0] == pytest.approx(
+        float((objects / h.room_valid.sum(1)).mean()))
+    chairs = (h.obj_valid & (h.obj_category == CATEGORIES.index("chair"))).sum(1)
+    assert s["figures"]["chair_instances"] == pytest.approx((chairs.mean(), np.median(chairs)))
+
+
+def test_world_stats_print_the_benchmark_s_figures_with_their_sources():
+    """Every figure the split reports that the benchmark file records is printed beside it,
+    with its source tag; every recorded figure is one the split reports."""
+    from experiments.split_stats import benchmark_stats, format_stats, split_stats
+    s = split_stats("hm3d-like", houses=1, seed=3)
+    real = benchmark_stats("hm3d-like")
+    assert set(real["figures"]) <= set(s["figures"])
+    text = format_stats(s)
+    for name, (_, source) in real["figures"].items():
+        line = next(ln for ln in text.splitlines() if ln.startswith(name + " |"))
+        assert source in line and source[:3] in ("[C]", "[V]", "[M]")
+    assert benchmark_stats("ovon-like:val_unseen")["benchmark"] == "HM3D-OVON val"
 
 
 def test_benchmark_episode_count_comes_from_the_split():
