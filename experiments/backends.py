@@ -37,13 +37,16 @@ from sims.render import visible_instances
 from sims.splits import load_split
 from sims.trirender import TriMesh
 
-# Categories a segmenter prompted with the key may return by mistake (look-alikes).
+# Categories a segmenter prompted with the key may return by mistake (look-alikes). Pictures
+# for tv_monitor and plant: the confusions real detectors make on HM3D (tv 23% and potted plant
+# 0% proposal precision beside some 22 pictures a scene, ../shared/reference/CALIBRATION.md
+# section 5).
 LOOKALIKES = {
     "chair": ("sofa", "desk"),
     "bed": ("sofa",),
-    "plant": ("shelf",),
+    "plant": ("shelf", "picture"),
     "toilet": ("sink", "bathtub"),
-    "tv_monitor": ("cabinet", "shelf"),
+    "tv_monitor": ("cabinet", "shelf", "picture"),
     "sofa": ("bed", "chair", "seating"),
     "table": ("desk", "counter"),
     "picture": ("tv_monitor",),
@@ -137,7 +140,7 @@ class PerceptionParams:
 
 
 # The defaults and where each comes from: docs/PERCEPTION.md.
-PERCEPTION_DEFAULTS = dict(vlm_quality=1.0, seg_miss=0.1, seg_false=0.02, seg_mask_shift=0.0,
+PERCEPTION_DEFAULTS = dict(vlm_quality=1.0, seg_miss=0.1, seg_false=0.55, seg_mask_shift=0.0,
                            verify_false_accept=0.0, verify_false_reject=0.0)
 
 

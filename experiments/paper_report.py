@@ -15,7 +15,9 @@ folder holding run folders at any depth. Two kinds of folder are recognised on t
 
 REPORT_DIR/report.md then holds: (1) SR and SPL per method and split with 95% intervals, a
 detailed table with SoftSPL and DTG, and paired differences between variants on the same
-episodes (a variant: method, agent setup such as ``frontiers=learned``, prompt set, point);
+episodes (a variant: method, agent setup such as ``frontiers=learned``, prompt set, point),
+then the same with intervals from a bootstrap over houses, SR and SPL also at step limits of
+200 and 350 read from the same rows;
 (2) the failure decomposition (report.FAILURE_MODES) as a table and failure_modes.png; (3)
 SR/SPL per object category; (4) sweep charts, metric against each grid field; (5)
 prompt-study charts and paired differences against the first set; (6) a few copied top-down
@@ -48,6 +50,9 @@ METRICS = (("success", "SR", ""), ("spl", "SPL", ""), ("soft_spl", "SoftSPL", ""
 REQUIRED_FIELDS = ("episode_id", "scene_id", "object_category", "success", "spl", "soft_spl",
                    "distance_to_goal", "failure_mode", "vlm")
 TRAJECTORIES_PER_RUN = 3
+# Step limits SR and SPL are also read at, from the same rows: an episode succeeds within L
+# steps when it succeeded with num_steps <= L (the agent does not know the limit).
+STEP_LIMITS = (200, 350, 500)
 # Segment colours of the failure chart (BGR): success green, the failures warm to grey.
 FAILURE_COLOURS = ((115, 158, 0), (0, 94, 213), (167, 121, 204), (0, 159, 230), (120, 120, 120))
 
@@ -188,6 +193,7 @@ def normalize_row(row: dict, config: dict, run: str) -> dict:
     out["method"] = method_of(row)
     out["setup"] = setup_text(run_cfg)
     out["point"] = dict(row.get("point") or {})
+    out["max_steps"] = int(run_cfg.get("max_steps", STEP_LIMITS[-1]))
     out["variant"] = variant_label(out, out["point"])
     out["run"] = run
     return out
@@ -308,6 +314,55 @@ def detailed_table(rows: list[dict]) -> Table:
                                                 for k, _, u in METRICS])
     header = ["method", "split", "episodes"] + [f"{n} ({u})" if u else n for _, n, u in METRICS]
     return Table("detailed", header, body, intervals=tuple(header[3:]))
+
+
+def within(rows: list[dict], limit: int) -> list[dict]:
+    """The rows as they read under a step limit of ``limit``: success and SPL kept where the
+    episode took at most ``limit`` steps, 0 where it took more."""
+    out = []
+    for r in rows:
+        ok = int(r.get("num_steps", 0)) <= limit
+        out.append(dict(r, success=bool(r["success"]) and ok,
+                        spl=float(r["spl"]) if ok else 0.0))
+    return out
+
+
+def house_table(rows: list[dict]) -> Table:
+    """SR and SPL per variant, split and step limit (``STEP_LIMITS`` up to the run's own), each
+    with a 95% interval from a bootstrap over houses (scene_id): what holds for new houses."""
+    body = []
+    for (variant, split), g in group_rows(rows, "variant", "split").items():
+        houses = [str(r["scene_id"]) for r in g]
+        for limit in [L for L in STEP_LIMITS if L <= min(r["max_steps"] for r in g)]:
+            cut = within(g, limit)
+            body.append([variant, split, limit, len(g), len(set(houses))] + [
+                Interval(*stats.cluster_mean_ci([float(r[k]) for r in cut], houses))
+                for k in ("success", "spl")])
+    return Table("sr_spl_by_house", ["method", "split", "step limit", "episodes", "houses",
+                                     "SR", "SPL"], body, intervals=("SR", "SPL"))
+
+
+def house_differences(rows: list[dict]) -> Table:
+    """``variant_differences``' pairs with intervals from a bootstrap over houses."""
+    body = []
+    plain = [r for r in rows if not r["point"] and not r.get("prompt_set")]
+    for (split,), g in group_rows(plain, "split").items():
+        variants = list(dict.fromkeys(r["variant"] for r in g))
+        by = {v: {(str(r["episode_id"]), str(r["scene_id"])): r for r in g if r["variant"] == v}
+              for v in variants}
+        for v in variants[1:]:
+            shared = [k for k in by[variants[0]] if k in by[v]]
+            if not shared:
+                continue
+            for key, label, _ in METRICS[:2]:
+                d = stats.cluster_paired_difference(
+                    [float(by[variants[0]][k][key]) for k in shared],
+                    [float(by[v][k][key]) for k in shared], [k[1] for k in shared])
+                body.append([split, f"{v} - {variants[0]}", label, d["n"], d["clusters"],
+                             difference(d), d["wins"], d["losses"]])
+    return Table("paired_by_house", ["split", "difference", "metric", "paired episodes",
+                                     "houses", "mean", "wins", "losses"], body,
+                 intervals=("mean",))
 
 
 def failure_counts(rows: list[dict]) -> dict[tuple, dict[str, int]]:
@@ -637,6 +692,15 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
     paired = variant_differences(rows)
     md += ["### Paired, on the same episodes", "",
            _table(out_dir, paired, None if paired.rows else
+                  "_No two variants of a split share episodes._"), ""]
+    by_house = house_differences(rows)
+    md += ["### Clustered by house, at several step limits", "",
+           "Episodes of one house are not independent: these intervals resample houses "
+           f"(scene_id; {stats.RESAMPLES:,} resamples, seed 0), each the mean over all the "
+           "episodes of the houses drawn. SR and SPL at a step limit L are read from the same "
+           "rows: an episode counts as a success within L when it succeeded in at most L "
+           "steps.", "", _table(out_dir, house_table(rows)), "",
+           _table(out_dir, by_house, None if by_house.rows else
                   "_No two variants of a split share episodes._"), ""]
     counts = failure_counts(rows)
     md += ["## 2. Failure modes", "",

@@ -5,6 +5,11 @@ its coverage at the few hundred episodes of a benchmark split. SPL and the other
 means have no closed form worth trusting (a spike at 0 and a spread above): their intervals are
 percentile bootstraps over episodes. A paired difference resamples episodes, not runs, so two
 methods on the same episodes are compared on what differs between them.
+
+Episodes of one house are not independent (its layout makes them all easy or all hard), so
+intervals that claim to hold for new houses resample houses: ``cluster_mean_ci`` and
+``cluster_paired_difference`` draw houses with replacement and take the mean over all the
+episodes of the drawn houses (the ratio estimator, for houses with different episode counts).
 """
 from __future__ import annotations
 
@@ -74,4 +79,47 @@ def paired_difference(a, b, level: float = LEVEL, resamples: int = RESAMPLES,
         raise ValueError(f"paired metrics need equal 1-D shapes, got {a.shape} and {b.shape}")
     mean, lo, hi = mean_ci(b - a, level, resamples, seed)
     return dict(n=int(a.size), mean=mean, low=lo, high=hi, wins=int((b > a).sum()),
+                losses=int((b < a).sum()))
+
+
+def _cluster_sums(values: np.ndarray, clusters) -> tuple[np.ndarray, np.ndarray]:
+    """Per cluster (in sorted label order): the values' sum and count."""
+    _, idx = np.unique(np.asarray(clusters).astype(str), return_inverse=True)
+    return np.bincount(idx, weights=values), np.bincount(idx).astype(np.float64)
+
+
+def cluster_mean_ci(values, clusters, level: float = LEVEL, resamples: int = RESAMPLES,
+                    seed: int = 0) -> tuple[float, float, float]:
+    """(mean, low, high) of ``values`` (n,) whose episodes belong to ``clusters`` (n,) labels
+    (houses): percentile bootstrap over clusters, each resample the mean over every episode of
+    the clusters drawn (with replacement, as many as there are). Deterministic for a ``seed``;
+    NaNs for no values."""
+    x = np.asarray(values, np.float64)
+    if x.size == 0:
+        return (float("nan"),) * 3
+    sums, counts = _cluster_sums(x, clusters)
+    rng = np.random.default_rng(seed)
+    k = sums.size
+    means = np.empty(resamples)
+    block = max(1, 2_000_000 // k)
+    for lo in range(0, resamples, block):
+        hi = min(resamples, lo + block)
+        pick = rng.integers(0, k, (hi - lo, k))
+        means[lo:hi] = sums[pick].sum(1) / counts[pick].sum(1)
+    tail = (1 - level) / 2 * 100
+    low, high = np.percentile(means, [tail, 100 - tail])
+    return float(x.mean()), float(low), float(high)
+
+
+def cluster_paired_difference(a, b, clusters, level: float = LEVEL,
+                              resamples: int = RESAMPLES, seed: int = 0) -> dict:
+    """``paired_difference`` with its interval from ``cluster_mean_ci`` over the houses the
+    episodes belong to: {"n", "clusters", "mean", "low", "high", "wins", "losses"}."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or np.shape(clusters) != a.shape:
+        raise ValueError(f"paired metrics need equal 1-D shapes, got {a.shape}, {b.shape} and "
+                         f"{np.shape(clusters)} clusters")
+    mean, lo, hi = cluster_mean_ci(b - a, clusters, level, resamples, seed)
+    return dict(n=int(a.size), clusters=int(np.unique(np.asarray(clusters).astype(str)).size),
+                mean=mean, low=lo, high=hi, wins=int((b > a).sum()),
                 losses=int((b < a).sum()))

@@ -316,12 +316,14 @@ def _group_sofa(rng):
 
 
 def _group_sofa_cushions(rng):
-    """A sofa with one or two cushions leaning on its back (the mp3d-like split's sofa)."""
+    """A sofa with one or two cushions on the middle of its seat, between the arms: within the
+    reach the generator asks of every object (0.8 m from free floor; one leaning on the back
+    would lie beyond it on a deep sofa)."""
     group = _group_sofa(rng)
-    sofa = group[0][1]
-    w = sofa[0][2][0] * 2
+    base = group[0][1][1]  # ("base", lo, hi): the seat, between the arms
+    seat, v_mid = base[2][0] * 2, 0.5 * (base[1][1] + base[2][1])
     for u in rng.choice([-0.3, 0.0, 0.3], int(rng.integers(1, 3)), replace=False):
-        group.append(("cushion", _cushion(rng, u * w, 0.2, 0.45)))
+        group.append(("cushion", _cushion(rng, u * seat, v_mid - 0.075, base[2][2])))
     return group
 
 

@@ -89,12 +89,15 @@ def test_object_boxes_and_aabbs_agree(houses):
         assert set(h.box_inst[h.box_valid & (h.box_inst > 0)]) == set(_objects(h) + 1)
         for k in _objects(h):
             mine = h.box_valid & (h.box_inst == k + 1)
-            assert mine.sum() >= 2  # silhouettes are built from several boxes
+            # silhouettes are built from several boxes; a cushion is one pad
+            assert mine.sum() >= (1 if CATEGORIES[h.obj_category[k]] == "cushion" else 2)
             union = np.concatenate([lo[mine].min(0), hi[mine].max(0)])
             np.testing.assert_allclose(h.obj_aabb[k], union, atol=1e-5)
 
 
 def test_objects_do_not_overlap(houses):
+    """Boxes around objects are disjoint, but for a cushion on a sofa: within the sofa's
+    footprint, on its seat."""
     for h in houses:
         idx = _objects(h)
         a = h.obj_aabb[idx]
@@ -102,7 +105,14 @@ def test_objects_do_not_overlap(houses):
         inter = np.clip(np.minimum(hi[:, None], hi[None]) - np.maximum(lo[:, None], lo[None]),
                         0, None).prod(-1)
         np.fill_diagonal(inter, 0)
-        assert inter.max() < 1e-6
+        cats = [CATEGORIES[c] for c in h.obj_category[idx]]
+        for i, j in zip(*np.nonzero(inter >= 1e-6)):
+            assert (cats[i], cats[j]) in (("cushion", "sofa"), ("sofa", "cushion")), (cats[i],
+                                                                                      cats[j])
+            inner, outer = (i, j) if cats[i] == "cushion" else (j, i)
+            assert (lo[inner, :2] >= lo[outer, :2] - 1e-6).all()
+            assert (hi[inner, :2] <= hi[outer, :2] + 1e-6).all()
+            assert lo[inner, 2] > lo[outer, 2] + 0.1  # on the seat, not on the floor
 
 
 def test_goal_categories_and_room_priors(houses):

@@ -344,7 +344,7 @@ def test_every_report_table_has_a_csv_with_its_numbers(runs):
     _, out, md = runs
     linked = md_tables_before_links(md)
     names = {"runs.csv", "sr_spl.csv", "detailed.csv", "paired_differences.csv",
-             "failure_modes.csv", "categories.csv", "sweep_sweep.csv", "prompts_prompts.csv",
+             "sr_spl_by_house.csv", "paired_by_house.csv", "failure_modes.csv", "categories.csv", "sweep_sweep.csv", "prompts_prompts.csv",
              "prompts_prompts_differences.csv"}
     assert set(linked) == names and names <= set(os.listdir(out))
     compared = 0
@@ -515,3 +515,29 @@ def test_table_cells_of_another_kind_are_refused(tmp_path):
         Table("t", ["a"], [[Interval(0.5, 0.1, 0.9)]]).write_csv(str(tmp_path))
     with pytest.raises(TypeError, match="str cell in a column of Interval"):
         Table("t", ["a"], [["0.5"]], intervals=("a",)).write_csv(str(tmp_path))
+
+
+def test_house_clustered_tables_at_step_limits(tmp_path):
+    """SR within a step limit counts successes in at most that many steps; the intervals are
+    stats' bootstrap over houses on those rows; a run of 350 steps reports no 500 limit."""
+    a = make_rows([1, 1, 0, 1, 1, 0, 1, 0, 1], method="openfrontier")
+    b = make_rows([1, 0, 0, 1, 0, 0, 1, 0, 0], method="nearest_frontier")
+    for i, r in enumerate(a + b):
+        r["num_steps"] = (150, 300, 340)[i % 3]
+    write_run(str(tmp_path / "run"), a + b, max_steps=350)
+    rows = [r for run in paper_report.load_runs([str(tmp_path / "run")]) for r in run["rows"]]
+    table = paper_report.house_table(rows)
+    got = {(line[0], line[2]): line for line in table.rows}
+    assert {limit for _, limit in got} == {200, 350}
+    line = got[("openfrontier", 200)]
+    ok = [float(r["success"] and r["num_steps"] <= 200) for r in a]
+    want = stats.cluster_mean_ci(ok, [r["scene_id"] for r in a])
+    assert (line[3], line[4]) == (9, 3)
+    assert (line[5].value, line[5].low, line[5].high) == pytest.approx(want)
+    diffs = paper_report.house_differences(rows)
+    sr = next(line for line in diffs.rows if line[2] == "SR")
+    d = stats.cluster_paired_difference([float(r["success"]) for r in a],
+                                        [float(r["success"]) for r in b],
+                                        [r["scene_id"] for r in a])
+    assert sr[1] == "nearest_frontier - openfrontier" and sr[4] == 3
+    assert (sr[5].value, sr[5].low, sr[5].high) == pytest.approx((d["mean"], d["low"], d["high"]))
