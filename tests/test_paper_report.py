@@ -344,8 +344,8 @@ def test_every_report_table_has_a_csv_with_its_numbers(runs):
     _, out, md = runs
     linked = md_tables_before_links(md)
     names = {"runs.csv", "sr_spl.csv", "detailed.csv", "paired_differences.csv",
-             "sr_spl_by_house.csv", "paired_by_house.csv", "failure_modes.csv", "categories.csv", "sweep_sweep.csv", "prompts_prompts.csv",
-             "prompts_prompts_differences.csv"}
+             "sr_spl_by_house.csv", "paired_by_house.csv", "failure_modes.csv", "categories.csv",
+             "sweep_sweep.csv", "prompts_prompts.csv", "prompts_prompts_differences.csv"}
     assert set(linked) == names and names <= set(os.listdir(out))
     compared = 0
     for name, tables in linked.items():
