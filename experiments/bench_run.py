@@ -11,7 +11,7 @@ batch sizes, for these setups:
                       depth, more than 160 x 120 has. A step's arithmetic does not depend
                       on the weights, but the run's does: detection runs on the keyframes
                       only, and the weights steer the episodes (random ones take ~50 steps
-                      and many rotation keyframes; gpu_issue7.sh PARTS=learned_trained
+                      and many rotation keyframes; scripts/gpu_at_scale.sh PARTS=learned_trained
                       times trained ones)
   learned-bf16+pointnav  the same with FrontierNet computing in bfloat16
                       (``run.network_dtype``)

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# PointNav training on the device machine (issue 5), one call of at most 10 minutes. Run from
+# PointNav training on the device machine, one call of at most 10 minutes. Run from
 # the repo root with the mujoco wheels in .whl/. The run folder lives on the device's disk
 # (RUN, default /tmp/pointnav), so back-to-back calls on a warm machine resume one another.
 # Stages, each optional:
@@ -17,7 +17,7 @@ set -o pipefail
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 run=${RUN:-/tmp/pointnav}
-out=${OUT:-/tmp/gpu_issue5}; mkdir -p "$out"
+out=${OUT:-/tmp/gpu_train_pointnav}; mkdir -p "$out"
 ofjax="python3 -m experiments.cli"
 quiet() { grep -v -e "Failed to import" -e "rematerialization" -e "bfc_allocator"; }
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# FrontierNet training on the device machine (issue 6), one call of at most 10 minutes. Run from
+# FrontierNet training on the device machine, one call of at most 10 minutes. Run from
 # the repo root with the mujoco wheels in .whl/. The run folder lives on the device's disk
 # (RUN, default /tmp/frontiernet), so back-to-back calls on a warm machine resume one another;
 # a run folder keeps its network: ENCODER, INPUT, BATCH, HOUSES must not change between calls.
@@ -29,7 +29,7 @@ set -o pipefail
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 run=${RUN:-/tmp/frontiernet}
-out=${OUT:-/tmp/gpu_issue6}; mkdir -p "$out"
+out=${OUT:-/tmp/gpu_train_frontiernet}; mkdir -p "$out"
 ofjax="python3 -m experiments.cli"
 quiet() { grep -v -e "Failed to import" -e "rematerialization" -e "bfc_allocator"; }
 net="--encoder ${ENCODER:-resnet34} --input-size ${INPUT:-320} --resolution ${RESOLUTION:-160x120}"
