@@ -343,23 +343,9 @@ def house_table(rows: list[dict]) -> Table:
 
 
 def house_differences(rows: list[dict]) -> Table:
-    """``variant_differences``' pairs with intervals from a bootstrap over houses."""
-    body = []
-    plain = [r for r in rows if not r["point"] and not r.get("prompt_set")]
-    for (split,), g in group_rows(plain, "split").items():
-        variants = list(dict.fromkeys(r["variant"] for r in g))
-        by = {v: {(str(r["episode_id"]), str(r["scene_id"])): r for r in g if r["variant"] == v}
-              for v in variants}
-        for v in variants[1:]:
-            shared = [k for k in by[variants[0]] if k in by[v]]
-            if not shared:
-                continue
-            for key, label, _ in METRICS[:2]:
-                d = stats.cluster_paired_difference(
-                    [float(by[variants[0]][k][key]) for k in shared],
-                    [float(by[v][k][key]) for k in shared], [k[1] for k in shared])
-                body.append([split, f"{v} - {variants[0]}", label, d["n"], d["clusters"],
-                             difference(d), d["wins"], d["losses"]])
+    """``variant_differences``' pairs with intervals from a bootstrap over houses (scene_id)."""
+    body = [[split, name, label, d["n"], d["clusters"], difference(d), d["wins"], d["losses"]]
+            for split, name, label, d in _variant_pairs(rows, lambda r: str(r["scene_id"]))]
     return Table("paired_by_house", ["split", "difference", "metric", "paired episodes",
                                      "houses", "mean", "wins", "losses"], body,
                  intervals=("mean",))
@@ -520,18 +506,24 @@ def _episode_key(r: dict) -> tuple:
     return (str(r["episode_id"]), str(r["scene_id"]), r["vlm"], r["method"])
 
 
-def against_first(groups: dict[str, list[dict]], key: str, episode_key) -> dict[str, dict]:
+def against_first(groups: dict[str, list[dict]], key: str, episode_key,
+                  cluster=None) -> dict[str, dict]:
     """{name: stats.paired_difference(first group, group)} of metric ``key`` for every group
     after the first (in ``groups``' order), on the episodes both ran, matched by
-    ``episode_key(row)``; groups that share none are left out."""
-    values = {n: {episode_key(r): float(r[key]) for r in g} for n, g in groups.items()}
-    first, *rest = values
+    ``episode_key(row)``; groups that share none are left out. With ``cluster(row)`` (a
+    house label) the intervals are stats.cluster_paired_difference's, over those clusters."""
+    by = {n: {episode_key(r): r for r in g} for n, g in groups.items()}
+    first, *rest = by
     out = {}
     for name in rest:
-        shared = sorted(set(values[first]) & set(values[name]))
-        if shared:
-            out[name] = stats.paired_difference([values[first][k] for k in shared],
-                                                [values[name][k] for k in shared])
+        shared = sorted(set(by[first]) & set(by[name]))
+        if not shared:
+            continue
+        a = [float(by[first][k][key]) for k in shared]
+        b = [float(by[name][k][key]) for k in shared]
+        out[name] = (stats.paired_difference(a, b) if cluster is None else
+                     stats.cluster_paired_difference(a, b, [cluster(by[first][k])
+                                                            for k in shared]))
     return out
 
 
@@ -541,21 +533,28 @@ def paired_differences(rows: list[dict], names: list[str], key: str) -> dict[str
     return against_first({n: _set_rows(rows, n) for n in names}, key, _episode_key)
 
 
-def variant_differences(rows: list[dict]) -> Table:
-    """Per split, every variant minus the split's first (run folders in path order), SR
-    and SPL paired over the episodes both ran (matched by episode_id and scene_id): what a
-    detector, controller or method changes on the same episodes. Sweep points and prompt sets
-    are left to their own sections."""
-    body = []
+def _variant_pairs(rows: list[dict], cluster=None):
+    """(split, "variant - first", metric label, paired difference) for SR and SPL of every
+    variant after its split's first, on the episodes both ran (matched by episode_id and
+    scene_id), sweep points and prompt sets left out; ``cluster`` as in ``against_first``."""
     plain = [r for r in rows if not r["point"] and not r.get("prompt_set")]
     for (split,), g in group_rows(plain, "split").items():
         variants = list(dict.fromkeys(r["variant"] for r in g))
         groups = {v: [r for r in g if r["variant"] == v] for v in variants}
         for key, label, _ in METRICS[:2]:
             for name, d in against_first(groups, key, lambda r: (str(r["episode_id"]),
-                                                                  str(r["scene_id"]))).items():
-                body.append([split, f"{name} - {variants[0]}", label, d["n"], difference(d),
-                             d["wins"], d["losses"]])
+                                                                  str(r["scene_id"])),
+                                         cluster).items():
+                yield split, f"{name} - {variants[0]}", label, d
+
+
+def variant_differences(rows: list[dict]) -> Table:
+    """Per split, every variant minus the split's first (run folders in path order), SR
+    and SPL paired over the episodes both ran (matched by episode_id and scene_id): what a
+    detector, controller or method changes on the same episodes. Sweep points and prompt sets
+    are left to their own sections."""
+    body = [[split, name, label, d["n"], difference(d), d["wins"], d["losses"]]
+            for split, name, label, d in _variant_pairs(rows)]
     return Table("paired_differences", ["split", "difference", "metric", "paired episodes",
                                         "mean", "wins", "losses"], body, intervals=("mean",))
 

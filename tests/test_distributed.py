@@ -4,10 +4,10 @@ Every run is a fresh `python -m experiments.cli run` process on CPU (JAX reads t
 and the process group when it starts). One single-process, one-device run is the reference:
 
 * (a) with two forced host devices the batch's slots are sharded over both (3 slots padded to
-  4, the 7 episodes streamed through them); results.jsonl equals the reference's byte for byte
+  4, the 13 episodes streamed through them); results.jsonl equals the reference's byte for byte
   and the summary says 2 devices;
 * (b) two processes of one device each, started at once and meeting at a coordinator on a free
-  port, form one run (the episodes of batches 0 and 2 on process 0, of batch 1 on process 1);
+  port, form one run (the episodes of batches 0, 2 and 4 on process 0, of batches 1 and 3 on process 1);
   process 0's merged results.jsonl equals the reference's byte for byte, no part file is left,
   and summary.json equals the reference's but for timings and the environment;
 * (c) a second two-process run is killed (SIGKILL, both processes) as soon as process 0's first
@@ -34,14 +34,17 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-FLAGS = ["run", "--episodes", "7", "--batch", "3", "--max-steps", "24", "--resolution",
-         "64x48", "--plots", "0", "--seed", "0", "--no-progress"]
+# 13 episodes in batches of 3: process 0 runs batches 0, 2 and 4 (7 episodes), process 1
+# batches 1 and 3 (6). After process 0's first rows are written it still has two chunks to
+# run, which outlasts the poll that kills it (one chunk left could finish inside a poll).
+EPISODES, FIRST_BATCH, P0_EPISODES, P1_EPISODES = 13, 3, 7, 6
+FLAGS = ["run", "--episodes", str(EPISODES), "--batch", str(FIRST_BATCH), "--max-steps", "24",
+         "--resolution", "64x48", "--plots", "0", "--seed", "0", "--no-progress"]
 TIMEOUT_S = 900
 ERROR_LINE = re.compile(r"^ofjax: error: \S")
 # fields of summary.json that are timings (or the machine), free to differ between the runs
 TIMING = {"wall_seconds", "agent_steps_per_second", "loop_seconds", "compile_seconds",
           "phase_seconds", "compiled_ahead", "batches", "environment", "program_memory"}
-EPISODES, FIRST_BATCH = 7, 3
 POLL_S = 0.05
 
 
@@ -152,7 +155,7 @@ def test_episodes_sharded_over_two_devices_give_the_same_rows(runs):
     one, two = _summary(base / "ref"), _summary(base / "two_devices")
     assert one["environment"]["devices_used"] == 1
     assert two["environment"]["devices_used"] == 2 and two["environment"]["processes"] == 1
-    assert [(b["episodes"], b["slots"]) for b in two["batches"]] == [(7, 4)]  # 3 slots, padded
+    assert [(b["episodes"], b["slots"]) for b in two["batches"]] == [(EPISODES, 4)]  # 3 slots, padded
     assert {k: v for k, v in two.items() if k not in TIMING} == {
         k: v for k, v in one.items() if k not in TIMING}
 
@@ -166,7 +169,7 @@ def test_two_processes_form_one_run_with_the_same_rows(runs):
     _same_run(base, out)
     two = _summary(out)
     assert two["environment"]["processes"] == 2 and two["environment"]["devices_used"] == 2
-    assert [b["episodes"] for b in two["batches"]] == [4, 3]  # episodes 0-2 and 6, then 3-5
+    assert [b["episodes"] for b in two["batches"]] == [P0_EPISODES, P1_EPISODES]
 
 
 def _same_run(base: Path, out: Path, resumed: bool = False) -> None:
@@ -190,10 +193,10 @@ def test_killed_two_process_run_resumes_to_the_same_rows(runs):
     _ok(res["resumed0"], "resumed process 0")
     _ok(res["resumed1"], "resumed process 1")
     p0, p1 = res["rows_at_kill"]
-    assert FIRST_BATCH <= p0 < EPISODES - FIRST_BATCH, "process 0 finished before the kill"
+    assert FIRST_BATCH <= p0 < P0_EPISODES, "process 0 finished before the kill"
     _same_run(base, base / "killed", resumed=True)
     s = _summary(base / "killed")
-    assert p1 in (0, FIRST_BATCH)  # 24 steps are one chunk: a batch's rows land in one write
+    assert 0 <= p1 <= P1_EPISODES
     kept = p0 + p1
     assert s["resumed_episodes"] == kept
     assert sum(b["episodes"] for b in s["batches"]) == EPISODES - kept

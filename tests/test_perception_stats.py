@@ -31,6 +31,7 @@ def test_counts_are_those_of_the_rendered_frames():
     rng = np.random.default_rng(1)
     res = ep_lib.EpisodeConfig().for_split("hm3d-like").nav.resolution
     want = {c: ([], []) for c in counts}
+    draw = jax.jit(lambda house, pose: render(house, pose, cam).inst)
     for k in range(2):
         ii, jj = np.nonzero(eps.nav[k])
         pick = rng.integers(0, len(ii), 3)
@@ -39,8 +40,7 @@ def test_counts_are_those_of_the_rendered_frames():
         yaw = rng.uniform(-np.pi, np.pi, 3)
         house = jax.tree.map(lambda v: jnp.asarray(v[k]), eps.houses)
         for f in range(3):
-            inst = np.asarray(render(house, jnp.asarray([x[f], y[f], yaw[f]], jnp.float32),
-                                     cam).inst)
+            inst = np.asarray(draw(house, jnp.asarray([x[f], y[f], yaw[f]], jnp.float32)))
             ids = set(np.unique(inst)) - {0}
             seen = [o for o in range(eps.houses.obj_valid.shape[1])
                     if o + 1 in ids and eps.houses.obj_valid[k, o]]
