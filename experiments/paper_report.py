@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gzip
 import json
 import os
 import shutil
@@ -104,16 +105,26 @@ def _usage(message: str):
 
 # --- loading --------------------------------------------------------------------------------
 
-def find_run_dirs(dirs: list[str]) -> list[str]:
-    """The run folders (holding results.jsonl) in or under ``dirs``, sorted, each once.
+RESULTS = ("results.jsonl", "results.jsonl.gz")  # a run's rows, plain or as committed
 
-    UsageError for a DIR that does not exist or holds no results.jsonl at any depth."""
+
+def results_path(run_dir: str) -> str:
+    """The run folder's results file: results.jsonl, else results.jsonl.gz."""
+    plain = os.path.join(run_dir, RESULTS[0])
+    return plain if os.path.exists(plain) else os.path.join(run_dir, RESULTS[1])
+
+
+def find_run_dirs(dirs: list[str]) -> list[str]:
+    """The run folders (holding results.jsonl or results.jsonl.gz) in or under ``dirs``,
+    sorted, each once.
+
+    UsageError for a DIR that does not exist or holds no results file at any depth."""
     found = []
     for d in dirs:
         if not os.path.isdir(d):
             raise _usage(f"{d}: no such folder")
         here = sorted(os.path.normpath(root) for root, subdirs, files in os.walk(d)
-                      if "results.jsonl" in files)
+                      if any(name in files for name in RESULTS))
         if not here:
             raise _usage(f"{d} holds no results.jsonl (not a run folder, nor a folder of runs)")
         found += here
@@ -131,10 +142,11 @@ def _read_json(path: str, default=None):
 
 
 def read_rows(path: str) -> list[dict]:
-    """results.jsonl's rows. A last line without its newline is a write torn by a kill (or one
-    still being written) and is left out; any other bad line is a UsageError."""
+    """results.jsonl's rows (or a gzipped copy's, by the .gz name). A last line without its
+    newline is a write torn by a kill (or one still being written) and is left out; any other
+    bad line is a UsageError."""
     try:
-        with open(path) as f:
+        with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
             lines = f.read().split("\n")
     except OSError as e:
         raise _usage(f"cannot read {path}: {e}") from None
@@ -235,10 +247,9 @@ def load_runs(dirs: list[str]) -> list[dict]:
     for p in paths:
         label = os.path.relpath(os.path.abspath(p), common)
         config = _read_json(os.path.join(p, "config.json"), {})
-        rows = [normalize_row(r, config, label)
-                for r in read_rows(os.path.join(p, "results.jsonl"))]
+        rows = [normalize_row(r, config, label) for r in read_rows(results_path(p))]
         if not rows:
-            raise _usage(f"{p}/results.jsonl holds no rows")
+            raise _usage(f"{results_path(p)} holds no rows")
         _label_varying_fields(rows)
         runs.append(dict(path=p, label=label, config=config, rows=rows,
                          sweep=_read_json(os.path.join(p, "sweep.json"))))

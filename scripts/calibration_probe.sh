@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The perception calibration probe: on EPISODES hm3d-like episodes (default 500), sweeps of the
+# The perception calibration probe: on EPISODES hm3d-like episodes (default 500, 160x120 RGB-D,
+# the evaluation's resolution), sweeps of the
 # verification false-accept rate (VFA values), each one compiled program:
 #   - openfrontier over VLM quality q x VFA,
 #   - the other methods and reference agents over VFA,
@@ -14,7 +15,7 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD
 out=${OUT:-/tmp/calibration_probe}; mkdir -p "$out"
 n=${EPISODES:-500}
 vfa=${VFA:-0,0.2,0.4}
-common=(--episodes "$n" --set run.batch=4096 --no-compare --no-progress)
+common=(--episodes "$n" --resolution 160x120 --set run.batch=4096 --no-compare --no-progress)
 {
   date -u; nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || nproc
   $py -m experiments.cli sweep hm3d-like "${common[@]}" --grid method=openfrontier \

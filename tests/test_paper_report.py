@@ -7,6 +7,7 @@ whose numbers are the table's, and every chart an SVG holding its series, points
 from __future__ import annotations
 
 import csv
+import gzip
 import json
 import os
 import re
@@ -541,3 +542,20 @@ def test_house_clustered_tables_at_step_limits(tmp_path):
                                         [r["scene_id"] for r in a])
     assert sr[1] == "nearest_frontier - openfrontier" and sr[4] == 3
     assert (sr[5].value, sr[5].low, sr[5].high) == pytest.approx((d["mean"], d["low"], d["high"]))
+
+
+def test_a_gzipped_run_reports_as_its_plain_copy(tmp_path):
+    rows = make_rows([1, 0, 1, 1, 0, 0, 1, 0, 1])
+    write_run(tmp_path / "plain" / "run", rows, pictures=0)
+    write_run(tmp_path / "packed" / "run", rows, pictures=0)
+    plain = tmp_path / "packed" / "run" / "results.jsonl"
+    with open(plain, "rb") as src, gzip.open(str(plain) + ".gz", "wb") as dst:
+        dst.write(src.read())
+    plain.unlink()
+    assert paper_report.find_run_dirs([str(tmp_path / "packed")]) == [
+        str(tmp_path / "packed" / "run")]
+    md = {}
+    for name in ("plain", "packed"):
+        paper_report.write_report([str(tmp_path / name)], str(tmp_path / f"{name}-report"))
+        md[name] = (tmp_path / f"{name}-report" / "report.md").read_text()
+    assert md["packed"] == md["plain"] and "0.556" in md["plain"]  # SR 5/9
