@@ -14,7 +14,7 @@ py=${PYTHON:-python3}
 export PYTHONUNBUFFERED=1 PYTHONPATH=/tmp/site:$PWD
 out=${OUT:-/tmp/calibration_probe}; mkdir -p "$out"
 n=${EPISODES:-500}
-vfa=${VFA:-0,0.2,0.4}
+vfa=${VFA:-0,0.03,0.06,0.1}
 common=(--episodes "$n" --resolution 160x120 --set run.batch=4096 --no-compare --no-progress)
 {
   date -u; nvidia-smi --query-gpu=name --format=csv,noheader 2>/dev/null || nproc
