@@ -141,7 +141,7 @@ class PerceptionParams:
 
 # The defaults and where each comes from: docs/PERCEPTION.md.
 PERCEPTION_DEFAULTS = dict(vlm_quality=1.0, seg_miss=0.1, seg_false=0.55, seg_mask_shift=0.0,
-                           verify_false_accept=0.0, verify_false_reject=0.0)
+                           verify_false_accept=0.06, verify_false_reject=0.0)
 
 
 def perception_params(**overrides) -> PerceptionParams:
