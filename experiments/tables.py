@@ -32,6 +32,8 @@ class Interval:
         if not math.isfinite(self.value):
             return "-"
         d = self.digits
+        if not (math.isfinite(self.low) and math.isfinite(self.high)):  # a figure without one
+            return f"{self.value:.{d}f}"
         return f"{self.value:.{d}f} [{self.low:.{d}f}, {self.high:.{d}f}]"
 
 
