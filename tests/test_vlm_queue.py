@@ -278,7 +278,10 @@ def test_a_killed_writer_leaves_a_readable_store(tmp_path):
         time.sleep(0.2)
         if (tmp_path / "answers.sqlite3").exists():
             with sqlite3.connect(tmp_path / "answers.sqlite3", timeout=30) as db:
-                if db.execute("SELECT COUNT(*) FROM answers").fetchone()[0] > 300:
+                # the file exists a moment before the writer has made its tables
+                made = db.execute("SELECT COUNT(*) FROM sqlite_master WHERE type = 'table' "
+                                  "AND name = 'answers'").fetchone()[0]
+                if made and db.execute("SELECT COUNT(*) FROM answers").fetchone()[0] > 300:
                     break
     os.kill(proc.pid, signal.SIGKILL)  # mid-write, as likely as not
     proc.join()
