@@ -31,6 +31,7 @@ from flax import struct
 from experiments.vlm_kinds import VLM_KINDS  # noqa: F401 (re-exported: the runner, tests)
 from sims import vocabulary
 from sims.furniture import GROUPS
+from sims.generator import ROOM_TEXTURES
 from sims.house import CATEGORIES, ROOM_TYPES, House
 from sims.navgrid import distance_at
 from sims.render import visible_instances
@@ -129,6 +130,10 @@ class PerceptionParams:
       verify_false_accept: the probability that the presence query answers yes with no goal
         instance in view.
       verify_false_reject: the probability that it answers no with one in view.
+      vlm_room_cue: the weight the semantic VLM gives the floor under a frontier's mark (which
+        the detector found in this frame, so it is in view) beside the objects around it: the
+        floor tells the room's type up to the types that share its material
+        (``floor_appearance``); 0 reads objects alone.
     """
 
     vlm_quality: jax.Array
@@ -137,11 +142,13 @@ class PerceptionParams:
     seg_mask_shift: jax.Array
     verify_false_accept: jax.Array
     verify_false_reject: jax.Array
+    vlm_room_cue: jax.Array
 
 
 # The defaults and where each comes from: docs/PERCEPTION.md.
-PERCEPTION_DEFAULTS = dict(vlm_quality=1.0, seg_miss=0.1, seg_false=0.55, seg_mask_shift=0.0,
-                           verify_false_accept=0.06, verify_false_reject=0.0)
+PERCEPTION_DEFAULTS = dict(vlm_quality=1.0, seg_miss=0.1, seg_false=0.34, seg_mask_shift=0.0,
+                           verify_false_accept=0.06, verify_false_reject=0.0,
+                           vlm_room_cue=1.0)
 
 
 def perception_params(**overrides) -> PerceptionParams:
@@ -286,14 +293,27 @@ def room_type_given_category(split: str = "hm3d-like") -> np.ndarray:
     return np.where(total > 0, prior / np.maximum(total, 1e-12), 0.0).astype(np.float32)
 
 
+@functools.lru_cache(maxsize=None)
+def floor_appearance() -> np.ndarray:
+    """P(room type | the floor of a room of type t), (R_types, R_types) float32: uniform over
+    the room types whose floors share t's material (``sims.generator.ROOM_TEXTURES``: planks
+    for bedrooms, living and dining rooms, tiles for bathrooms and kitchens, carpet for
+    offices and hallways), as one reads the material, not the paint, from a patch of floor."""
+    floor = [ROOM_TEXTURES[t][0] for t in ROOM_TYPES]
+    same = np.array([[a == b for b in floor] for a in floor], np.float32)
+    return same / same.sum(1, keepdims=True)
+
+
 def semantic_evidence(truth: EpisodeTruth, pos, inst, split: str, cue_radius: float,
                       stride: int, goal_in_view: float, other_room_prior: float):
     """What the marked image tells about each frontier, before noise: (K,) float32 P(goal).
 
     A frontier's cues are the valid objects in view (a pixel of ``inst[::stride, ::stride]``)
     that lie in the room holding the frontier or within ``cue_radius`` m of it (xy, box
-    centre). Each cue votes for the room types with ``room_type_given_category``; the answer
-    is the goal's ``room_category_prior`` under the mean vote (for an in_room goal,
+    centre), and the floor under its mark with weight ``perception.vlm_room_cue`` when the
+    mark lies in a room. Each object votes for the room types with
+    ``room_type_given_category``, the floor with ``floor_appearance``; the answer is the
+    goal's ``room_category_prior`` under the weighted mean vote (for an in_room goal,
     ``other_room_prior`` in rooms of another type), or ``goal_in_view`` when a goal instance is
     among the cues, or 0.5 without any cue.
 
@@ -308,8 +328,11 @@ def semantic_evidence(truth: EpisodeTruth, pos, inst, split: str, cue_radius: fl
     same_room = (house.obj_room[None] == room[:, None]) & (room[:, None] >= 0)
     cues = seen[None] & (near | same_room)  # (K, O)
     votes = jnp.asarray(room_type_given_category(split))[house.obj_category]  # (O, R)
-    count = cues.sum(1)
-    p_type = (cues.astype(jnp.float32) @ votes) / jnp.maximum(count, 1)[:, None]  # (K, R)
+    floor = jnp.asarray(floor_appearance())[house.room_type[jnp.maximum(room, 0)]]  # (K, R)
+    w_floor = jnp.where(room >= 0, truth.perception.vlm_room_cue, 0.0)  # (K,)
+    count = cues.sum(1) + w_floor
+    p_type = (cues.astype(jnp.float32) @ votes + w_floor[:, None] * floor) / jnp.where(
+        count > 0, count, 1.0)[:, None]  # (K, R)
     prior = jnp.asarray(room_category_prior(split))[:, truth.goal]  # (R,)
     types = jnp.arange(prior.shape[0])
     named = (truth.goal_room < 0) | (types == truth.goal_room)

@@ -30,7 +30,7 @@ import numpy as np
 
 from experiments import loop, plots, runner
 from experiments.batches import Batches
-from experiments.paper_report import slug
+from experiments.report import slug
 from ofjax import som
 from sims import navgrid
 from sims.world import World

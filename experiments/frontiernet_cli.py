@@ -15,6 +15,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from experiments import train_flags
+from experiments.cli_args import convert_checkpoint, read_npz
+from experiments.errors import UsageError
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("frontiernet", help="FrontierNet (learned visual frontiers) in JAX: "
@@ -35,33 +39,7 @@ def add_parser(sub) -> None:
                                        "RUN_DIR/weights is a --weights folder)",
                          description="Flags left out take TrainConfig's values "
                                      "(experiments/train_frontiernet.py).")
-    add_train_arguments(tr)
-
-
-def add_train_arguments(p) -> None:
-    """The training flags (`ofjax frontiernet train` and ``python -m
-    experiments.train_frontiernet``). Those left out are None: ``train_frontiernet.
-    config_from_args`` takes TrainConfig's values (here, without JAX, they are not known)."""
-    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
-    p.add_argument("--houses", type=int, help="training houses")
-    p.add_argument("--first-house", type=int,
-                   help="index of the first training house (held-out houses are refused)")
-    p.add_argument("--batch", type=int, help="keyframes per iteration")
-    p.add_argument("--iterations", type=int,
-                   help="optimiser steps in total, across resumed runs")
-    p.add_argument("--minutes", type=float, help="this run's time budget")
-    p.add_argument("--checkpoint-every", type=int)
-    p.add_argument("--eval-houses", type=int,
-                   help="held-out houses scored when training is complete (0: none)")
-    p.add_argument("--eval-keyframes", type=int)
-    p.add_argument("--encoder", help="resnet34 (the original) or resnet18")
-    p.add_argument("--input-size", type=int,
-                   help="side of the network's square input (a multiple of 32)")
-    p.add_argument("--resolution", default="160x120", help="WxH of the RGB-D sensor")
-    p.add_argument("--lr", type=float, help="peak AdamW learning rate")
-    p.add_argument("--dtype", help="computation dtype: float32, or bfloat16 (mixed precision, "
-                                   "float32 weights)")
-    p.add_argument("--no-progress", action="store_true")
+    train_flags.add_frontiernet_arguments(tr)
 
 
 def handle(args) -> None:
@@ -80,7 +58,6 @@ def _train(args) -> None:
 
 
 def _convert(args) -> None:
-    from experiments.cli import convert_checkpoint
     from ofjax import frontiernet_convert
     from ofjax.frontiernet import FrontierNetConfig
 
@@ -89,8 +66,6 @@ def _convert(args) -> None:
 
 def _load_rgbd(path: str, size: int) -> np.ndarray:
     """IN.npz's rgbd, checked; ValueError says what is wrong."""
-    from experiments.cli import read_npz
-
     arrays = read_npz(path)
     if "rgbd" not in arrays:
         raise ValueError(f"{path} lacks rgbd")
@@ -106,7 +81,6 @@ def _load_rgbd(path: str, size: int) -> np.ndarray:
 
 
 def _eval(args) -> None:
-    from experiments.cli import UsageError
     from ofjax import frontiernet, frontiernet_convert
 
     if args.batch < 1:

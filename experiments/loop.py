@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -248,74 +247,37 @@ def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals
       key: the episode's PRNG key after this step.
     """
     # Under vmap the finished episodes of a batch (most of them, late in a batch) do no work.
-    running = ~s.done
-    thought = sparse_batch.cond(running, functools.partial(_think, cfg=cfg), truth, s, obs,
-                                proposals, probs, merge, labels, presence, key, params,
-                                **_sparse(cfg))
-    if cfg.controller != "pointnav":
-        # The map controller's relaxation runs here, between the two conds over running
-        # episodes, so that the program holds one copy of its loops, not one per block size of
-        # each cond; its own sparse loops take only the episodes that sweep (never a finished
-        # one: a batch under sparse_min_batch steps those too, results dropped).
-        with jax.named_scope("controller"):
-            ctrl, iters, converged = planner.refresh(thought.ctrl, thought.plan, cfg.planner,
-                                                     live=running)
-        thought = thought._replace(ctrl=ctrl, iters=iters, converged=converged)
-    return sparse_batch.cond(running, functools.partial(_move, cfg=cfg), model, truth, s,
-                             thought, key, otherwise=s, **_sparse(cfg))
+    return sparse_batch.cond(~s.done, functools.partial(_act, cfg=cfg), model, truth, s, obs,
+                             proposals, probs, merge, labels, presence, key, params,
+                             otherwise=s, **_sparse(cfg))
 
 
-class _Thought(NamedTuple):
-    """A running episode's step up to the map controller's relaxation (``_think``)."""
-
-    agent: object  # the agent's state after this step's update
-    ctrl: object  # the controller's state: the map updated (map), or stepped (pointnav)
-    goal: tuple  # (goal_xy (2,), goal_yaw (), use_yaw ())
-    plan: object  # planner.Plan (map controller); the pointnav controller's (action, info)
-    iters: jax.Array  # () int32 relaxation sweeps (map controller), filled in by ``act``
-    converged: jax.Array  # () bool, likewise
-    visible: jax.Array  # (O,) bool instances in this frame (``visible_instances``)
-
-
-def _think(truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
-           probs, merge, labels, presence, key, params: LoopParams,
-           cfg: LoopConfig) -> _Thought:
+def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
+         probs, merge, labels, presence, key, params: LoopParams,
+         cfg: LoopConfig) -> EpisodeState:
     K = jnp.asarray(intrinsics(cfg.camera))
     frame, T_wc = obs.frame, obs.T_wc
     with jax.named_scope("agent"):
         agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge,
                                     labels, presence, s.arrived, s.unreachable, cfg.agent,
                                     params.manager)
-        goal = ofa.goal(agent_state, T_wc)
+        goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
     with jax.named_scope("controller"):
         if cfg.controller == "pointnav":
             # a stream of its own: sampling actions leaves the simulated backends' draws as
             # they were
             ctrl, action, info = pointnav_controller.act(
-                params.controller, s.ctrl, frame.depth, s.pose, *goal, cfg.pointnav,
-                jax.random.fold_in(key, 7))
-            plan = (action, info)
+                params.controller, s.ctrl, frame.depth, s.pose, goal_xy, goal_yaw, use_yaw,
+                cfg.pointnav, jax.random.fold_in(key, 7))
         else:
             ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
-            plan = planner.prepare(ctrl, s.pose, goal[0], cfg.planner)
-    visible = visible_instances(frame.inst, truth.house.obj_valid.shape[0])
-    return _Thought(agent=agent_state, ctrl=ctrl, goal=goal, plan=plan, iters=jnp.int32(0),
-                    converged=jnp.bool_(False), visible=visible)
-
-
-def _move(model, truth: EpisodeTruth, s: EpisodeState, thought: _Thought, key,
-          cfg: LoopConfig) -> EpisodeState:
-    agent_state, visible = thought.agent, thought.visible
-    with jax.named_scope("controller"):
-        if cfg.controller == "pointnav":
-            ctrl = thought.ctrl
-            action, info = thought.plan
-        else:
-            ctrl, action, info = planner.finish(thought.ctrl, s.pose, *thought.goal,
-                                                thought.plan, thought.iters, thought.converged,
-                                                cfg.planner)
+            # a batch under sparse_min_batch steps its finished episodes too (results
+            # dropped): their fields are not relaxed
+            ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw,
+                                             cfg.planner, live=~s.done)
     action = jnp.where(ofa.wants_stop(agent_state), STOP, action)
     house = truth.house
+    visible = visible_instances(frame.inst, house.obj_valid.shape[0])
     goals = truth.goal_mask & house.obj_valid
     goal_seen = s.goal_seen | jnp.any(visible & goals)
     with jax.named_scope("reference"):

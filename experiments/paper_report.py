@@ -39,6 +39,7 @@ import shutil
 import numpy as np
 
 from experiments import report, stats
+from experiments.errors import UsageError
 from experiments.tables import Interval, Share, Table
 
 # experiments.plots (OpenCV) and experiments.runner (JAX, the simulator) are imported where they
@@ -85,22 +86,16 @@ def handle(args) -> None:
             rows = episode_video.parse_rows(args.videos)
             episode_video.check_rows(load_runs(args.dirs), rows)  # before report.md is written
         except ValueError as e:
-            raise _usage(str(e)) from None
+            raise UsageError(str(e)) from None
     path = write_report(args.dirs, out, trajectories=args.trajectories)
     if rows is not None:
         try:
             md = episode_video.report_videos(load_runs(args.dirs), out, rows)
         except ValueError as e:
-            raise _usage(str(e)) from None
+            raise UsageError(str(e)) from None
         with open(path, "a") as f:
             f.write("\n" + "\n".join(md))
     print(path)
-
-
-def _usage(message: str):
-    from experiments.cli import UsageError  # late: cli imports the heavy commands
-
-    return UsageError(message)
 
 
 # --- loading --------------------------------------------------------------------------------
@@ -122,11 +117,11 @@ def find_run_dirs(dirs: list[str]) -> list[str]:
     found = []
     for d in dirs:
         if not os.path.isdir(d):
-            raise _usage(f"{d}: no such folder")
+            raise UsageError(f"{d}: no such folder")
         here = sorted(os.path.normpath(root) for root, subdirs, files in os.walk(d)
                       if any(name in files for name in RESULTS))
         if not here:
-            raise _usage(f"{d} holds no results.jsonl (not a run folder, nor a folder of runs)")
+            raise UsageError(f"{d} holds no results.jsonl (not a run folder, nor a folder of runs)")
         found += here
     return sorted(set(found), key=lambda p: os.path.realpath(p))
 
@@ -138,7 +133,7 @@ def _read_json(path: str, default=None):
         with open(path) as f:
             return json.load(f)
     except (OSError, ValueError) as e:
-        raise _usage(f"cannot read {path}: {e}") from None
+        raise UsageError(f"cannot read {path}: {e}") from None
 
 
 def read_rows(path: str) -> list[dict]:
@@ -149,7 +144,7 @@ def read_rows(path: str) -> list[dict]:
         with (gzip.open(path, "rt") if path.endswith(".gz") else open(path)) as f:
             lines = f.read().split("\n")
     except OSError as e:
-        raise _usage(f"cannot read {path}: {e}") from None
+        raise UsageError(f"cannot read {path}: {e}") from None
     rows = []
     for k, line in enumerate(lines[:-1]):  # lines[-1] follows the last newline: "" or torn
         if not line.strip():
@@ -157,11 +152,11 @@ def read_rows(path: str) -> list[dict]:
         try:
             rows.append(json.loads(line))
         except ValueError:
-            raise _usage(f"{path}:{k + 1}: not a JSON row") from None
+            raise UsageError(f"{path}:{k + 1}: not a JSON row") from None
     for k, r in enumerate(rows):
         missing = [f for f in REQUIRED_FIELDS if f not in r]
         if missing:
-            raise _usage(f"{path}: row {k + 1} lacks {', '.join(missing)}")
+            raise UsageError(f"{path}: row {k + 1} lacks {', '.join(missing)}")
     return rows
 
 
@@ -211,9 +206,12 @@ def normalize_row(row: dict, config: dict, run: str) -> dict:
     return out
 
 
-def variant_label(row: dict, point: dict) -> str:
-    """What tells apart rows that must not be pooled: method, setup, prompt set, grid point."""
+def variant_label(row: dict, point: dict, vlm: bool = False) -> str:
+    """What tells apart rows that must not be pooled: method, setup, prompt set, grid point,
+    and the row's VLM backend where ``vlm`` (a run that asks one method's rows of several)."""
     label = row["method"]
+    if vlm:
+        label += f" [vlm={row.get('vlm')}]"
     if row.get("setup"):
         label += f" [{row['setup']}]"
     if row.get("prompt_set"):
@@ -223,16 +221,22 @@ def variant_label(row: dict, point: dict) -> str:
 
 def _label_varying_fields(rows: list[dict]) -> None:
     """Relabels a sweep's rows by the point fields that vary across the run: a field held at
-    one value everywhere names no difference (a run of one point keeps its whole point)."""
+    one value everywhere names no difference (a run of one point keeps its whole point). A
+    method whose rows in the run come from several VLM backends (a sweep over run.vlm) gets its
+    backend in the label."""
     values = collections.defaultdict(set)
+    vlms = collections.defaultdict(set)
     for r in rows:
         for k, v in r["point"].items():
             values[k].add(json.dumps(v, sort_keys=True))
+        vlms[r["method"]].add(r.get("vlm"))
     varying = {k for k, vs in values.items() if len(vs) > 1}
-    if varying:
+    several = {m for m, vs in vlms.items() if len(vs) > 1}
+    if varying or several:
         for r in rows:
-            r["variant"] = variant_label(r, {k: v for k, v in r["point"].items()
-                                             if k in varying})
+            point = {k: v for k, v in r["point"].items() if k in varying} if varying \
+                else r["point"]
+            r["variant"] = variant_label(r, point, vlm=r["method"] in several)
 
 
 def load_runs(dirs: list[str]) -> list[dict]:
@@ -249,7 +253,7 @@ def load_runs(dirs: list[str]) -> list[dict]:
         config = _read_json(os.path.join(p, "config.json"), {})
         rows = [normalize_row(r, config, label) for r in read_rows(results_path(p))]
         if not rows:
-            raise _usage(f"{results_path(p)} holds no rows")
+            raise UsageError(f"{results_path(p)} holds no rows")
         _label_varying_fields(rows)
         runs.append(dict(path=p, label=label, config=config, rows=rows,
                          sweep=_read_json(os.path.join(p, "sweep.json"))))
@@ -626,11 +630,6 @@ def prompt_tables(study: dict, names: list[str], name: str) -> tuple[Table, Tabl
 
 # --- trajectories -----------------------------------------------------------------------------
 
-def slug(text: str) -> str:
-    """``text`` as a file-name part: letters, digits, '-', '_' and '.'; others become '_'."""
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text).strip("_") or "run"
-
-
 def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, str, bool]]:
     """Copies the run's first ``count`` trajectories/*.png (by name), and the SVG beside each
     where there is one, into ``out_dir``; returns [(copied PNG's name, caption, SVG copied)],
@@ -641,7 +640,7 @@ def copy_trajectories(run: dict, out_dir: str, count: int) -> list[tuple[str, st
         if os.path.isdir(src) else []
     out = []
     for name in names:
-        dest = f"traj_{slug(run['label'])}_{name}"
+        dest = f"traj_{report.slug(run['label'])}_{name}"
         shutil.copyfile(os.path.join(src, name), os.path.join(out_dir, dest))
         svg = os.path.join(src, name[:-len(".png")] + ".svg")
         if os.path.isfile(svg):
@@ -731,11 +730,11 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
                "Grid: " + "; ".join(f"{k} in {v}" for k, v in grid.items()), ""]
         for field, values in grid.items():
             if len(values) > 1:
-                name = f"sweep_{slug(run['label'])}_{slug(field)}.png"
+                name = f"sweep_{report.slug(run['label'])}_{report.slug(field)}.png"
                 md += [_image(out_dir, name, sweep_chart(run["rows"], field, values),
                               f"{field} sweep"), ""]
-        md += [_table(out_dir, sweep_point_table(run["rows"], f"sweep_{slug(run['label'])}")),
-               ""]
+        table = sweep_point_table(run["rows"], f"sweep_{report.slug(run['label'])}")
+        md += [_table(out_dir, table), ""]
     if not sweeps:
         md += ["_No sweep folders._", ""]
     md += ["## 5. Prompt study", ""]
@@ -745,7 +744,7 @@ def write_report(dirs: list[str], out_dir: str, trajectories: int = TRAJECTORIES
         if not names or not study["rows"]:
             md += ["_No runs below prompts.json._", ""]
             continue
-        per_set, diffs = prompt_tables(study, names, f"prompts_{slug(study['label'])}")
+        per_set, diffs = prompt_tables(study, names, f"prompts_{report.slug(study['label'])}")
         md += [_image(out_dir, f"{per_set.name}.png", prompt_chart(study, names),
                       "prompt sets"), "", _table(out_dir, per_set), "",
                _table(out_dir, diffs, None if diffs.rows else

@@ -14,6 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from experiments import train_flags
+from experiments.cli_args import convert_checkpoint, read_npz
+from experiments.errors import UsageError
+
 
 def add_parser(sub) -> None:
     p = sub.add_parser("pointnav", help="habitat's DD-PPO PointNav policy in JAX: convert "
@@ -32,29 +36,7 @@ def add_parser(sub) -> None:
                                        "RUN_DIR/weights is a --weights folder)",
                          description="Flags left out take TrainConfig's values "
                                      "(experiments/train_pointnav.py).")
-    add_train_arguments(tr)
-
-
-def add_train_arguments(p) -> None:
-    """The training flags (`ofjax pointnav train` and ``python -m experiments.train_pointnav``).
-    Those left out are None: ``train_pointnav.config_from_args`` takes TrainConfig's values
-    (here, without JAX, they are not known)."""
-    p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
-    p.add_argument("--envs", type=int, help="environments = training houses")
-    p.add_argument("--iterations", type=int,
-                   help="collect + update rounds in total, across resumed runs (0: no "
-                   "training, e.g. to score --init's weights on the held-out houses)")
-    p.add_argument("--minutes", type=float, help="this run's time budget")
-    p.add_argument("--eval-houses", type=int,
-                   help="held-out houses scored when training is complete")
-    p.add_argument("--init", help="weights folder to start from when RUN_DIR has no checkpoint "
-                                  "yet")
-    p.add_argument("--rollout-steps", type=int)
-    p.add_argument("--resolution", default="160x120", help="WxH of the depth sensor")
-    p.add_argument("--input-size", type=int,
-                   help="side of the network's square depth input (at most the sensor's)")
-    p.add_argument("--backbone", help="resnet18 or resnet50")
-    p.add_argument("--no-progress", action="store_true")
+    train_flags.add_pointnav_arguments(tr)
 
 
 def handle(args) -> None:
@@ -73,7 +55,6 @@ def _train(args) -> None:
 
 
 def _convert(args) -> None:
-    from experiments.cli import convert_checkpoint
     from policies import pointnav_convert
     from policies.pointnav import PointNavConfig
 
@@ -82,8 +63,6 @@ def _convert(args) -> None:
 
 def _load_inputs(path: str, cfg) -> dict[str, np.ndarray]:
     """IN.npz's four arrays, checked; ValueError names the first bad one."""
-    from experiments.cli import read_npz
-
     arrays = read_npz(path)
     missing = [k for k in ("depth", "pointgoal", "masks", "prev_actions") if k not in arrays]
     if missing:
@@ -117,7 +96,6 @@ def _load_inputs(path: str, cfg) -> dict[str, np.ndarray]:
 
 
 def _eval(args) -> None:
-    from experiments.cli import UsageError
     from policies import pointnav, pointnav_convert
 
     try:

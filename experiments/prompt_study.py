@@ -39,6 +39,9 @@ import os
 import time
 
 from experiments import configs, stats
+from experiments.cli_args import (RUN_FLAGS_SHARED, add_run_flags, episode_count, experiment,
+                                  given_flags)
+from experiments.errors import UsageError
 from experiments.tables import Interval, Table
 
 STUDY_FILE = "prompts.json"
@@ -47,7 +50,6 @@ MATCH_KEYS = ("episode_id", "scene_id", "vlm", "method")
 
 
 def add_parser(sub) -> None:
-    from experiments.cli import add_run_flags
     from ofjax.prompts import available_prompt_sets
 
     p = sub.add_parser("prompts", help="the same episodes under several prompt sets: SR/SPL "
@@ -70,8 +72,6 @@ def add_parser(sub) -> None:
 
 
 def handle(args) -> None:
-    from experiments.cli import RUN_FLAGS_SHARED, UsageError, experiment, given_flags
-
     try:
         exp = experiment(args, RUN_FLAGS_SHARED, given_flags(args.parser, args.argv[1:]))
     except ValueError as e:
@@ -91,7 +91,6 @@ def new_study_dir(root: str = "runs") -> str:
 
 
 def _check_sets(names: list[str]) -> None:
-    from experiments.cli import UsageError
     from ofjax.prompts import available_prompt_sets
 
     known = available_prompt_sets()
@@ -111,7 +110,6 @@ def study_configs(exp: configs.Experiment, names: list[str], out: str) -> list:
     UsageError (one line) for a config that fails RunConfig's checks, a VLM that is not asked
     through the service, or an OUT that already holds a study or a run."""
     from experiments import runner
-    from experiments.cli import UsageError, episode_count
 
     _check_sets(names)
     kwargs = exp.run_kwargs()
@@ -223,7 +221,6 @@ def prompt_study(exp: configs.Experiment, prompt_sets: list[str], out: str,
     the module docstring), writes OUT/prompts.json and prints the comparison table. Returns
     the prompts.json content. Bad input (UsageError, one line) is refused before any run."""
     from experiments import runner
-    from experiments.cli import UsageError
 
     cfgs = study_configs(exp, list(prompt_sets), out)
     cfgs = [dataclasses.replace(c, progress=progress) for c in cfgs]

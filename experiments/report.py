@@ -149,3 +149,8 @@ def write_in_order(path, lines: list[bytes], total: int) -> None:
 def read_jsonl(path) -> list[dict]:
     with open(path) as f:
         return [json.loads(line) for line in f]
+
+
+def slug(text: str) -> str:
+    """``text`` as a file-name part: letters, digits, '-', '_' and '.'; others become '_'."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in text).strip("_") or "run"

@@ -16,6 +16,7 @@ import os
 import numpy as np
 
 from sims import episodes as ep_lib
+from sims import vocabulary
 from sims.house import CATEGORIES, ROOM_TYPES
 from sims.splits import load_split
 
@@ -54,8 +55,10 @@ def split_stats(split: str, houses: int = 16, seed: int = 0) -> dict:
     per_house = dict(rooms_per_floor=rooms, navigable_m2_per_floor=nav_m2,
                      objects_per_room=objects / np.maximum(rooms, 1),
                      objects_per_m2=objects / np.maximum(nav_m2, 1e-9))
+    base = np.array([CATEGORIES.index(vocabulary.base_of(c)) for c in CATEGORIES])
     for c in definition.goal_categories + DISTRACTORS:
-        count = (h.obj_valid & (h.obj_category == CATEGORIES.index(c))).sum(axis=1)
+        # a category with its open-vocabulary variants ("side table" is a table)
+        count = (h.obj_valid & (base[h.obj_category] == CATEGORIES.index(c))).sum(axis=1)
         per_house[f"{c}_instances"] = count
         if c in definition.goal_categories:
             per_house[f"{c}_share"] = (count > 0).astype(float)

@@ -40,7 +40,9 @@ import optax
 
 from experiments import frontiernet_data as fd
 from experiments import training
-from experiments.frontiernet_cli import add_train_arguments as add_arguments  # noqa: F401
+from experiments.cli_args import parse_resolution
+from experiments.errors import UsageError
+from experiments.train_flags import add_frontiernet_arguments as add_arguments  # noqa: F401
 from experiments.training import EVAL_HOUSE_OFFSET
 from ofjax import frontiernet as fnet
 from ofjax.frontiernet_convert import save_params
@@ -294,8 +296,6 @@ def _new_walks(hs: fd.HouseSet, key, cfg: TrainConfig) -> fd.Walkers:
 def config_from_args(args) -> TrainConfig:
     """TrainConfig of parsed ``add_arguments`` flags (None: TrainConfig's value); ValueError
     on bad values."""
-    from experiments.cli import UsageError, parse_resolution
-
     d = TrainConfig()
     args = training.with_defaults(
         args, houses=d.houses, first_house=d.first_house, batch=d.batch,

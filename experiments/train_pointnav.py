@@ -27,7 +27,7 @@ import numpy as np
 from flax import struct
 
 from experiments import training
-from experiments.pointnav_cli import add_train_arguments as add_arguments  # noqa: F401
+from experiments.train_flags import add_pointnav_arguments as add_arguments  # noqa: F401
 from experiments.training import EVAL_HOUSE_OFFSET
 from policies import ppo
 from policies import pointnav

@@ -24,6 +24,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from tqdm import tqdm
 
+from experiments.errors import CommandFailed, UsageError
 from experiments.plots import draw_curves
 from sims.house import HouseSpec
 from sims.world import World
@@ -170,8 +171,6 @@ def main(module, argv=None) -> None:
     p = argparse.ArgumentParser(description=module.__doc__.splitlines()[0])
     module.add_arguments(p)
     args = p.parse_args(argv)
-    from experiments.cli import CommandFailed, UsageError
-
     try:
         train_command(module, args)
     except UsageError as e:
@@ -183,8 +182,6 @@ def main(module, argv=None) -> None:
 def train_command(module, args) -> None:
     """`ofjax ... train`: ``module``'s config_from_args (its ValueError is a usage error), then
     its train; prints the summary."""
-    from experiments.cli import CommandFailed, UsageError
-
     try:
         cfg = module.config_from_args(args)
     except ValueError as e:

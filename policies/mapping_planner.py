@@ -433,47 +433,32 @@ def steer(error, tolerance):
     return jnp.where(jnp.abs(error) < tolerance, MOVE_FORWARD, turn)
 
 
-@struct.dataclass
-class Plan:
-    """One step's planning inputs, made before the field is relaxed (``prepare``).
+def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfig,
+        live=True):
+    """One controller step toward ``goal_xy`` (2,) m, then (if ``use_yaw``) ``goal_yaw`` rad.
 
-    Attributes:
-      blocked: (N, N) bool inflated obstacles, the agent's own cell free.
-      agent_ij, goal_ij: (2,) int32 cells (the goal snapped to a free cell).
-      goal_ok: () bool, a free cell lies within ``snap_radius`` of the goal.
+    ``live``: () bool, False for an episode whose step is computed only to be thrown away (a
+    finished one in a batch stepped as a whole): its field is not relaxed, so that under vmap
+    the relaxation's sparse loop leaves it out.
+
+    Returns:
+      state, action () int32 (never STOP), info dict: ``arrived`` () bool (within
+      ``stop_radius`` of the goal, or of its snapped free cell when it lay on an obstacle),
+      ``aligned`` () bool (arrived and, if ``use_yaw``, yaw within tolerance: nothing left to do),
+      ``unreachable`` () bool (proven: no free cell near the goal or no path on the map),
+      ``path_dist`` () float32 m from the agent's cell to the goal cell (inf: none known),
+      ``iters`` () int32 relaxation sweeps spent.
     """
-
-    blocked: jax.Array
-    agent_ij: jax.Array
-    goal_ij: jax.Array
-    goal_ok: jax.Array
-
-
-def prepare(state: PlannerState, pose, goal_xy, cfg: PlannerConfig) -> Plan:
-    """The part of ``act`` before the relaxation: the inflated map and the goal's free cell."""
     pose = jnp.asarray(pose, jnp.float32)
     goal_xy = jnp.asarray(goal_xy, jnp.float32)
-    agent_ij = jnp.clip(world_to_cell(pose[:2], state.origin, cfg), 0, cfg.map_size - 1)
+    n = cfg.map_size
+    agent_ij = jnp.clip(world_to_cell(pose[:2], state.origin, cfg), 0, n - 1)
     with jax.named_scope("inflate"):
         blocked = inflate(state.obstacle, cfg).at[agent_ij[0], agent_ij[1]].set(False)
     goal_ij, goal_ok = snap_goal(blocked, goal_xy, state.origin, cfg)
-    return Plan(blocked=blocked, agent_ij=agent_ij, goal_ij=goal_ij, goal_ok=goal_ok)
-
-
-def refresh(state: PlannerState, plan: Plan, cfg: PlannerConfig, live=True):
-    """``refresh_field`` toward ``plan``'s goal; without a goal cell, or not ``live``, the cache
-    stays as it was. Returns (state, iters () int32, converged () bool)."""
-    return refresh_field(state, plan.blocked, plan.goal_ij, plan.agent_ij, plan.goal_ok & live,
-                         cfg)
-
-
-def finish(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, plan: Plan, iters, converged,
-           cfg: PlannerConfig):
-    """The part of ``act`` after the relaxation (``refresh``'s outputs): the action down the
-    field. Returns what ``act`` returns."""
-    pose = jnp.asarray(pose, jnp.float32)
-    goal_xy = jnp.asarray(goal_xy, jnp.float32)
-    blocked, agent_ij, goal_ij, goal_ok = plan.blocked, plan.agent_ij, plan.goal_ij, plan.goal_ok
+    # without a goal cell the cache stays as it was
+    state, iters, converged = refresh_field(state, blocked, goal_ij, agent_ij, goal_ok & live,
+                                            cfg)
     path_dist = jnp.where(goal_ok, state.dist[agent_ij[0], agent_ij[1]], jnp.inf)
 
     snapped = jnp.any(goal_ij != world_to_cell(goal_xy, state.origin, cfg))
@@ -498,26 +483,3 @@ def finish(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, plan: Plan, it
     info = dict(arrived=arrived, aligned=aligned, unreachable=unreachable,
                 path_dist=path_dist, iters=iters)
     return state, action, info
-
-
-def act(state: PlannerState, pose, goal_xy, goal_yaw, use_yaw, cfg: PlannerConfig,
-        live=True):
-    """One controller step toward ``goal_xy`` (2,) m, then (if ``use_yaw``) ``goal_yaw`` rad:
-    ``prepare``, ``refresh``, ``finish`` (a batched loop may run them apart, the relaxation
-    outside its conds over running episodes).
-
-    ``live``: () bool, False for an episode whose step is computed only to be thrown away (a
-    finished one in a batch stepped as a whole): its field is not relaxed, so that under vmap
-    the relaxation's sparse loop leaves it out.
-
-    Returns:
-      state, action () int32 (never STOP), info dict: ``arrived`` () bool (within
-      ``stop_radius`` of the goal, or of its snapped free cell when it lay on an obstacle),
-      ``aligned`` () bool (arrived and, if ``use_yaw``, yaw within tolerance: nothing left to do),
-      ``unreachable`` () bool (proven: no free cell near the goal or no path on the map),
-      ``path_dist`` () float32 m from the agent's cell to the goal cell (inf: none known),
-      ``iters`` () int32 relaxation sweeps spent.
-    """
-    plan = prepare(state, pose, goal_xy, cfg)
-    state, iters, converged = refresh(state, plan, cfg, live)
-    return finish(state, pose, goal_xy, goal_yaw, use_yaw, plan, iters, converged, cfg)

@@ -2,8 +2,13 @@
 # The calibration runs of docs/runs/calibration/: every method and reference agent side by side
 # on the same episodes of a split (one compiled program per split), and the VLM-quality sweep.
 #   bash scripts/calibration_runs.sh hm3d        hm3d-like, 2,000 episodes, and the q sweep
-#                                                (openfrontier, q = 0 .. 1, 1,000 episodes)
-#   bash scripts/calibration_runs.sh others      mp3d-like and ovon-like:val_unseen, 1,000 each
+#                                                (openfrontier, q = 0 .. 1, 1,000 episodes),
+#                                                and openfrontier and exploration_only with the
+#                                                VLM's floor cue off and on (1,000 episodes)
+#   bash scripts/calibration_runs.sh mp3d        mp3d-like, 1,000 episodes
+#   bash scripts/calibration_runs.sh ovon        ovon-like:val_unseen, 1,000 episodes
+# (one device call each: on an H100 mp3d-like's run had not ended 340 s in, after XLA's alarm
+# for a very slow compile of one fusion)
 # EPISODES replaces every count (a smoke test: EPISODES=4). 160x120 RGB-D, the evaluation's
 # resolution, batches of 4,096 slots. Run from the repo root (scripts/device_setup.sh: the
 # wheels, LOCAL=1). Runs in $OUT/<split>/, each with its command in command.txt, results.jsonl
@@ -31,12 +36,16 @@ record() {  # $1: folder under $out, then the CLI's arguments
       record hm3d-like run --config hm3d-like --episodes "${EPISODES:-2000}" --method $methods \
         --batch 4096 --plots 0 "${common[@]}"
       record vlm_quality sweep hm3d-like --episodes "${EPISODES:-1000}" --grid method=openfrontier \
-        --grid vlm_quality=0,0.25,0.5,0.75,1 --set run.batch=4096 --no-compare "${common[@]}" ;;
-    others)
+        --grid vlm_quality=0,0.25,0.5,0.75,1 --set run.batch=4096 --no-compare "${common[@]}"
+      record room_cue sweep hm3d-like --episodes "${EPISODES:-1000}" \
+        --grid method=openfrontier,exploration_only --grid vlm_room_cue=0,1 --set run.batch=4096 \
+        --no-compare "${common[@]}" ;;
+    mp3d)
       record mp3d-like run --config mp3d-like --episodes "${EPISODES:-1000}" --method $methods \
-        --batch 4096 --plots 0 "${common[@]}"
+        --batch 4096 --plots 0 "${common[@]}" ;;
+    ovon)
       record ovon-like run --config ovon-like --split ovon-like:val_unseen \
         --episodes "${EPISODES:-1000}" --method $methods --batch 4096 --plots 0 "${common[@]}" ;;
-    *) echo "usage: $0 hm3d|others" >&2; exit 2 ;;
+    *) echo "usage: $0 hm3d|mp3d|ovon" >&2; exit 2 ;;
   esac
 } 2>&1 | tee -a "$out/calibration_$1.log"

@@ -9,7 +9,7 @@
 # first); results in $OUT. RUN_ARGS overrides the run's flags.
 set -o pipefail
 [ -n "$BASELINE" ] || { echo "BASELINE=DIR (an export of the packages to compare) is needed"; exit 2; }
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+python3 -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONUNBUFFERED=1 JAX_LOG_COMPILES=1
 out=${OUT:-/tmp/compile_ab}; mkdir -p "$out" /tmp/ab-episodes

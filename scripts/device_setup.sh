@@ -4,7 +4,7 @@
 # (default python3), as $py.
 py=${PYTHON:-python3}
 if [ -z "$LOCAL" ]; then
-  $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+  $py -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
     --target /tmp/site .whl/*.whl || exit 1
 fi
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1

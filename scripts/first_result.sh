@@ -13,7 +13,7 @@
 # NO_PROFILE=1 skips the profiled warm runs.
 set -o pipefail
 py=${PYTHON:-python3}
-[ -n "$LOCAL" ] || $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
+[ -n "$LOCAL" ] || $py -m pip install -q --no-index --no-deps --no-cache-dir \
   --upgrade --target /tmp/site .whl/*.whl || exit 1
 export PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/first_result}; mkdir -p "$out"

@@ -24,7 +24,7 @@
 # also stream, learned_trained);
 # MAX_STEPS (default 500) and REPEATS (default 3 / 2) bound section 1 to fit a call.
 set -o pipefail
-[ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir \
+[ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-cache-dir \
   --upgrade --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/gpu_at_scale}; mkdir -p "$out"

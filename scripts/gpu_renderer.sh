@@ -5,7 +5,7 @@
 #    step is used below. 2. bench sim: cand / all / ref at SIZES1 (ref's ratio where it fits),
 #    larger batches SIZES3 (the largest that fits), 640x480 at SIZES4. Empty SIZES* skips.
 set -o pipefail
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+python3 -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/gpu_renderer}; mkdir -p "$out"

@@ -5,7 +5,7 @@
 # .whl/ is made here first: bash ../shared/tools/device-wheels.sh and
 # pip download --no-deps tqdm==4.70.1 -d .whl (the device image has no tqdm).
 set -o pipefail
-python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+python3 -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
   --target /tmp/site .whl/*.whl || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/gpu_simulated_vlms}; mkdir -p "$out"

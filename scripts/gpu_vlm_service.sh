@@ -10,7 +10,7 @@
 # sections (default hf,queue,runs); PARALLEL=1 makes the two runs at once; SERVER sets the runs' server (reproducibility does not need
 # its latency: a faster one keeps the pair inside one call).
 set -o pipefail
-[ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+[ -n "$LOCAL" ] || python3 -m pip install -q --no-index --no-deps --no-cache-dir --upgrade \
   --target /tmp/site .whl/*.whl $(ls .whl/hf/*.whl 2>/dev/null) || exit 1
 export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 out=${OUT:-/tmp/gpu_vlm_service}; mkdir -p "$out"

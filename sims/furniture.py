@@ -284,6 +284,19 @@ def _group_bed(rng):
     return group
 
 
+def _group_bed_cushions(rng):
+    """A bed with one to three cushions lying on its mattress towards the foot end, where they
+    stay within the generator's reach rule (0.8 m from free floor) wherever the bed stands."""
+    group = _group_bed(rng)
+    mattress = group[0][1][2]  # ("mattress", lo, hi)
+    w, v_foot, top = mattress[2][0] * 2, mattress[2][1], mattress[2][2]
+    pitch = 0.47  # the largest cushion (0.45 m) and a gap: side by side, never overlapping
+    n = min(int(rng.integers(1, 4)), int(w // pitch))
+    for k in range(n):
+        group.append(("cushion", _cushion(rng, (k - (n - 1) / 2) * pitch, v_foot - 0.45, top)))
+    return group
+
+
 def _group_desk(rng):
     desk = _desk(rng)
     d = desk[0][2][1]
@@ -328,7 +341,7 @@ def _group_sofa_cushions(rng):
 
 
 GROUPS = {
-    "bed": _group_bed, "desk": _group_desk, "dining": _group_dining, "sofa": _group_sofa,
+    "bed": _group_bed, "bed_cushions": _group_bed_cushions, "desk": _group_desk, "dining": _group_dining, "sofa": _group_sofa,
     "sofa_cushions": _group_sofa_cushions,
     "tv": lambda rng: [("tv_monitor", _tv(rng))],
     **{c: (lambda rng, c=c, f=f: [(c, f(rng))]) for c, f in (

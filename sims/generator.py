@@ -330,11 +330,12 @@ def _door_geometry(i, rect, doors, t):
     return rects, np.array(pts)
 
 
-def _furnish(rng, spec, priors, rects, types, doors, n_boxes):
+def _furnish(rng, spec, priors, rects, types, doors, n_boxes, absent=frozenset()):
     """Objects by the split's room priors: [(category, room, parts in world frame)].
 
     Every room's first-priority group is tried before any room's second, so the box and object
-    capacities (whichever fills first) cut clutter, not beds and toilets.
+    capacities (whichever fills first) cut clutter, not beds and toilets. Members of a category
+    in ``absent`` are dropped from their groups (a desk keeps its chair without its monitor).
     """
     t = spec.wall_thickness
     jobs = [(rank, i, name, p, mode) for i, ty in enumerate(types)
@@ -344,7 +345,9 @@ def _furnish(rng, spec, priors, rects, types, doors, n_boxes):
     for _, i, name, p, mode in sorted(jobs, key=lambda j: j[:2]):
         if rng.random() >= p:
             continue
-        group = GROUPS[name](rng)
+        group = [(c, parts) for c, parts in GROUPS[name](rng) if c not in absent]
+        if not group:
+            continue
         if (len(objects) + len(group) > spec.max_objects
                 or n_boxes + sum(len(parts) for _, parts in group) > spec.max_boxes):
             continue
@@ -411,7 +414,10 @@ def _attempt(rng, spec, definition: Split):
         return None
     types = _room_types(rng, rects, [h for _, h in split])
     structure = _structure(rng, rects, types, doors, w, d, spec)
-    objects = _furnish(rng, spec, definition.room_priors, rects, types, doors, len(structure))
+    absent = frozenset(c for c, p in sorted(definition.house_presence.items())
+                       if rng.random() >= p)
+    objects = _furnish(rng, spec, definition.room_priors, rects, types, doors, len(structure),
+                       absent)
     goals = {c for c, _, _ in objects} & set(definition.goal_categories)
     if len(goals) < definition.min_goal_categories:
         return None
@@ -422,7 +428,7 @@ def generate_house(seed: int, spec: HouseSpec | None = None, split: str = "hm3d-
     """A procedural house, fully determined by ``seed`` and the split's definition (NumPy arrays
     of ``spec``'s capacities; None: the split's ``layout.spec``).
 
-    Size and room count from the split's layout (hm3d-like: 8-14 rooms in 11-18 m by 9-14 m),
+    Size and room count from the split's layout (hm3d-like: 5-9 rooms in 9-14 m by 7.5-11 m),
     every room reachable through doors, furnished from the split's room priors, with at least
     its ``min_goal_categories`` distinct goal categories.
     """

@@ -78,6 +78,8 @@ class Split:
       default_episodes: episodes of the benchmark's validation split.
       min_goal_categories: a house is redrawn until this many goal categories are in it.
       room_priors: {room type: ((group, probability, placement), ...)}.
+      house_presence: {category: probability that a house holds it at all}; a house without
+        it drops it from every group (HM3D holds plants in half its scenes, many in those).
       layout: house size and the capacities that hold it.
       success_distance: habitat's success distance to a goal view point, m (OVON: 0.25).
       synonym_goals: goals are asked for by a synonym of their category (val_seen_synonyms).
@@ -90,6 +92,7 @@ class Split:
     default_episodes: int
     min_goal_categories: int
     room_priors: dict
+    house_presence: dict = dataclasses.field(default_factory=dict)
     layout: Layout = Layout()
     success_distance: float = 0.1
     synonym_goals: bool = False
@@ -139,6 +142,9 @@ def _check(d: dict, path: Path) -> None:
                     or not 0.0 <= float(entry[1]) <= 1.0:
                 fail(f"bad room prior {entry!r} in {room!r}: want [group in GROUPS, "
                      f"probability in [0, 1], one of {PLACEMENTS}]")
+    for c, p in d.get("house_presence", {}).items():
+        if c not in CATEGORIES or not 0.0 <= float(p) <= 1.0:
+            fail(f"bad house_presence {c!r}: {p!r}: want a category and a probability in [0, 1]")
     missing = [r for r in ROOM_TYPES if r not in d["room_priors"]]
     if missing:
         fail(f"no room priors for {missing}")
@@ -216,6 +222,7 @@ def load_split(name: str) -> Split:
         goal_categories=tuple(goals), default_episodes=int(d["default_episodes"]),
         min_goal_categories=int(d.get("min_goal_categories", 1)),
         room_priors={r: tuple((g, float(p), m) for g, p, m in v) for r, v in priors.items()},
+        house_presence={c: float(p) for c, p in d.get("house_presence", {}).items()},
         layout=Layout(**{k: tuple(v) if isinstance(v, list) else v
                          for k, v in d.get("house", {}).items()}),
         success_distance=float(d.get("success_distance", 0.1)),

@@ -5,12 +5,13 @@ import numpy as np
 import pytest
 
 from experiments.backends import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
-                                  lookalike_matrix, perception_params, room_at,
+                                  floor_appearance, lookalike_matrix, perception_params, room_at,
                                   room_category_prior, room_type_given_category,
                                   semantic_evidence)
 from sims import episodes as ep_lib
 from sims.house import CATEGORIES, ROOM_TYPES
 from sims import splits
+from sims.generator import ROOM_TEXTURES
 from sims.navgrid import distance_at
 
 
@@ -66,12 +67,23 @@ def test_oracle_prefers_frontiers_with_geodesic_progress(episode):
     assert np.all(np.diff(p[np.argsort(progress)]) >= -1e-6)
 
 
+def _floor_reference():
+    """P(room type | floor of type t) from the floor materials, in loops."""
+    floor = [ROOM_TEXTURES[t][0] for t in ROOM_TYPES]
+    out = np.zeros((len(floor), len(floor)))
+    for t, mine in enumerate(floor):
+        share = [r for r, other in enumerate(floor) if other == mine]
+        out[t, share] = 1.0 / len(share)
+    return out
+
+
 def _evidence_reference(house, goal, goal_mask, goal_room, pos, inst, split="hm3d-like",
-                        radius=2.0, stride=4, in_view=0.95, other=0.02):
+                        radius=2.0, stride=4, in_view=0.95, other=0.02, room_cue=0.0):
     """``semantic_evidence`` in plain NumPy loops."""
     seen = set(np.unique(inst[::stride, ::stride])) - {0}
     prior = room_category_prior(split)
     given = room_type_given_category(split)
+    floor = _floor_reference()
     out = []
     for f in pos:
         room = int(room_at(jax.tree.map(jnp.asarray, house), jnp.asarray(f[:2])))
@@ -82,12 +94,17 @@ def _evidence_reference(house, goal, goal_mask, goal_room, pos, inst, split="hm3
             c = 0.5 * (house.obj_aabb[o, :2] + house.obj_aabb[o, 3:5])
             if np.hypot(*(c - f[:2])) <= radius or (room >= 0 and house.obj_room[o] == room):
                 cues.append(o)
-        if not cues:
+        w = room_cue if room >= 0 else 0.0
+        if not cues and w == 0:
             out.append(0.5)
         elif any(goal_mask[o] for o in cues):
             out.append(in_view)
         else:
-            p_type = np.mean([given[house.obj_category[o]] for o in cues], axis=0)
+            votes = [given[house.obj_category[o]] for o in cues]
+            total = np.sum(votes, axis=0) if cues else np.zeros(len(ROOM_TYPES))
+            if w > 0:
+                total = total + w * floor[house.room_type[room]]
+            p_type = total / (len(cues) + w)
             p_goal = np.array([prior[r, goal] if goal_room < 0 or r == goal_room else other
                                for r in range(prior.shape[0])])
             out.append(float(p_type @ p_goal))
@@ -111,19 +128,55 @@ def test_semantic_evidence_matches_a_plain_reference(episode):
                                           house.room_rect[rooms, 2:].max(0), (12, 2)),
                               np.zeros((12, 1))], -1).astype(np.float32)
         goal_room = -1 if trial % 2 == 0 else int(house.room_type[rng.choice(rooms)])
-        t = truth.replace(goal_room=jnp.int32(goal_room))
+        room_cue = (0.0, 1.0, 0.4)[trial % 3]
+        t = truth.replace(goal_room=jnp.int32(goal_room),
+                          perception=perception_params(vlm_room_cue=room_cue))
         got = np.asarray(semantic_evidence(t, jnp.asarray(pos), jnp.asarray(inst), "hm3d-like",
                                            2.0, 4, 0.95, 0.02))
         want = _evidence_reference(house, int(truth.goal), np.asarray(truth.goal_mask),
-                                   goal_room, pos, inst)
+                                   goal_room, pos, inst, room_cue=room_cue)
         np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_floor_appearance_confuses_the_types_that_share_a_floor_material():
+    np.testing.assert_allclose(floor_appearance(), _floor_reference(), atol=1e-7)
+    bath, kitchen = ROOM_TYPES.index("bathroom"), ROOM_TYPES.index("kitchen")
+    assert floor_appearance()[bath, bath] == floor_appearance()[bath, kitchen] == 0.5
+
+
+def test_floor_cue_reads_the_room_under_the_mark_only(episode):
+    """With objects out of view, a frontier's answer follows its own room's floor: changing the
+    type of every other room leaves it as it was; changing its own room's type to one with
+    another floor material moves it."""
+    truth, _ = episode
+    truth = answering(truth, "semantic", vlm_room_cue=1.0)
+    house = jax.tree.map(np.asarray, truth.house)
+    rooms = np.flatnonzero(house.room_valid)
+    k = int(rooms[0])
+    r = house.room_rect[k]
+    mark = jnp.asarray([[(r[0] + r[2]) / 2, (r[1] + r[3]) / 2, 0.0]], jnp.float32)
+    def ask(t):
+        return float(semantic_evidence(t, mark, NO_VIEW, "hm3d-like", 2.0, 4, 0.95, 0.02)[0])
+    p = ask(truth)
+    others = np.arange(len(house.room_type)) != k
+    shuffled = truth.replace(house=truth.house.replace(room_type=jnp.where(
+        others, (truth.house.room_type + 1) % len(ROOM_TYPES), truth.house.room_type)))
+    assert ask(shuffled) == p
+    floor = [ROOM_TEXTURES[t][0] for t in ROOM_TYPES]
+    other_floor = next(t for t in range(len(ROOM_TYPES))
+                       if floor[t] != floor[int(house.room_type[k])])
+    moved = truth.replace(house=truth.house.replace(
+        room_type=truth.house.room_type.at[k].set(other_floor)))
+    prior = room_category_prior("hm3d-like")[:, int(truth.goal)]
+    np.testing.assert_allclose(ask(moved), _floor_reference()[other_floor] @ prior, atol=1e-6)
+    assert 0.0 <= p <= 1.0
 
 
 def test_semantic_answers_only_from_what_is_in_view(episode):
     """Nothing in view: every frontier gets 0.5, whatever the rooms behind them hold; the same
     frame gives the same answers after the house's unseen rooms change type."""
     truth, _ = episode
-    truth = answering(truth, "semantic")
+    truth = answering(truth, "semantic", vlm_room_cue=0.0)  # the floor cue: the test above
     vlm = SimVLM(noise_logit=0.0)
     house = jax.tree.map(np.asarray, truth.house)
     rooms = np.flatnonzero(house.room_valid)

@@ -542,12 +542,12 @@ def test_same_seed_same_results(run_out):
 
 
 def test_default_run_folders_are_new_and_resume_needs_one(tmp_path, capsys, monkeypatch):
-    from experiments import cli
+    from experiments import cli, cli_args
 
     monkeypatch.chdir(tmp_path)
-    first = cli.new_run_dir()
+    first = cli_args.new_run_dir()
     os.makedirs(first)
-    second = cli.new_run_dir()
+    second = cli_args.new_run_dir()
     assert first.startswith(os.path.join("runs", "run-")) and second != first
     assert not os.path.exists(second)
     assert cli.main(["run", "--resume"]) == 2

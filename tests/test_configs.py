@@ -3,7 +3,7 @@ the field they replace, and `ofjax run` layers config < given flags < --set."""
 import numpy as np
 import pytest
 
-from experiments import cli, configs, runner
+from experiments import cli, cli_args, configs, runner
 from ofjax.manager import default_params
 
 
@@ -75,7 +75,7 @@ def test_bad_files_name_the_file(tmp_path):
 
 def _kwargs(argv):
     args = cli.build_parser().parse_args(argv)
-    return cli.run_config_kwargs(args, cli.given_flags(args.parser, argv[1:]))
+    return cli_args.run_config_kwargs(args, cli_args.given_flags(args.parser, argv[1:]))
 
 
 def test_run_layers_config_flags_and_sets():

@@ -96,8 +96,8 @@ def test_object_boxes_and_aabbs_agree(houses):
 
 
 def test_objects_do_not_overlap(houses):
-    """Boxes around objects are disjoint, but for a cushion on a sofa: within the sofa's
-    footprint, on its seat."""
+    """Boxes around objects are disjoint, but for a cushion on a sofa or a bed: within its
+    footprint, on its seat or mattress."""
     for h in houses:
         idx = _objects(h)
         a = h.obj_aabb[idx]
@@ -107,8 +107,8 @@ def test_objects_do_not_overlap(houses):
         np.fill_diagonal(inter, 0)
         cats = [CATEGORIES[c] for c in h.obj_category[idx]]
         for i, j in zip(*np.nonzero(inter >= 1e-6)):
-            assert (cats[i], cats[j]) in (("cushion", "sofa"), ("sofa", "cushion")), (cats[i],
-                                                                                      cats[j])
+            pair = sorted((cats[i], cats[j]))
+            assert pair in (["cushion", "sofa"], ["bed", "cushion"]), pair
             inner, outer = (i, j) if cats[i] == "cushion" else (j, i)
             assert (lo[inner, :2] >= lo[outer, :2] - 1e-6).all()
             assert (hi[inner, :2] <= hi[outer, :2] + 1e-6).all()

@@ -104,6 +104,68 @@ def test_import_direction(pkg):
     assert not bad, f"{pkg} must not import {sorted(FORBIDDEN[pkg])}:\n" + "\n".join(bad)
 
 
+def import_graph() -> dict[str, set[str]]:
+    """{module: the project modules it imports} over every package (imports anywhere in a file
+    count, as above); ``from pkg import mod`` names the module ``pkg.mod`` where it is one."""
+    files = [p for pkg in sorted(FORBIDDEN) + ["experiments"] for p in package_files(pkg)]
+    names = {".".join(module_parts(p)): p for p in files}
+    graph = {}
+    for name, path in names.items():
+        found = imported_modules(path.read_text(), name.split("."), path.name == "__init__.py")
+        graph[name] = {m for m, _ in found if m in names and m != name}
+    for name, path in names.items():  # from experiments import cli: the module experiments.cli
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                graph[name] |= {f"{node.module}.{a.name}" for a in node.names
+                                if f"{node.module}.{a.name}" in names} - {name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan's algorithm)."""
+    index, low, stack, on, out, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                out.append(sorted(component))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_cycle_finder_on_a_synthetic_graph():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": {"e"}, "f": set()}
+    assert cycles(graph) == [["a", "b", "c"]]
+
+
+def test_no_import_cycles():
+    """No module imports itself back through others, lazily inside a function or not: the
+    subcommands take the command line's pieces from experiments.cli_args and raise
+    experiments.errors' exceptions, never importing experiments.cli."""
+    found = cycles(import_graph())
+    assert not found, "import cycles:\n" + "\n".join(" -> ".join(c) for c in found)
+
+
 def run_python(code: str) -> subprocess.CompletedProcess:
     """``code`` in a fresh interpreter at the repo root (on the CPU unless JAX_PLATFORMS says
     otherwise); fails the test if it exits non-zero."""

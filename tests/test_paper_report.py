@@ -219,6 +219,21 @@ def test_detectors_are_variants_with_paired_differences(tmp_path):
         assert cells[5:] == [str(d["wins"]), str(d["losses"])]
 
 
+def test_one_method_over_several_vlms_is_one_variant_per_vlm(tmp_path):
+    """A sweep over run.vlm leaves one method's rows from several backends in one run folder:
+    each backend is its own variant (never pooled), with its own SR."""
+    point = {"perception.seg_false": 0.0}
+    oracle = make_rows([1, 1, 1, 1, 0, 1], vlm="oracle", method="openfrontier", point=point)
+    constant = make_rows([1, 0, 0, 1, 0, 0], vlm="constant", method="openfrontier",
+                         point=point)
+    write_run(tmp_path / "sweep", oracle + constant)
+    md = open(paper_report.write_report([str(tmp_path / "sweep")], str(tmp_path / "r"))).read()
+    for rows, vlm in ((oracle, "oracle"), (constant, "constant")):
+        sr = stats.proportion_ci([r["success"] for r in rows])
+        cells = table_cells(md, f"openfrontier [vlm={vlm}] [perception.seg_false=0.0]")
+        assert rounded(parse_ci(cells[1])) == rounded(sr)
+
+
 def test_prompt_differences_recorded_in_prompts_json_are_used(tmp_path):
     study = tmp_path / "study"
     os.makedirs(study)

@@ -162,7 +162,8 @@ def test_world_stats_print_the_benchmark_s_figures_with_their_sources():
 
 
 def test_benchmark_episode_count_comes_from_the_split():
-    from experiments.cli import build_parser, episode_count
+    from experiments.cli import build_parser
+    from experiments.cli_args import episode_count
     args = build_parser().parse_args(["run", "--episodes", "benchmark", "--split", "mp3d-like"])
     assert episode_count(args.episodes, args.split) == 2195
     args = build_parser().parse_args(["run", "--episodes", "benchmark"])

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from experiments import cli, configs, sweep
+from experiments import cli, cli_args, configs, sweep
 
 TINY = ["--set", "run.episodes=2", "--set", "run.max_steps=24", "--set", "run.width=64",
         "--set", "run.height=48", "--set", "run.plots=0", "--no-progress"]
@@ -60,7 +60,8 @@ def test_a_bare_field_name_is_the_one_field_of_that_name(monkeypatch, capsys):
 def _experiment(argv):
     args = cli.build_parser().parse_args(argv)
     args.argv = argv
-    return cli.experiment(args, cli.RUN_FLAGS_SHARED, cli.given_flags(args.parser, argv[1:]))
+    given = cli_args.given_flags(args.parser, argv[1:])
+    return cli_args.experiment(args, cli_args.RUN_FLAGS_SHARED, given)
 
 
 def test_runs_flags_override_the_config_and_set_overrides_them():

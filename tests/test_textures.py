@@ -1,4 +1,6 @@
 """Surface textures: pattern properties, room-type assignment, and that they touch colour only."""
+import math
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -145,8 +147,9 @@ def test_gallery_shows_every_object_of_the_house(tmp_path):
     assert all(found[c] > 0 for c in present), found
     assert all(found[ROOM_TYPES[t]] > 0 for t in house.room_type[house.room_valid])
     holdable = [c for c in found if c not in ROOM_TYPES]  # categories hm3d-like houses hold
-    assert set(present) <= set(holdable) and "towel" not in holdable
+    assert set(present) <= set(holdable) and "gym_equipment" not in holdable
     for name, n in (("rooms.png", len(ROOM_TYPES)), ("objects.png", len(holdable))):
         img = cv2.imread(str(tmp_path / name))
-        rows = -(-n // 4)
-        assert img.shape == (36 * rows, 48 * 4, 3)
+        cols = max(4, math.ceil(math.sqrt(n)))  # at least 4 columns, square-ish when many
+        rows = -(-n // cols)
+        assert img.shape == (36 * rows, 48 * cols, 3)
