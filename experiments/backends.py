@@ -75,6 +75,8 @@ def room_category_prior(split: str = "hm3d-like", samples: int = 64) -> np.ndarr
     sampled to learn which categories it yields, then 1 - prod(1 - p_group P(c | group)) over
     a room type's groups in the split's room priors. This is what a well-calibrated VLM would
     believe about room semantics (placement failures in small rooms make it slightly optimistic).
+    It is conditional on the house holding c, so a split's ``house_presence`` does not enter:
+    an episode is only ever drawn in a house that holds its goal, and the agent is told so.
     """
     priors = load_split(split).room_priors
     yields = {}

@@ -37,6 +37,8 @@ def test_unknown_split_names_the_known_ones():
     (lambda d: d["room_priors"]["bedroom"].append(["bed", 1.5, "wall"]), "1.5"),
     (lambda d: d["room_priors"].pop("office"), "office"),
     (lambda d: d.pop("version"), "version"),
+    (lambda d: d["house_presence"].update(plant=1.5), "house_presence"),
+    (lambda d: d["house_presence"].update(dragon=0.5), "dragon"),
 ])
 def test_a_bad_split_file_is_a_clear_error(tmp_path, monkeypatch, edit, message):
     with pytest.raises(ValueError, match=message):
@@ -55,6 +57,30 @@ def _load_edited(tmp_path, monkeypatch, source: str, edit, name: str):
         return splits.load_split(name)
     finally:
         splits.load_split.cache_clear()
+
+
+def test_house_presence_decides_which_houses_hold_a_category(tmp_path, monkeypatch):
+    """A category of presence 0 is in no house; at hm3d-like's 0.5 (HM3D v2 val: 18 of 36
+    scenes hold a plant) some houses hold one and some do not."""
+    plant = CATEGORIES.index("plant")
+
+    def plants(split, seeds):
+        return [bool(((h.obj_category == plant) & h.obj_valid).any())
+                for h in (generate_house(s, split=split) for s in seeds)]
+
+    d = json.loads((splits.SPLIT_DIR / "hm3d-like.json").read_text())
+    assert d["house_presence"] == {"plant": 0.5}
+    d["house_presence"] = {"plant": 0.0}
+    (tmp_path / "no-plants.json").write_text(json.dumps(d))
+    monkeypatch.setattr(splits, "SPLIT_DIR", tmp_path)
+    splits.load_split.cache_clear()
+    try:
+        assert not any(plants("no-plants", range(12)))
+    finally:
+        monkeypatch.undo()
+        splits.load_split.cache_clear()
+    held = plants("hm3d-like", range(12))
+    assert 0 < sum(held) < len(held)
 
 
 def test_mp3d_like_houses_hold_all_21_categories_and_follow_room_priors():
