@@ -86,7 +86,7 @@ def sim_stream(batches: "Batches", program, inputs, eps, on_ended, on_chunk=None
     """Runs episodes ``eps`` (run order) through the batch's slots, a slot taking the next
     episode when the chunk its last one ended in comes back: the batch stays full until the
     episodes run out, instead of every batch running until its longest episode ends (a few
-    percent of episodes run to the step limit, BENCHMARKS.md 2026-12-22).
+    percent of episodes run to the step limit).
 
     An episode's row does not depend on the slot it runs in nor on its neighbours (each is
     vmapped on its own; the sparse steps compute the same rows in any block), so the rows are

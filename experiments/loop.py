@@ -88,7 +88,7 @@ class LoopConfig:
         its own, in ``observe``). Episodes end over hundreds of steps with ~10% running to
         the step limit; halving blocks keep a step's cost within 2x of its running episodes'
         down to 1/4 of the batch (blocks of 1/8: up to 8x), at one more copy of a step in the
-        compiled program per level (BENCHMARKS.md, 2026-12-22).
+        compiled program per level (measured in BENCHMARKS.md's log).
     """
 
     camera: Camera = Camera()

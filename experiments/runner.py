@@ -53,7 +53,7 @@ FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.vlm_loop)
 HF_MODULES = ("torch", "transformers", "PIL")  # what --vlm hf loads (pyproject's hf extra)
 DEFAULT_VLM_CACHE = "~/.cache/ofjax/vlm"
-# The PointNav policy PPO-trained in these houses (BENCHMARKS.md, 2026-12-21), float16 on disk:
+# The PointNav policy PPO-trained in these houses (its training run: BENCHMARKS.md), float16 on disk:
 # what `--controller pointnav` drives with when no --weights is given.
 SHIPPED_POINTNAV = str(importlib.resources.files("policies") / "weights" / "pointnav_mjx")
 
@@ -115,8 +115,8 @@ class RunConfig:
     # steps per compiled chunk: how often the host sees the batch (progress, finished rows),
     # and so how long a streamed slot whose episode ended waits for the next one. On an H100,
     # 8,192 episodes through 4,096 slots ran at 40,904 agent-steps/s in 50-step chunks and
-    # 39,876 in 10-step ones (the step model had predicted 10 faster; each chunk end costs a
-    # host round trip and an admission): BENCHMARKS.md, 2026-12-22.
+    # 39,876 in 10-step ones on one H100 (the step model had predicted 10 faster; each chunk
+    # end costs a host round trip and an admission).
     chunk_steps: int = 50
     # a batch's slot takes the run's next episode when its own ends (batches.sim_stream);
     # False: batch after batch, each until its longest episode ends (an external VLM's runs)

@@ -2,14 +2,14 @@
 
 A step of the compiled loop costs a fixed part plus a part per row of the block that holds its
 running episodes (the sparse steps' blocks: the batch, 1/2, 1/4, ...; ``sparse_batch.tiers``
-with ratio 2). Fitted to the tail profile of 4,096 H100 episodes (BENCHMARKS.md, 2026-12-22,
-twentieth session): 10 ms + 12.3 us per row. Driven by episode lengths (a results.jsonl's
+with ratio 2). Fitted to the tail profile of 4,096 H100 episodes (geometric
+detector, map controller): 10 ms + 12.3 us per row. Driven by episode lengths (a results.jsonl's
 ``num_steps``, resampled), it predicts whole batches and streamed runs (``batches.sim_stream``:
 a slot whose episode ended takes the next one at the end of its chunk), and what changes to the
 chunk length, the block sizes or the admission order would do. A prediction, not a timing.
 
-Usage: ``python -m experiments.step_model RESULTS.jsonl --chunks 50,10 --levels 3,4`` (the
-eighteenth session's: ``docs/runs/2026-12-22-h100/objnav_geometric/results.jsonl``).
+Usage: ``python -m experiments.step_model RESULTS.jsonl --chunks 50,10 --levels 3,4`` (for
+example ``docs/runs/2026-12-22-h100/objnav_geometric/results.jsonl``).
 """
 from __future__ import annotations
 

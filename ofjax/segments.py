@@ -3,7 +3,7 @@
 ``jax.ops.segment_sum`` is a scatter-add; on a GPU its float additions are atomics that land in
 a different order on each run, so a frontier's summed bearings or a mask's summed points can
 differ in the last bit between two runs of one seed, and a threshold that bit crosses sends an
-episode another way (seen once in 2,000 episodes on an H200, 2026-12-21). Integer sums are
+episode another way (seen once in 2,000 episodes on an H200). Integer sums are
 exact in any order and can stay scatters.
 """
 from __future__ import annotations

@@ -67,8 +67,8 @@ def visible_instances(inst, num: int):
     Each pixel sets bit (id - 1) mod 32 of word (id - 1) // 32, and a bitwise-or reduction
     over the pixels collects them: one pass over the image per 32 instances. A scatter of
     the pixels (``zeros.at[inst].set``) serialises its thousands of writes to the same few
-    slots on a GPU (two of them took a fifth of a loop step at 1,024 episodes, H200,
-    2026-12-21), and a compare per instance reads the image ``num`` times."""
+    slots on a GPU (two of them took a fifth of a loop step at 1,024 episodes on an H200),
+    and a compare per instance reads the image ``num`` times."""
     b = inst.reshape(-1).astype(jnp.int32) - 1  # bit index; -1: background
     words = []
     for w in range(-(-num // 32)):

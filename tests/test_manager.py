@@ -192,7 +192,7 @@ def test_param_grid_compiles_once_and_matches_separate_runs(grid_out):
     assert not np.array_equal(valid[0], valid[2])  # the grid changes decisions
 
 
-# -- SelectBest's weights (issue 7's baselines as parameter values) ---------------------------
+# -- SelectBest's weights (the baselines as parameter values) ---------------------------
 _f32 = jnp.float32
 WGRID = [P.replace(w_prob=_f32(0), w_gain=_f32(0)),  # nearest frontier: u = 1 / d
          P.replace(w_gain=_f32(0)),  # no gain: u = p / d

@@ -1,4 +1,4 @@
-"""experiments.methods: issue 7's methods as ManagerParams values, and what each changes."""
+"""experiments.methods: the methods as ManagerParams values, and what each changes."""
 
 import jax
 import jax.numpy as jnp
