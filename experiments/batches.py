@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import loop, program_cache
-from experiments.backends import EpisodeTruth
+from sims.perception import EpisodeTruth
 from sims.world import HOUSE_FIELDS, World
 
 

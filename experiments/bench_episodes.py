@@ -24,6 +24,7 @@ import numpy as np
 from experiments import runner
 from sims import episode_cache
 from sims import episodes as ep_lib
+from sims import objectnav_episodes
 
 
 def bench_episodes(episodes: int, split: str = "hm3d-like", seed: int = 0) -> dict:
@@ -37,7 +38,7 @@ def bench_episodes(episodes: int, split: str = "hm3d-like", seed: int = 0) -> di
     try:
         times = []
         for _ in range(2):
-            runner._select_episodes.cache_clear()
+            objectnav_episodes.select.cache_clear()
             t0 = time.perf_counter()
             _, rows, _ = runner.select_episodes(cfg, ep_cfg)
             times.append(time.perf_counter() - t0)

@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 
 from experiments.bench_sim import median_seconds
-from experiments.runner import RunConfig, episode_inputs, select_episodes
+from experiments.runner import RunConfig, select_episodes
+from sims.objectnav_episodes import episode_inputs
 from ofjax import frontiernet as fnet
 from ofjax import frontiers as geo
 from ofjax import learned_frontiers

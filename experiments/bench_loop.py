@@ -49,7 +49,8 @@ import numpy as np
 
 from experiments import loop
 from experiments.batches import take_rows
-from experiments.runner import RunConfig, episode_inputs, select_episodes
+from experiments.runner import RunConfig, select_episodes
+from sims.objectnav_episodes import episode_inputs
 from ofjax import agent as ofa
 from ofjax.manager import default_params
 from policies import mapping_planner as planner

@@ -16,7 +16,7 @@ from experiments.cli_args import (RUN_FLAGS_SHARED, _positive, add_run_flags, ad
                                   experiment, given_flags, new_run_dir, parse_pose,
                                   parse_resolution, run_config_kwargs)
 from experiments.errors import CommandFailed, UsageError
-from experiments.vlm_kinds import VLM_KINDS
+from sims.vlm_kinds import VLM_KINDS
 from ofjax.prompts import available_prompt_sets
 
 
@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the method, or several comma-separated to run them side by side on "
                           "the same episodes: "
                           f"{', '.join(methods.METHODS)}")
+    run.add_argument("--agent", default="",
+                     help="MODULE:FACTORY (or FILE.py:FACTORY): run your own agent instead of a "
+                          "method, FACTORY(env) returning an object with init(key, obs) and "
+                          "act(state, obs) -> (state, action) (README: your own agent)")
     run.add_argument("--vlm-url", default="",
                      help="OpenAI-compatible server root, e.g. http://localhost:8000/v1 (vLLM, "
                           "SGLang, Ollama, llama.cpp); the API key comes from $OPENAI_API_KEY")
@@ -213,7 +217,14 @@ def _cmd_run(args):
     except ValueError as e:
         raise UsageError(str(e)) from None
     try:
-        runner.run(cfg, inputs, resume=args.resume)
+        if cfg.agent:
+            from experiments import agent_run
+            try:
+                agent_run.run(cfg, resume=args.resume)
+            except ValueError as e:  # the agent cannot be loaded, or a bad run folder
+                raise UsageError(str(e)) from None
+        else:
+            runner.run(cfg, inputs, resume=args.resume)
     except (runner.RunFolderError, ServiceUnusable) as e:
         raise UsageError(str(e)) from None
     except vlm_loop.TooManyFailures as e:

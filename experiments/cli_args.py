@@ -153,7 +153,7 @@ RUN_FLAGS = RUN_FLAGS_SHARED + (
     "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode", "prompt_set",
     "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history", "vlm_service", "controller",
     "weights", "pointnav_sample", "frontiers", "frontier_weights", "vlm_extra_body",
-    "vlm_max_failure_share", "vlm_cache_gb")
+    "vlm_max_failure_share", "vlm_cache_gb", "agent")
 
 
 def experiment(args, flags: tuple[str, ...], given: set[str]) -> configs.Experiment:

@@ -3,7 +3,7 @@
 A config file has three tables: ``[run]`` holds `runner.RunConfig` fields (split, episodes,
 VLM, sensor, ...), ``[manager]`` the frontier manager's thresholds (`ofjax.manager.
 ManagerParams`, the paper's symbols) and ``[perception]`` the simulated perception's quality
-(`experiments.backends.PerceptionParams`: the VLM's q, the segmenter's and the verification's
+(`sims.perception.PerceptionParams`: the VLM's q, the segmenter's and the verification's
 error rates). `experiments/configs/*.toml` give the paper's setup per
 split; `ofjax run --config NAME` takes a name from there or a path. Overrides use the same
 dotted names, typed by the field they replace: ``run.episodes=100``, ``manager.tau_merge=2``,
@@ -60,7 +60,7 @@ def perception_fields() -> dict:
     """PerceptionParams' fields and their default values (NumPy float32 scalars)."""
     import numpy as np
 
-    from experiments.backends import PERCEPTION_DEFAULTS
+    from sims.perception import PERCEPTION_DEFAULTS
 
     return {k: np.asarray(v, np.float32) for k, v in PERCEPTION_DEFAULTS.items()}
 

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 from flax import struct
 
 import sparse_batch
-from experiments.backends import EpisodeTruth, SimSegmenter, SimVLM
+from sims.perception import EpisodeTruth, SimSegmenter, SimVLM
 from experiments.methods import DRIVERS
 from ofjax import agent as ofa
 from ofjax.frontiers import Frontiers
@@ -34,12 +34,9 @@ from ofjax.manager import ManagerParams
 from policies import mapping_planner as planner
 from policies import pointnav_controller
 from sims import metrics as nav_metrics
-from sims import reference_agents
-from sims import world as sim_world
+from sims import objectnav, reference_agents
 from sims.navgrid import distance_at
-from sims.render import (Camera, Frame, camera_pose, intrinsics, render,
-                         visible_instances)
-from sims.trirender import render_mesh
+from sims.render import Camera, Frame, intrinsics
 
 STOP = 0
 CONTROLLERS = ("map", "pointnav")
@@ -225,11 +222,8 @@ def _look(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     detection."""
     mp = params.manager
     cam = cfg.camera
-    T_wc = camera_pose(s.pose, cam)
     # The named scopes label the compiled ops: experiments/profile_loop.py groups time by them.
-    with jax.named_scope("render"):
-        frame = (render(truth.house, s.pose, cam) if truth.mesh is None
-                 else render_mesh(truth.mesh, s.pose, cam))
+    frame, T_wc = objectnav.look(truth, s.pose, cam)
     keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
     return frame, T_wc, keyframe, ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
 
@@ -276,9 +270,7 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
             ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw,
                                              cfg.planner, live=~s.done)
     action = jnp.where(ofa.wants_stop(agent_state), STOP, action)
-    house = truth.house
-    visible = visible_instances(frame.inst, house.obj_valid.shape[0])
-    goals = truth.goal_mask & house.obj_valid
+    visible, goals = objectnav.goals_in_view(truth, frame.inst)
     goal_seen = s.goal_seen | jnp.any(visible & goals)
     with jax.named_scope("reference"):
         # gt_path always, gt_semantics once a goal instance has been in view (the method's
@@ -292,13 +284,8 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
             (driver == DRIVERS.index("gt_semantics")) & ~goal_seen)
         action = jnp.where(own, action, ref)
     stop = action == STOP
-
-    with jax.named_scope("physics"):
-        pose, blocked = sim_world.step_pose(model, s.pose, action)
-    with jax.named_scope("metrics"):
-        dtg = distance_at(truth.goal_field, pose[:2], truth.grid_origin, cfg.grid_res)
-        metrics = nav_metrics.update(s.metrics, pose[:2], dtg, stop)
-        paper = nav_metrics.paper_success(stop, s.pose[:2], house.obj_aabb, goals, visible)
+    pose, blocked, metrics, paper = objectnav.advance(model, truth, s.pose, s.metrics, action,
+                                                      visible, goals, cfg.grid_res)
     t = s.t + 1
     new = EpisodeState(
         pose=pose, t=t, done=stop | (t >= cfg.max_steps), agent=agent_state, ctrl=ctrl,

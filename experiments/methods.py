@@ -2,7 +2,7 @@
 values.
 
 Each method is overrides of traced ``ManagerParams`` fields, and for the baselines that need one
-the simulated VLM answering (``experiments.vlm_kinds.VLM_KINDS``; None: the run's own VLM, which
+the simulated VLM answering (``sims.vlm_kinds.VLM_KINDS``; None: the run's own VLM, which
 may be a real one), never different code: all of them, and threshold sweeps on top,
 run in one vmapped program over (method x episode) compiled once, on identical episodes. A
 reference agent (``driver`` other than "agent") takes its actions from the simulator's ground
@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import TYPE_CHECKING
 
-from experiments.vlm_kinds import VLM_KINDS
+from sims.vlm_kinds import VLM_KINDS
 
 if TYPE_CHECKING:
     from ofjax.manager import ManagerParams
@@ -31,7 +31,7 @@ DRIVERS = ("agent", "gt_path", "gt_semantics", "random_actions")
 @dataclasses.dataclass(frozen=True)
 class Method:
     """vlm: a simulated backend of VLM_KINDS, or None for the run's VLM; manager: ManagerParams
-    field -> value; doc; driver: one of DRIVERS; perception: ``backends.PerceptionParams``
+    field -> value; doc; driver: one of DRIVERS; perception: ``sims.perception.PerceptionParams``
     field -> value, over the run's (an upper bound's perfect perception)."""
 
     vlm: str | None

@@ -4,7 +4,7 @@ published precision.
 ``python -m experiments.perception_stats [--split hm3d-like] [--houses 16] [--frames 32]``
 renders frames from uniformly random navigable poses (random yaw) of the split's first houses
 and counts, per frame and goal category, the visible goal instances G and the visible
-look-alikes L (``backends.lookalike_matrix``): what the segmenter's per-frame rates act on. A
+look-alikes L (``sims.perception.lookalike_matrix``): what the segmenter's per-frame rates act on. A
 segmenter that misses a goal instance with ``seg_miss`` and returns a look-alike with
 ``seg_false`` then proposes targets with precision
 
@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.backends import PERCEPTION_DEFAULTS, lookalike_matrix
+from sims.perception import PERCEPTION_DEFAULTS, lookalike_matrix
 from sims import episode_cache
 from sims import episodes as ep_lib
 from sims.house import CATEGORIES

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from experiments import distributed, loop, methods, plots, program_cache, report, vlm_loop
 from experiments.batches import Batches, episode_devices, sim_batch, sim_stream
-from experiments.backends import (PERCEPTION_DEFAULTS, VLM_KINDS, EpisodeTruth,
+from sims.perception import (PERCEPTION_DEFAULTS, VLM_KINDS, EpisodeTruth,
                                   PerceptionParams, SimVLM, perception_params)
 from experiments.sim_backend import SimulatedBackend, batched_sim_answers
 from ofjax import agent as ofa
@@ -37,10 +37,10 @@ from ofjax.serving.queue import QueueConfig, VLMQueue
 from policies import mapping_planner as planner
 from policies import pointnav_controller
 from policies.pointnav_convert import load_params
-from sims import episode_cache
 from sims import episodes as ep_lib
-from sims import habitat_episodes, mesh_scene, navgrid
-from sims.house import CATEGORIES, House, empty_house
+from sims import habitat_episodes, mesh_scene, navgrid, objectnav_episodes
+from sims.objectnav_episodes import default_perception, episode_inputs
+from sims.house import House, empty_house
 from sims.splits import load_split
 from sims.render import Camera
 
@@ -159,6 +159,8 @@ class RunConfig:
     # them run side by side (x method x vlm where a point leaves those out)
     grid: tuple = ()
     tags: tuple = ()  # (key, value) pairs added to every row's point: a sweep's fixed values
+    # "MODULE:FACTORY": a user's own agent on the env instead of a method (experiments.agent_run)
+    agent: str = ""
 
     def __post_init__(self):
         if isinstance(self.vlm, str):  # "oracle" or "semantic,constant", as on the command line
@@ -220,6 +222,10 @@ class RunConfig:
         given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
         if any(given) and not all(given):
             raise ValueError("--scene, --semantics and --episodes-file go together")
+        if self.agent and (self.method != ("openfrontier",) or self.grid or self.scene
+                           or len(self.vlm) > 1 or self.external):
+            raise ValueError("--agent runs one agent on a split's episodes with one simulated "
+                             "VLM: not with --method, a grid, --scene or an external --vlm")
 
     def manager_params(self) -> ManagerParams:
         """The paper's thresholds with ``manager`` applied (ValueError on an unknown field)."""
@@ -339,64 +345,9 @@ def detector_weights(path: str):
 
 
 def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
-    """The first ``cfg.episodes`` feasible episodes of the split (in house order) whose category
-    is wanted. Returns (Episodes of the houses drawn, chosen row indices, infeasible count).
-
-    Episodes are a function of (split, seed, ...), so runs in one process (a prompt study, an
-    ablation over VLM settings) draw them once."""
-    return _select_episodes(cfg.split, cfg.seed, cfg.episodes, cfg.categories, ep_cfg)
-
-
-@functools.lru_cache(maxsize=8)
-def _select_episodes(split: str, seed: int, episodes: int, categories: tuple,
-                     ep_cfg: ep_lib.EpisodeConfig):
-    cfg = RunConfig(episodes=episodes, seed=seed, split=split, categories=categories)
-    goals = load_split(cfg.split).goal_categories
-    wanted = {goals.index(c) for c in cfg.categories} or set(range(len(goals)))
-    per_round = max(1, -(-cfg.episodes // ep_cfg.episodes_per_house))
-    houses, rows, excluded, start = [], [], 0, 0
-    while len(rows) < cfg.episodes:
-        if start > 50 * per_round + 1000:
-            raise ValueError("could not find enough feasible episodes for these categories")
-        eps = episode_cache.make_episodes(cfg.split, cfg.seed, range(start, start + per_round),
-                                          ep_cfg)
-        for i in range(len(eps.feasible)):
-            if len(rows) >= cfg.episodes:
-                break
-            if not eps.feasible[i]:
-                excluded += 1
-            elif eps.category[i] in wanted:
-                rows.append((len(houses), i))
-        houses.append(eps)
-        start += per_round
-    return houses, rows, excluded
-
-
-def default_perception(n: int) -> PerceptionParams:
-    """The default perception for each of n episodes (leading axis n): what a truth batch
-    holds until ``with_variants`` gives each variant its own."""
-    return jax.tree.map(lambda v: np.full(n, v), perception_params())
-
-
-def episode_inputs(chunks, rows):
-    """Per-episode device inputs: (EpisodeTruth batch, start poses (N, 3), metadata list)."""
-    house = jax.tree.map(lambda *xs: np.stack(xs), *[
-        jax.tree.map(lambda v, c=c, i=i: v[chunks[c].house_index[i]], chunks[c].houses)
-        for c, i in rows])
-    cat = np.array([chunks[c].object_category[i] for c, i in rows], np.int32)
-    goals = [chunks[c].goal[i] for c, i in rows]
-    room = np.array([g.arg if g.relation == "in_room" else -1 for g in goals], np.int32)
-    fields = np.stack([chunks[c].goal_field[i] for c, i in rows])
-    truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2], goal=cat,
-                         goal_mask=np.stack([chunks[c].goal_mask[i] for c, i in rows]),
-                         goal_room=room, vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
-                         perception=default_perception(len(rows)))
-    start = np.stack([chunks[c].start_pose[i] for c, i in rows])
-    meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
-                 object_category=CATEGORIES[chunks[c].object_category[i]],
-                 goal_text=chunks[c].goal_text[i], relation=chunks[c].goal[i].relation,
-                 geodesic_distance=float(chunks[c].d0[i])) for c, i in rows]
-    return truth, start, meta
+    """``sims.objectnav_episodes.select`` of ``cfg``'s split, seed, episode count and
+    categories: (Episodes of the houses drawn, chosen row indices, infeasible count)."""
+    return objectnav_episodes.select(cfg.split, cfg.seed, cfg.episodes, cfg.categories, ep_cfg)
 
 
 def scene_inputs(cfg: RunConfig):

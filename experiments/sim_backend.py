@@ -1,4 +1,4 @@
-"""The simulated VLMs (``experiments.backends.SimVLM``) behind ``ofjax.serving``'s Backend.
+"""The simulated VLMs (``sims.perception.SimVLM``) behind ``ofjax.serving``'s Backend.
 
 ``ofjax run --vlm oracle --vlm-service`` asks the simulated VLM's questions the way a real model
 is asked: set-of-marks images and prompts go through the ``VLMQueue``, the answers come back as

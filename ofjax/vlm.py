@@ -5,7 +5,7 @@ A client is anything with ``complete(prompt: str, image_jpeg: bytes, *history_jp
 only to the history-augmented variant, so a two-argument client serves every other query. These
 functions do the method's side: draw the marks, fill a prompt set's templates, parse the answer
 into per-slot probabilities. They run on the host; the batched simulated backends of
-``experiments.backends`` answer the same two questions inside the compiled loop instead.
+``sims.perception`` answer the same two questions inside the compiled loop instead.
 
 ``frontier_request`` builds a query without sending it (for batched or asynchronous serving);
 the results keep the parsed answer, so parse failures stay visible, and the prompt set's id.

@@ -17,7 +17,7 @@ def test_shipped_configs_hold_the_papers_setup(name):
         assert value == pytest.approx(float(np.asarray(getattr(paper, field)))), field
     assert {"tau_merge", "r_clear", "r_near", "t_stall", "eps_stall", "p_presence",
             "g_min"} <= set(exp.manager)
-    from experiments.backends import PERCEPTION_DEFAULTS
+    from sims.perception import PERCEPTION_DEFAULTS
     assert exp.perception == pytest.approx(PERCEPTION_DEFAULTS)  # every field, the defaults
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.backends import EpisodeTruth, SimVLM, perception_params
+from sims.perception import EpisodeTruth, SimVLM, perception_params
 from sims import episodes as ep_lib
 from sims import goals
 from sims.furniture import COLOURED_PARTS

@@ -28,6 +28,7 @@ from ofjax import learned_frontiers as lf
 from ofjax.frontiernet_convert import save_params
 from ofjax.manager import default_params
 from sims import episodes as ep_lib
+from sims import objectnav_episodes
 from sims.render import intrinsics
 
 NET = fn.FrontierNetConfig(input_size=64, encoder="resnet18")
@@ -59,7 +60,7 @@ def test_the_loop_hands_the_agent_the_networks_frontiers(weights_dir, sparse_min
     cfg = runner.RunConfig(episodes=2, width=RESOLUTION[0], height=RESOLUTION[1],
                            frontiers="learned", frontier_weights=weights_dir, network_frames=1)
     chunks, rows, _ = runner.select_episodes(cfg, ep_lib.EpisodeConfig())
-    truth, start, _ = runner.episode_inputs(chunks, rows)
+    truth, start, _ = objectnav_episodes.episode_inputs(chunks, rows)
     lcfg = dataclasses.replace(cfg.loop_config(truth.goal_field.shape[-2:]),
                                sparse_min_batch=sparse_min_batch)
     assert lcfg.agent.frontiers == "learned" and lcfg.agent.frontiernet == NET

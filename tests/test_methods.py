@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.backends import VLM_KINDS
+from sims.perception import VLM_KINDS
 from experiments.methods import METHODS, manager_params, stack_params
 from ofjax import manager as M
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from experiments import perception_stats as ps
-from experiments.backends import lookalike_matrix
+from sims.perception import lookalike_matrix
 from sims import episode_cache
 from sims import episodes as ep_lib
 from sims.house import CATEGORIES

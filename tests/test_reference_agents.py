@@ -8,6 +8,7 @@ import numpy as np
 from sims import episodes
 from sims import reference_agents as ref
 from sims.navgrid import distance_at
+from sims.objectnav import ObjectNav
 from sims.world import STOP, World, step_pose
 
 SUCCESS = 0.1  # habitat ObjectNav, m
@@ -76,3 +77,17 @@ def test_the_reference_agents_as_methods_of_a_run(tmp_path):
     sem = {r["episode_id"]: r for r in rows if r["method"] == "gt_semantics"}
     assert all(sem[r["episode_id"]]["success"] for r in rows
                if r["method"] == "openfrontier" and r["success"])
+    # the ObjectNav env stepped by its oracle in a plain loop gives gt_path's rows (the same
+    # physics and metrics; the camera does not steer it, so a small one does)
+    env = ObjectNav(width=32, height=24, max_steps=200)
+    state = jax.vmap(env.reset)(env.episodes(4), jax.random.split(jax.random.PRNGKey(0), 4))
+    step, act = jax.jit(jax.vmap(env.step)), jax.jit(jax.vmap(env.oracle_action))
+    while not bool(state.done.all()):
+        state = step(state, act(state))
+    got = jax.vmap(env.metrics)(state)
+    ids = [i["episode_id"] for i in env.episode_info(4)]
+    by_id = {r["episode_id"]: r for r in gt}
+    for k in ("success", "spl", "soft_spl", "num_steps", "distance_to_goal", "path_length",
+              "collisions"):
+        np.testing.assert_allclose(np.asarray(got[k], np.float64),
+                                   [by_id[i][k] for i in ids], rtol=1e-5, atol=1e-6, err_msg=k)

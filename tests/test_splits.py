@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sims import episodes as ep_lib
-from sims import furniture, splits, vocabulary
+from sims import furniture, objectnav_episodes, splits, vocabulary
 from sims.export import export_world
 from sims.furniture import group_categories
 from sims.generator import generate_house, toy_house
@@ -145,7 +145,7 @@ def test_runner_inputs_match_goal_objects_and_fields_on_mp3d():
     from experiments import runner
     cfg = runner.RunConfig(split="mp3d-like", episodes=4)
     chunks, rows, _ = runner.select_episodes(cfg, ep_lib.EpisodeConfig())
-    truth, start, meta = runner.episode_inputs(chunks, rows)
+    truth, start, meta = objectnav_episodes.episode_inputs(chunks, rows)
     for n, (c, i) in enumerate(rows):
         eps = chunks[c]
         assert CATEGORIES[truth.goal[n]] == meta[n]["object_category"] == eps.goal_text[i]

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments.backends import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
+from sims.perception import (VLM_KINDS, EpisodeTruth, SimSegmenter, SimVLM,
                                   floor_appearance, lookalike_matrix, perception_params, room_at,
                                   room_category_prior, room_type_given_category,
                                   semantic_evidence)

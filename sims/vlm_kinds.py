@@ -1,5 +1,5 @@
 """The simulated VLMs' names, in the order an episode's ``vlm_kind`` indexes them
-(``experiments.backends`` answers for each). A module of its own without JAX: the `ofjax`
+(``sims.perception`` answers for each). A module of its own without JAX: the `ofjax`
 command's parser lists them before anything heavy is imported."""
 
 VLM_KINDS = ("oracle", "semantic", "constant")

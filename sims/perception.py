@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from experiments.vlm_kinds import VLM_KINDS  # noqa: F401 (re-exported: the runner, tests)
 from sims import vocabulary
 from sims.furniture import GROUPS
 from sims.generator import ROOM_TEXTURES
@@ -37,6 +36,7 @@ from sims.navgrid import distance_at
 from sims.render import visible_instances
 from sims.splits import load_split
 from sims.trirender import TriMesh
+from sims.vlm_kinds import VLM_KINDS  # noqa: F401 (re-exported: the runner, tests)
 
 # Categories a segmenter prompted with the key may return by mistake (look-alikes). Pictures
 # for tv_monitor and plant: the confusions real detectors make on HM3D (tv 23% and potted plant

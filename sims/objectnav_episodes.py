@@ -1,0 +1,81 @@
+"""ObjectNav episodes of a procedural split as device inputs: which episodes a run takes, and
+their ground truth stacked with a leading episode axis.
+
+``select`` takes the first feasible episodes of a split in house order (as a habitat episode
+file lists them); ``episode_inputs`` stacks them into one ``EpisodeTruth`` batch, their start
+poses and the host-side metadata of each (ids, goal text) that a results row carries.
+"""
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from sims import episode_cache
+from sims import episodes as ep_lib
+from sims.house import CATEGORIES
+from sims.perception import EpisodeTruth, PerceptionParams, perception_params
+from sims.splits import load_split
+
+
+@functools.lru_cache(maxsize=8)
+def select(split: str, seed: int, count: int, categories: tuple = (),
+           ep_cfg: ep_lib.EpisodeConfig = ep_lib.EpisodeConfig()):
+    """The first ``count`` feasible episodes of the split (in house order) whose category is in
+    ``categories`` (empty: any goal category of the split).
+
+    Episodes are a function of (split, seed, ...), so runs in one process (a prompt study, an
+    ablation over VLM settings) draw them once.
+
+    Returns:
+      (list of Episodes, one per round of houses drawn; rows: [(round, row in it)] of the
+      episodes taken, in order; the number of infeasible episodes passed over). ValueError when
+      the categories yield too few feasible episodes.
+    """
+    goals = load_split(split).goal_categories
+    wanted = {goals.index(c) for c in categories} or set(range(len(goals)))
+    per_round = max(1, -(-count // ep_cfg.episodes_per_house))
+    houses, rows, excluded, start = [], [], 0, 0
+    while len(rows) < count:
+        if start > 50 * per_round + 1000:
+            raise ValueError("could not find enough feasible episodes for these categories")
+        eps = episode_cache.make_episodes(split, seed, range(start, start + per_round), ep_cfg)
+        for i in range(len(eps.feasible)):
+            if len(rows) >= count:
+                break
+            if not eps.feasible[i]:
+                excluded += 1
+            elif eps.category[i] in wanted:
+                rows.append((len(houses), i))
+        houses.append(eps)
+        start += per_round
+    return houses, rows, excluded
+
+
+def default_perception(n: int) -> PerceptionParams:
+    """The default perception for each of n episodes (leading axis n)."""
+    return jax.tree.map(lambda v: np.full(n, v), perception_params())
+
+
+def episode_inputs(chunks, rows):
+    """Per-episode device inputs of ``select``'s result: (EpisodeTruth batch, start poses
+    (N, 3), metadata list). Every episode gets the oracle VLM kind, the method's agent as its
+    driver and the default perception; a run's variants set their own."""
+    house = jax.tree.map(lambda *xs: np.stack(xs), *[
+        jax.tree.map(lambda v, c=c, i=i: v[chunks[c].house_index[i]], chunks[c].houses)
+        for c, i in rows])
+    cat = np.array([chunks[c].object_category[i] for c, i in rows], np.int32)
+    goals = [chunks[c].goal[i] for c, i in rows]
+    room = np.array([g.arg if g.relation == "in_room" else -1 for g in goals], np.int32)
+    fields = np.stack([chunks[c].goal_field[i] for c, i in rows])
+    truth = EpisodeTruth(house=house, goal_field=fields, grid_origin=house.bounds[:, :2], goal=cat,
+                         goal_mask=np.stack([chunks[c].goal_mask[i] for c, i in rows]),
+                         goal_room=room, vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
+                         perception=default_perception(len(rows)))
+    start = np.stack([chunks[c].start_pose[i] for c, i in rows])
+    meta = [dict(episode_id=chunks[c].episode_id[i], scene_id=chunks[c].scene_id[i],
+                 object_category=CATEGORIES[chunks[c].object_category[i]],
+                 goal_text=chunks[c].goal_text[i], relation=chunks[c].goal[i].relation,
+                 geodesic_distance=float(chunks[c].d0[i])) for c, i in rows]
+    return truth, start, meta
