@@ -73,9 +73,10 @@ def programs(env: ObjectNav, agent, chunk_steps: int):
 
     The chunk returns the states and the poses after each step (chunk_steps, 3)."""
     def reset(episode, key):
-        k_env, k_agent = jax.random.split(key)
-        es = env.reset(episode, k_env)
-        return es, agent.init(k_agent, env.observe(es))
+        # the env's key is the episode's, as in `ofjax run`'s loop: the simulated perception
+        # then draws what it draws there
+        es = env.reset(episode, key)
+        return es, agent.init(jax.random.fold_in(key, 1), env.observe(es))
 
     def chunk(es, ag):
         def one(carry, _):

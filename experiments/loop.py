@@ -33,13 +33,14 @@ from ofjax.frontiers import Frontiers
 from ofjax.manager import ManagerParams
 from policies import mapping_planner as planner
 from policies import pointnav_controller
+from robot import step as nav_step
 from sims import metrics as nav_metrics
 from sims import objectnav, reference_agents
 from sims.navgrid import distance_at
 from sims.render import Camera, Frame, intrinsics
 
 STOP = 0
-CONTROLLERS = ("map", "pointnav")
+CONTROLLERS = nav_step.CONTROLLERS
 
 
 @struct.dataclass
@@ -113,6 +114,12 @@ class LoopConfig:
                              f"camera's {self.camera.width}x{self.camera.height} is smaller")
 
     @property
+    def nav(self) -> nav_step.NavConfig:
+        """The method's and its controller's settings."""
+        return nav_step.NavConfig(agent=self.agent, controller=self.controller,
+                                  planner=self.planner, pointnav=self.pointnav)
+
+    @property
     def num_chunks(self) -> int:
         return -(-self.max_steps // self.chunk_steps)
 
@@ -156,12 +163,10 @@ class EpisodeState:
 def reset(truth: EpisodeTruth, start_pose, key, cfg: LoopConfig) -> EpisodeState:
     """Initial state of one episode starting at ``start_pose`` (3,)."""
     d0 = distance_at(truth.goal_field, start_pose[:2], truth.grid_origin, cfg.grid_res)
+    nav = nav_step.init(start_pose, cfg.nav)
     return EpisodeState(
         pose=start_pose.astype(jnp.float32), t=jnp.int32(0), done=jnp.bool_(False),
-        agent=ofa.init(cfg.agent),
-        ctrl=(pointnav_controller.init(cfg.pointnav) if cfg.controller == "pointnav"
-              else planner.init(start_pose, cfg.planner)),
-        arrived=jnp.bool_(False), unreachable=jnp.bool_(False),
+        agent=nav.agent, ctrl=nav.ctrl, arrived=nav.arrived, unreachable=nav.unreachable,
         metrics=nav_metrics.init(start_pose[:2], d0), paper_success=jnp.bool_(False),
         collisions=jnp.int32(0), sweeps=jnp.int32(0), goal_seen=jnp.bool_(False), key=key)
 
@@ -224,8 +229,8 @@ def _look(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     cam = cfg.camera
     # The named scopes label the compiled ops: experiments/profile_loop.py groups time by them.
     frame, T_wc = objectnav.look(truth, s.pose, cam)
-    keyframe = ofa.wants_keyframe(s.agent, T_wc, s.t, mp)
-    return frame, T_wc, keyframe, ofa.wants_presence(s.agent, T_wc, s.arrived, s.unreachable, mp)
+    keyframe, wanted = nav_step.asks(s.agent, T_wc, s.t, s.arrived, s.unreachable, mp)
+    return frame, T_wc, keyframe, wanted
 
 
 def act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposals: Frontiers,
@@ -251,25 +256,13 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
          cfg: LoopConfig) -> EpisodeState:
     K = jnp.asarray(intrinsics(cfg.camera))
     frame, T_wc = obs.frame, obs.T_wc
-    with jax.named_scope("agent"):
-        agent_state, _ = ofa.update(s.agent, T_wc, K, frame.depth, proposals, probs, merge,
-                                    labels, presence, s.arrived, s.unreachable, cfg.agent,
-                                    params.manager)
-        goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
-    with jax.named_scope("controller"):
-        if cfg.controller == "pointnav":
-            # a stream of its own: sampling actions leaves the simulated backends' draws as
-            # they were
-            ctrl, action, info = pointnav_controller.act(
-                params.controller, s.ctrl, frame.depth, s.pose, goal_xy, goal_yaw, use_yaw,
-                cfg.pointnav, jax.random.fold_in(key, 7))
-        else:
-            ctrl = planner.update_map(s.ctrl, frame.depth, T_wc, K, s.pose, cfg.planner)
-            # a batch under sparse_min_batch steps its finished episodes too (results
-            # dropped): their fields are not relaxed
-            ctrl, action, info = planner.act(ctrl, s.pose, goal_xy, goal_yaw, use_yaw,
-                                             cfg.planner, live=~s.done)
-    action = jnp.where(ofa.wants_stop(agent_state), STOP, action)
+    # the pointnav controller samples from a stream of its own, leaving the simulated
+    # backends' draws as they were; a batch under sparse_min_batch steps its finished
+    # episodes too (results dropped): the map controller relaxes no field for them
+    agent_state, ctrl, action, info = nav_step.decide(
+        s.agent, s.ctrl, s.arrived, s.unreachable, s.pose, frame.depth, T_wc, K, proposals,
+        probs, merge, labels, presence, params.manager, cfg.nav, params.controller,
+        jax.random.fold_in(key, 7), live=~s.done)
     visible, goals = objectnav.goals_in_view(truth, frame.inst)
     goal_seen = s.goal_seen | jnp.any(visible & goals)
     with jax.named_scope("reference"):
@@ -292,7 +285,7 @@ def _act(model, truth: EpisodeTruth, s: EpisodeState, obs: Observation, proposal
         arrived=info["arrived"], unreachable=info["unreachable"], metrics=metrics,
         paper_success=jnp.asarray(paper, bool),
         collisions=s.collisions + blocked.astype(jnp.int32),
-        sweeps=s.sweeps + info.get("iters", jnp.int32(0)), goal_seen=goal_seen, key=key)
+        sweeps=s.sweeps + info["iters"], goal_seen=goal_seen, key=key)
     return new
 
 

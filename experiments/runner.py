@@ -657,8 +657,11 @@ def check_config(out: str, resolved: dict) -> None:
     with open(os.path.join(out, "config.json")) as f:
         stored = _flat(json.load(f))
     new = _flat(resolved)
+    # a run field added since the stored run was made holds its default there
+    defaults = _flat(json.loads(json.dumps(dict(run=dataclasses.asdict(RunConfig())),
+                                           default=str)))
     differ = [k for k in sorted(set(stored) | set(new))
-              if k not in UNCHECKED_FIELDS and stored.get(k) != new.get(k)]
+              if k not in UNCHECKED_FIELDS and stored.get(k, defaults.get(k)) != new.get(k)]
     if differ:
         raise RunFolderError(f"--resume: the run in {out} has another config; differing: "
                              f"{', '.join(differ)}")

@@ -31,7 +31,6 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from ofjax import agent as ofa
 from ofjax import manager as mgr
@@ -42,6 +41,7 @@ from ofjax.serving.queue import VLMQueue
 from ofjax.som import encode_jpeg
 from ofjax.vlm import frontier_request, slot_probabilities
 from policies import mapping_planner as planner
+from robot import step as nav_step
 
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = 0, 1, 2, 3
 ACTION_NAMES = ("STOP", "MOVE_FORWARD", "TURN_LEFT", "TURN_RIGHT")
@@ -66,6 +66,11 @@ class NavigatorConfig:
     forward_m: float = 0.25
     turn_rad: float = math.radians(30.0)
     step_seconds: float = 1.0
+
+    @property
+    def nav(self) -> nav_step.NavConfig:
+        """The method's step settings (the map-based controller)."""
+        return nav_step.NavConfig(agent=self.agent, planner=self.planner)
 
     def __post_init__(self):
         if self.step_seconds <= 0:
@@ -105,42 +110,28 @@ class Decision:
         return d
 
 
-@struct.dataclass
-class RobotState:
-    """Attributes: agent (AgentState); ctrl (PlannerState); arrived, unreachable () bool flags of
-    the controller's last step; t () int32 frames since the goal was set."""
-
-    agent: ofa.AgentState
-    ctrl: planner.PlannerState
-    arrived: jax.Array
-    unreachable: jax.Array
-    t: jax.Array
-
-
-def _observe(state: RobotState, rgb, depth, T_wc, K, params, cfg: NavigatorConfig):
+def _observe(state: nav_step.NavState, rgb, depth, T_wc, K, params, cfg: NavigatorConfig):
     """(keyframe () bool, frontiers, presence wanted () bool) of one frame."""
-    keyframe = ofa.wants_keyframe(state.agent, T_wc, state.t, params)
+    keyframe, wanted = nav_step.asks(state.agent, T_wc, state.t, state.arrived,
+                                     state.unreachable, params)
     fr = ofa.perceive(rgb, depth, T_wc, K, state.agent, cfg.agent, params)
-    wanted = ofa.wants_presence(state.agent, T_wc, state.arrived, state.unreachable, params)
     return keyframe, fr, wanted
 
 
-def _decide(state: RobotState, depth, T_wc, K, proposals, probs, merge, labels, presence,
-            params, cfg: NavigatorConfig):
+def _decide(state: nav_step.NavState, depth, T_wc, K, proposals, probs, merge, labels,
+            presence, params, cfg: NavigatorConfig):
     """(state, action () int32, goal_xy (2,), goal_yaw (), use_yaw (), stop ()) of one frame."""
-    agent_state, _ = ofa.update(state.agent, T_wc, K, depth, proposals, probs, merge, labels,
-                                presence, state.arrived, state.unreachable, cfg.agent, params)
-    goal_xy, goal_yaw, use_yaw = ofa.goal(agent_state, T_wc)
     pose = ofa.robot_pose(T_wc)
-    ctrl = planner.update_map(state.ctrl, depth, T_wc, K, pose, cfg.planner)
-    ctrl, action, info = planner.act(ctrl, pose, goal_xy, goal_yaw, use_yaw, cfg.planner)
-    stop = ofa.wants_stop(agent_state)
-    action = jnp.where(stop, STOP, action).astype(jnp.int32)
+    agent, ctrl, action, out = nav_step.decide(
+        state.agent, state.ctrl, state.arrived, state.unreachable, pose, depth, T_wc, K,
+        proposals, probs, merge, labels, presence, params, cfg.nav)
     # Without a goal yaw, report the heading the robot drives along: toward the goal point.
+    goal_xy = out["goal_xy"]
     toward = jnp.arctan2(goal_xy[1] - pose[1], goal_xy[0] - pose[0])
-    new = RobotState(agent=agent_state, ctrl=ctrl, arrived=info["arrived"],
-                     unreachable=info["unreachable"], t=state.t + 1)
-    return new, action, goal_xy, jnp.where(use_yaw, goal_yaw, toward), use_yaw, stop
+    new = nav_step.NavState(agent=agent, ctrl=ctrl, arrived=out["arrived"],
+                            unreachable=out["unreachable"], t=state.t + 1)
+    return (new, action, goal_xy, jnp.where(out["use_yaw"], out["goal_yaw"], toward),
+            out["use_yaw"], out["stop"])
 
 
 @functools.lru_cache(maxsize=None)
@@ -196,7 +187,7 @@ class Navigator:
         self.observe_fn, self.decide_fn = programs(cfg)
         self.goal_text: str | None = None
         self.shape: tuple | None = None  # (H, W), fixed by the first frame
-        self.state: RobotState | None = None
+        self.state: nav_step.NavState | None = None
         self.pending = None  # (future, request, proposals, frame) of an unanswered keyframe
 
     def _put(self, tree):
@@ -207,9 +198,7 @@ class Navigator:
     def reset(self, goal: str, T_wc) -> None:
         """Starts a new search for ``goal`` from the robot's pose at ``T_wc`` (4, 4)."""
         pose = np.asarray(ofa.robot_pose(jnp.asarray(T_wc, jnp.float32)))
-        self.state = self._put(RobotState(
-            agent=ofa.init(self.cfg.agent), ctrl=planner.init(pose, self.cfg.planner),
-            arrived=jnp.bool_(False), unreachable=jnp.bool_(False), t=jnp.int32(0)))
+        self.state = self._put(nav_step.init(pose, self.cfg.nav))
         self.goal_text, self.pending = goal, None
 
     def step(self, rgb, depth, T_wc, K, goal: str, labels=None) -> Decision:

@@ -17,8 +17,8 @@ habitat-lab's definitions (``sims.metrics``). The state holds the frame at its p
 ``observe`` renders nothing and ``step`` renders once, after the move.
 
 An ``Observation`` holds what a robot's sensors give (RGB, z-depth, the camera pose and
-intrinsics, the goal) and, in ``sim``, what only a simulator has (instance ids, the episode's
-ground truth, the agent's true pose, this step's noise keys): the simulated perception
+intrinsics, the pose from GPS + compass, the goal) and, in ``sim``, what only a simulator has
+(instance ids, the episode's ground truth, this step's noise keys): the simulated perception
 (``SimulatedPerception``: segmenter and VLM stand-ins) reads it; an agent for a real robot
 must not. ``oracle_action`` is the ground-truth shortest-path follower's next action.
 """
@@ -65,13 +65,12 @@ class SimView:
 
     Attributes:
       inst: (H, W) int32 instance id per pixel (``House.box_inst``), 0 for structure or miss.
-      truth: the episode's ground truth.  pose: (3,) the agent's true [x, y, yaw].
+      truth: the episode's ground truth.
       keys: (3, 2) PRNG keys of this frame's simulated VLM, segmenter and presence answers.
     """
 
     inst: jax.Array
     truth: EpisodeTruth
-    pose: jax.Array
     keys: jax.Array
 
 
@@ -83,6 +82,7 @@ class Observation:
       rgb: (H, W, 3) uint8.  depth: (H, W) float32 z-depth, m, 0 where nothing is hit.
       T_wc: (4, 4) float32 camera-to-world (OpenCV camera axes, z-up world, m).
       K: (3, 3) float32 pinhole intrinsics, pixels.
+      pose: (3,) float32 [x m, y m, yaw rad] (habitat's GPS + compass; a robot's odometry).
       goal: () int32 goal category (index into ``sims.house.CATEGORIES``).
       t: () int32 actions taken so far.
       sim: ``SimView`` (not for an agent meant for a real robot).
@@ -92,6 +92,7 @@ class Observation:
     depth: jax.Array
     T_wc: jax.Array
     K: jax.Array
+    pose: jax.Array
     goal: jax.Array
     t: jax.Array
     sim: SimView
@@ -180,7 +181,7 @@ class SimulatedPerception:
         """(K,) float32 the VLM's probability that each frontier (pos (K, 3) m, valid (K,))
         leads to the goal; 0.5 on invalid slots."""
         s = obs.sim
-        return self.vlm.frontier_probs(s.keys[0], s.truth, s.pose[:2], pos, valid, s.inst)
+        return self.vlm.frontier_probs(s.keys[0], s.truth, obs.pose[:2], pos, valid, s.inst)
 
     def target_masks(self, obs: Observation):
         """(H, W) int32 the segmenter's masks of the goal (0 none, m > 0 mask m)."""
@@ -238,6 +239,12 @@ class ObjectNav:
         return (load_split(self.split).success_distance if self.success_distance is None
                 else self.success_distance)
 
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(Hg, Wg) cells of the split's navigation grid (0.1 m), which holds any of its
+        houses."""
+        return tuple(load_split(self.split).layout.nav.shape)
+
     @functools.cached_property
     def world(self) -> sim_world.World:
         """The physics template of the split's capacities (built on first use, which may be
@@ -287,9 +294,8 @@ class ObjectNav:
         return Observation(
             rgb=state.frame.rgb, depth=state.frame.depth,
             T_wc=camera_pose(state.pose, self.camera), K=jnp.asarray(intrinsics(self.camera)),
-            goal=state.episode.truth.goal, t=state.t,
-            sim=SimView(inst=state.frame.inst, truth=state.episode.truth, pose=state.pose,
-                        keys=keys))
+            pose=state.pose, goal=state.episode.truth.goal, t=state.t,
+            sim=SimView(inst=state.frame.inst, truth=state.episode.truth, keys=keys))
 
     def step(self, state: EnvState, action) -> EnvState:
         """One habitat action (int32); an ended episode is returned as it is."""

@@ -57,3 +57,19 @@ def test_agent_excludes_a_method_and_an_external_vlm(tmp_path, capsys):
         assert cli.main(["run", "--agent", f"{EXAMPLE}:make_agent", *ARGS, *extra,
                          "--out", str(tmp_path / "r")]) == 2
         assert "--agent runs one agent" in capsys.readouterr().err
+
+
+def test_openfrontier_as_an_agent_on_the_env_gives_the_fused_loops_rows(tmp_path):
+    """The method as an agent (``robot.openfrontier``: init / act on the env's observations,
+    stepped by ``jit(vmap)`` of env + agent) and ``ofjax run --method openfrontier`` (the same
+    functions in one fused program) give the same rows on the same episodes."""
+    args = ["--episodes", "3", "--max-steps", "60", "--resolution", "64x48", "--batch", "2",
+            "--no-progress", "--plots", "0"]
+    assert cli.main(["run", "--agent", "robot.openfrontier:make_agent", *args,
+                     "--out", str(tmp_path / "agent")]) in (0, None)
+    assert cli.main(["run", *args, "--out", str(tmp_path / "loop")]) in (0, None)
+    agent = report.read_jsonl(str(tmp_path / "agent" / "results.jsonl"))
+    fused = report.read_jsonl(str(tmp_path / "loop" / "results.jsonl"))
+    keys = ("episode_id", "success", "spl", "soft_spl", "num_steps", "path_length",
+            "distance_to_goal", "collisions", "paper_success", "failure_mode")
+    assert [[r[k] for k in keys] for r in agent] == [[r[k] for k in keys] for r in fused]

@@ -151,3 +151,21 @@ def test_a_start_that_fails_before_its_first_row_leaves_nothing_in_the_way(
     compiling, counting = err.find("compiling the episode loop"), err.rfind("episodes: 100%")
     assert 0 <= compiling < counting, err[-2000:]
     assert (new / "results.jsonl").read_bytes() == (runs["ref"] / "results.jsonl").read_bytes()
+
+
+def test_a_run_from_before_a_new_run_field_resumes(tmp_path):
+    """A config.json written before a run field existed (here: without run.agent) resumes when
+    the field is at its default, and names the field when it is not."""
+    import dataclasses
+
+    from experiments import runner
+
+    cfg = runner.RunConfig(out=str(tmp_path))
+    resolved = json.loads(json.dumps(dict(run=dataclasses.asdict(cfg)), default=str))
+    old = json.loads(json.dumps(resolved))
+    del old["run"]["agent"]
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    runner.check_config(str(tmp_path), resolved)
+    resolved["run"]["agent"] = "mine:make"
+    with pytest.raises(runner.RunFolderError, match="run.agent"):
+        runner.check_config(str(tmp_path), resolved)
