@@ -10,8 +10,9 @@ import sys
 # The parser is built from plain modules only (names read from the data files: configs, splits,
 # prompt sets; constants: methods, VLM kinds): `ofjax ... --help` and a bad flag answer without
 # loading JAX or the simulator, which each command's handler imports itself.
-from experiments import (configs, frontiernet_cli, methods, paper_report, pointnav_cli,
-                         prompt_study)
+from experiments import frontiernet_cli, pointnav_cli
+from experiments.eval import configs, methods
+from experiments.studies import paper_report, prompt_study
 from experiments.cli_args import (RUN_FLAGS_SHARED, _positive, add_run_flags, add_split_flag,
                                   experiment, given_flags, new_run_dir, parse_pose,
                                   parse_resolution, run_config_kwargs)
@@ -27,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="evaluate OpenFrontier on procedural houses")
     run.set_defaults(parser=run)  # which flags were given: see given_flags
     run.add_argument("--config", default="",
-                     help="a config file (TOML), or a name from experiments/configs: "
+                     help="a config file (TOML), or a name from experiments/eval/configs: "
                           f"{', '.join(configs.available())}; flags given beside it win")
     run.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
                      help="override any config field, after the flags: run.episodes=100, "
@@ -125,7 +126,7 @@ def build_parser() -> argparse.ArgumentParser:
     sw = sub.add_parser("sweep", help="a grid of config values on the same episodes: "
                                       "thresholds, methods and VLMs side by side in one program")
     sw.set_defaults(parser=sw)
-    sw.add_argument("config", help="a config file or a name from experiments/configs: "
+    sw.add_argument("config", help="a config file or a name from experiments/eval/configs: "
                                    f"{', '.join(configs.available())}")
     sw.add_argument("--grid", action="append", default=[], metavar="SECTION.FIELD=V1,V2,...",
                     help="a field and its values (repeatable; a bare field name that one "
@@ -193,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_run(args):
-    from experiments import distributed, runner, vlm_loop
+    from experiments.eval import distributed, runner, vlm_loop
     from ofjax.serving.query import ServiceUnusable
 
     if args.resume and args.out is None:
@@ -218,7 +219,7 @@ def _cmd_run(args):
         raise UsageError(str(e)) from None
     try:
         if cfg.agent:
-            from experiments import agent_run
+            from experiments.eval import agent_run
             try:
                 agent_run.run(cfg, resume=args.resume)
             except ValueError as e:  # the agent cannot be loaded, or a bad run folder
@@ -237,8 +238,7 @@ def _cmd_run(args):
 
 
 def _cmd_sweep(args):
-    from experiments import sweep
-
+    from experiments.eval import sweep
     if args.resume and args.out is None:
         raise UsageError("--resume needs the --out of the sweep to continue")
     try:
@@ -258,18 +258,18 @@ def _cmd_world(args):
             print(path)
         return
     if args.world_command == "stats":
-        from experiments.split_stats import format_stats, split_stats
+        from experiments.studies.split_stats import format_stats, split_stats
         print(format_stats(split_stats(args.split, args.houses, args.seed)))
         return
     if args.world_command == "gallery":
-        from experiments.gallery import gallery
+        from experiments.studies.gallery import gallery
         width, height = parse_resolution(args.resolution)
         found = gallery(args.out, width, height, args.split, max_houses=args.max_houses)
         missing = [n for n, v in found.items() if v == 0]
         print(f"wrote {args.out}/rooms.png and {args.out}/objects.png"
               + (f"; no view found of: {', '.join(missing)}" if missing else ""))
         return
-    from experiments.world_render import render_to_files
+    from experiments.studies.world_render import render_to_files
     width, height = parse_resolution(args.resolution)
     if not 1.0 <= args.hfov <= 170.0:
         raise UsageError(f"bad --hfov {args.hfov}: expected degrees in [1, 170]")
@@ -279,7 +279,7 @@ def _cmd_world(args):
 
 
 def _cmd_bench(args):
-    from experiments import bench_sim
+    from experiments.bench import bench_sim
     try:
         sizes = tuple(int(v) for v in args.batch_sizes.split(","))
     except ValueError:

@@ -10,7 +10,7 @@ import dataclasses
 import os
 import time
 
-from experiments import configs
+from experiments.eval import configs
 from experiments.errors import UsageError
 from sims import splits
 

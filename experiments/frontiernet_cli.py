@@ -8,7 +8,7 @@ IN.npz holds rgbd (N, S, S, 4) float32 in [0, 1], frames already preprocessed
 (``ofjax.frontiernet.preprocess``: RGB / 255, depth min-max per image, S = 320 for the
 original). OUT.npz gets df (N, S, S) float32, the raw distance-head output y (the distance to
 the nearest frontier is 10 exp(-y) m), and logits (N, S, S, 11) float32 of the gain classes.
-``train`` trains it on simulator ground truth (``experiments.train_frontiernet``); RUN_DIR/weights
+``train`` trains it on simulator ground truth (``experiments.train.train_frontiernet``); RUN_DIR/weights
 is an OUT_DIR for ``eval``.
 """
 from __future__ import annotations
@@ -38,7 +38,7 @@ def add_parser(sub) -> None:
     tr = fsub.add_parser("train", help="train on simulator ground truth (resumable; "
                                        "RUN_DIR/weights is a --weights folder)",
                          description="Flags left out take TrainConfig's values "
-                                     "(experiments/train_frontiernet.py).")
+                                     "(experiments/train/train_frontiernet.py).")
     train_flags.add_frontiernet_arguments(tr)
 
 
@@ -52,8 +52,7 @@ def handle(args) -> None:
 
 
 def _train(args) -> None:
-    from experiments import train_frontiernet, training
-
+    from experiments.train import train_frontiernet, training
     training.train_command(train_frontiernet, args)
 
 

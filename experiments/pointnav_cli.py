@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
     tr = psub.add_parser("train", help="PPO in the procedural houses (resumable; "
                                        "RUN_DIR/weights is a --weights folder)",
                          description="Flags left out take TrainConfig's values "
-                                     "(experiments/train_pointnav.py).")
+                                     "(experiments/train/train_pointnav.py).")
     train_flags.add_pointnav_arguments(tr)
 
 
@@ -49,8 +49,7 @@ def handle(args) -> None:
 
 
 def _train(args) -> None:
-    from experiments import train_pointnav, training
-
+    from experiments.train import train_pointnav, training
     training.train_command(train_pointnav, args)
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 def add_frontiernet_arguments(p) -> None:
     """The training flags (`ofjax frontiernet train` and ``python -m
-    experiments.train_frontiernet``). Those left out are None: ``train_frontiernet.
+    experiments.train.train_frontiernet``). Those left out are None: ``train_frontiernet.
     config_from_args`` takes TrainConfig's values (here, without JAX, they are not known)."""
     p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")
     p.add_argument("--houses", type=int, help="training houses")
@@ -33,7 +33,7 @@ def add_frontiernet_arguments(p) -> None:
 
 
 def add_pointnav_arguments(p) -> None:
-    """The training flags (`ofjax pointnav train` and ``python -m experiments.train_pointnav``).
+    """The training flags (`ofjax pointnav train` and ``python -m experiments.train.train_pointnav``).
     Those left out are None: ``train_pointnav.config_from_args`` takes TrainConfig's values
     (here, without JAX, they are not known)."""
     p.add_argument("--out", required=True, help="run folder (resumed if it holds checkpoints)")

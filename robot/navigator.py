@@ -4,7 +4,7 @@
 for a single robot, stepped by the host: ``ofjax.agent`` (frontier detection, the frontier
 manager, targets) and ``policies.mapping_planner`` (the map-based controller), with the VLM's
 questions asked through an ``ofjax.serving.VLMQueue`` between the two compiled halves of the
-step, as ``experiments/vlm_loop.py`` does for a batch:
+step, as ``experiments/eval/vlm_loop.py`` does for a batch:
 
   observe (jit): keyframe?, frontiers, presence wanted?
   host: set-of-marks query (keyframes with frontiers), presence query (when verifying)

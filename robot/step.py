@@ -1,7 +1,7 @@
 """OpenFrontier's step for one episode, written once: what to ask this frame, then (answers in)
 the manager's update, the goal and the point-goal controller's action.
 
-Everything that runs the method calls these: the batched episode loop (``experiments.loop``,
+Everything that runs the method calls these: the batched episode loop (``experiments.eval.loop``,
 which puts them under its vmap-aware conds), the on-robot ``Navigator`` (host-stepped, a VLM
 server's answers between the halves) and ``OpenFrontierAgent`` (``init`` / ``act`` on an
 observation, for the ObjectNav env and ``ofjax run --agent``):

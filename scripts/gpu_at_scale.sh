@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The device-machine runs behind BENCHMARKS.md's experiments-at-scale figures, in one
 # call of at most 10 minutes (repo root, mujoco wheels in .whl/; results in $OUT).
-# 1. End-to-end agent-steps/s (experiments.bench_run) over batch sizes, geometric detector +
+# 1. End-to-end agent-steps/s (experiments.bench.bench_run) over batch sizes, geometric detector +
 #    map controller (SIZES1; REF_SIZES: sparse vs dense loop side by side) and FrontierNet +
 #    PointNav network, random weights (SIZES2), FrontierNet in float32 and bfloat16.
 #    STREAM_EPISODES (default 16384) episodes through STREAM_SIZES (default 4096) slots,
@@ -12,7 +12,7 @@
 #    episode generation and compilation, in one batch; then again from the caches; then from
 #    the caches through each of EVAL_SLOTS' slot counts (default 1024).
 # 3. A threshold x method sweep: side by side in one program vs one point after another.
-# 4. Where a step's time goes (experiments.profile_loop, PROFILE_BATCH episodes, command
+# 4. Where a step's time goes (experiments.bench.profile_loop, PROFILE_BATCH episodes, command
 #    buffers off so that every kernel keeps its HLO name): the first 50 steps, then a whole
 #    batch traced from chunk TAIL_CHUNK on (the tail, where few episodes are left).
 # BASELINE=DIR (an export of another commit's packages) times section 1's geometric + map
@@ -34,10 +34,10 @@ parts=${PARTS:-e2e,eval,sweep,profile}
   date -u; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   if [[ $parts == *e2e* ]]; then
     echo "== end to end: geometric + map (REF_SIZES: also the dense loop, side by side)"
-    [ -n "$REF_SIZES" ] && timeout "${T0:-240}" python3 -m experiments.bench_run \
+    [ -n "$REF_SIZES" ] && timeout "${T0:-240}" python3 -m experiments.bench.bench_run \
       --setups geometric+map --batch-sizes "$REF_SIZES" --repeats "${REPEATS:-3}" \
       --max-steps "${MAX_STEPS:-500}" --reference
-    bench1="python3 -m experiments.bench_run --setups geometric+map --batch-sizes
+    bench1="python3 -m experiments.bench.bench_run --setups geometric+map --batch-sizes
       ${SIZES1-256,1024,4096} --repeats ${REPEATS:-3} --max-steps ${MAX_STEPS:-500}"
     if [ -n "${SIZES1-256,1024,4096}" ]; then  # SIZES1= (empty) skips this setup
       [ -n "$BASELINE" ] && echo "-- $BASELINE" && (cd "$BASELINE" &&
@@ -48,7 +48,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     if [ -n "${SIZES2-256,1024,4096}" ]; then  # SIZES2= (empty) skips this setup
       # LEARNED_STREAM=N: N episodes streamed through each batch size instead of whole batches
       echo "== end to end: learned + pointnav (random weights; LEARNED_SETUPS); $(date -u +%T)"
-      timeout "${T2:-150}" python3 -m experiments.bench_run \
+      timeout "${T2:-150}" python3 -m experiments.bench.bench_run \
         --setups "${LEARNED_SETUPS:-learned-bf16+pointnav,learned+pointnav}" \
         --batch-sizes "${SIZES2-256,1024,4096}" --repeats "${REPEATS:-2}" \
         --max-steps "${MAX_STEPS:-500}" \
@@ -67,7 +67,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     # at LEARNED_RES (default 160x120, `ofjax run`'s default camera): the sensor FrontierNet
     # trains on, and the shipped PointNav policy reads 112 x 112 depth
     echo "== learned + pointnav with the trained weights at ${LEARNED_RES:-160x120}; $(date -u +%T)"
-    timeout "${T2:-280}" python3 -m experiments.bench_run --setups learned-bf16+pointnav \
+    timeout "${T2:-280}" python3 -m experiments.bench.bench_run --setups learned-bf16+pointnav \
       --batch-sizes "${SIZES2:-4096}" --repeats 1 --max-steps "${MAX_STEPS:-500}" \
       --learned-resolution "${LEARNED_RES:-160x120}" --weights policies/weights/pointnav_mjx \
       --frontier-weights "${RUN:-/tmp/frontiernet}/weights"
@@ -77,7 +77,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
     for c in ${STREAM_CHUNKS:-50 25 10}; do
       echo "== ${STREAM_EPISODES:-16384} episodes streamed through the slots ($c-step chunks)" \
         "$([ -n "$ways" ] && echo alone || echo vs batch by batch); $(date -u +%T)"
-      timeout "${T7:-300}" python3 -m experiments.bench_run --setups geometric+map \
+      timeout "${T7:-300}" python3 -m experiments.bench.bench_run --setups geometric+map \
         --batch-sizes "${STREAM_SIZES:-4096}" --stream-episodes "${STREAM_EPISODES:-16384}" \
         --repeats 1 --max-steps "${MAX_STEPS:-500}" --chunk-steps "$c" $ways
       ways=--streamed-only
@@ -86,7 +86,7 @@ parts=${PARTS:-e2e,eval,sweep,profile}
       c=$(set -- ${STREAM_CHUNKS:-50 25 10}; echo "$1")
       echo "-- $BASELINE, $c-step chunks, streamed only; $(date -u +%T)"
       (cd "$BASELINE" && PYTHONPATH=/tmp/site:$PWD timeout "${T7:-300}" python3 -m \
-        experiments.bench_run --setups geometric+map --batch-sizes "${STREAM_SIZES:-4096}" \
+        experiments.bench.bench_run --setups geometric+map --batch-sizes "${STREAM_SIZES:-4096}" \
         --stream-episodes "${STREAM_EPISODES:-16384}" --repeats 1 --max-steps \
         "${MAX_STEPS:-500}" --chunk-steps "$c" --streamed-only)
     fi
@@ -130,11 +130,11 @@ PY
   if [[ $parts == *profile* ]]; then
     echo "== where the time goes, ${PROFILE_BATCH:-4096} episodes, the first 50 steps"
     XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout "${T5:-150}" python3 -m \
-      experiments.profile_loop --batch "${PROFILE_BATCH:-4096}" --max-steps 50 \
+      experiments.bench.profile_loop --batch "${PROFILE_BATCH:-4096}" --max-steps 50 \
       --json "$out/profile_head.json"
     echo "== ... a whole batch, traced from chunk ${TAIL_CHUNK:-4}"
     XLA_FLAGS=--xla_gpu_enable_command_buffer= timeout "${T6:-240}" python3 -m \
-      experiments.profile_loop --batch "${PROFILE_BATCH:-4096}" --max-steps 500 \
+      experiments.bench.profile_loop --batch "${PROFILE_BATCH:-4096}" --max-steps 500 \
       --trace-from-chunk "${TAIL_CHUNK:-4}" --json "$out/profile_tail.json"
   fi
 } 2>&1 | grep -v -e "Failed to import" -e "exceeds the base limit" -e "rematerialization" \

@@ -13,7 +13,7 @@ ofjax="python3 -m experiments.cli"  # a variable, not a function: timeout runs i
 {
   date -u; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
   echo "== stages, 4,096 houses, 160x120"
-  timeout "${T0:-200}" python3 -m experiments.bench_stages --batch-sizes "${STAGE_SIZES-4096}" \
+  timeout "${T0:-200}" python3 -m experiments.bench.bench_stages --batch-sizes "${STAGE_SIZES-4096}" \
     --blocks "${BLOCKS-8,16}" --sectors "${SECTORS-4,8,16}" --repeats 5 | tee "$out/stages.txt"
   best=$(awk '$1 ~ /^[0-9]+$/ && NF == 9 {print $NF, $2, $3}' "$out/stages.txt" | sort -g | head -1)
   blk=$(echo "$best" | cut -d' ' -f2); sec=$(echo "$best" | cut -d' ' -f3)

@@ -18,7 +18,7 @@
 #   COMPARE=N: ofjax run on the same N ObjectNav episodes with the geometric and with the
 #     learned frontier detector (RUN's weights), semantic simulated VLM; both summaries and
 #     per-episode rows land in $OUT.
-#   DETECT=1: detection frames/s (experiments.bench_frontiers) at batch 256 and 1,024,
+#   DETECT=1: detection frames/s (experiments.bench.bench_frontiers) at batch 256 and 1,024,
 #     geometric vs FrontierNet (DETECT_ENCODERS, INPUT; float32 and bfloat16) on the sensor's
 #     keyframes, each row printed as it is measured.
 # LOCAL=1 skips installing the wheels (already in /tmp/site).
@@ -57,7 +57,7 @@ fi
 cp "$run/log.jsonl" "$run/curves.png" "$run/summary.json" "$out/" 2>/dev/null
 if [ -n "$DETECT" ]; then
   echo "== detection frames/s"
-  timeout "${TD:-300}" python3 -m experiments.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
+  timeout "${TD:-300}" python3 -m experiments.bench.bench_frontiers --batch-sizes "${DETECT_SIZES:-256,1024}" \
     --resolution "${RESOLUTION:-160x120}" --encoders "${DETECT_ENCODERS:-resnet34,resnet18}" \
     --input-size "${INPUT:-320}" 2>&1 | quiet | tee "$out/detect.txt"
 fi

@@ -28,12 +28,12 @@ episodes=${EPISODES:-256}
   fi
   [[ $parts == *queue* ]] && for res in 160x120 640x480; do
     echo "== queue vs 64 x 300 ms server, $res"
-    timeout "${T2:-60}" python3 -m experiments.bench_vlm --queries "${QUERIES:-8000}" \
+    timeout "${T2:-60}" python3 -m experiments.bench.bench_vlm --queries "${QUERIES:-8000}" \
       --resolution "$res"
   done
   [[ $parts == *runs* ]] || exit 0
   echo "== $episodes episodes, openai backend, lockstep, two runs; server ${SERVER:-default}"
-  python3 -m experiments.chat_server --port 0 ${SERVER:---capacity 64 --latency 0.3} \
+  python3 -m experiments.bench.chat_server --port 0 ${SERVER:---capacity 64 --latency 0.3} \
     --fault 429=0.03 --fault 500=0.03 > "$out/server.txt" &
   server=$!
   sleep 3; url=$(awk '{print $NF}' "$out/server.txt")

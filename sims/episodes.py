@@ -307,7 +307,7 @@ def make_episodes(split: str, seed: int, house_indices, cfg: EpisodeConfig = Epi
       houses: the houses themselves (one per index); None generates house k from
         ``house_seed(split, seed, k)``. Tests pass hand-made houses here.
       timings: a dict that receives each stage's wall time, s (houses, grids, goals, fields,
-        starts, closest), for ``experiments.bench_episodes``.
+        starts, closest), for ``experiments.bench.bench_episodes``.
     Returns:
       Episodes with N = len(house_indices) * cfg.episodes_per_house rows.
     """

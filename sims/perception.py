@@ -182,7 +182,7 @@ class EpisodeTruth:
       goal_room: () int32 the ROOM_TYPES index an in_room goal names, -1 otherwise.
       vlm_kind: () int32 index into VLM_KINDS of the simulated VLM answering this episode
         (traced, so one compiled program runs a backend comparison side by side).
-      driver: () int32 index into ``experiments.methods.DRIVERS``: who chooses the episode's
+      driver: () int32 index into ``experiments.eval.methods.DRIVERS``: who chooses the episode's
         actions (0: the method's agent; a reference agent of ``sims.reference_agents``).
       perception: the simulated perception's quality (``PerceptionParams``; traced, like
         ``vlm_kind``, so variants of it run side by side).

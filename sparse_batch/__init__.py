@@ -41,7 +41,7 @@ def _tier_index(count, sizes):
     return jnp.sum(jnp.asarray(sizes[1:]) >= count).astype(jnp.int32)
 
 
-# Named scopes: experiments/profile_loop.py reports the block moves apart from the work.
+# Named scopes: experiments/bench/profile_loop.py reports the block moves apart from the work.
 @jax.named_scope("sparse_gather")
 def _gather(tree, batched, rows):
     return jax.tree.map(lambda x, b: x[rows] if b else x, tree, batched)

@@ -6,8 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from experiments import cli, report
+from experiments import cli
 
+from experiments.eval import report
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = str(REPO / "examples" / "my_agent.py")
 ARGS = ["--episodes", "3", "--max-steps", "40", "--resolution", "32x24", "--no-progress",

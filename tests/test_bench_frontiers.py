@@ -1,9 +1,7 @@
-"""experiments.bench_frontiers on a tiny batch: every path runs on rendered keyframes, the
+"""experiments.bench.bench_frontiers on a tiny batch: every path runs on rendered keyframes, the
 network in groups (3 frames, at most 2 at once) in bfloat16, and each row prints as it is
 measured."""
-from experiments import bench_frontiers
-
-
+from experiments.bench import bench_frontiers
 def test_rows_print_as_measured(capsys):
     bench_frontiers.main(["--batch-sizes", "3", "--resolution", "48x36", "--encoders",
                           "resnet18", "--input-size", "64", "--repeats", "1",

@@ -1,4 +1,4 @@
-"""Smoke test of experiments/bench_loop.py: rows, table and --json at a tiny size.
+"""Smoke test of experiments/bench/bench_loop.py: rows, table and --json at a tiny size.
 
 The full component set compiles ~14 programs (the loop step and chunk alone take ~25-35 s each
 on a 2-core CPU), so this times a cheap subset on freshly reset episodes (warm_chunks=0, no
@@ -10,8 +10,7 @@ import json
 
 import pytest
 
-from experiments import bench_loop
-
+from experiments.bench import bench_loop
 SUBSET = ("render", "presence_seg", "update_map", "relax_sweep")
 
 

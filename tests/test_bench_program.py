@@ -1,11 +1,9 @@
-"""experiments.bench_program: equations are counted per named stage, a sub-program once per
+"""experiments.bench.bench_program: equations are counted per named stage, a sub-program once per
 place it is used (as lowering copies it), and the script runs on a small batch."""
 import jax
 import jax.numpy as jnp
 
-from experiments import bench_program
-
-
+from experiments.bench import bench_program
 def test_stage_counts_expand_each_use_of_a_sub_program():
     @jax.jit
     def inner(x):

@@ -1,11 +1,9 @@
-"""experiments.bench_run on a tiny batch: a whole-method row per (setup, batch), agent-steps
+"""experiments.bench.bench_run on a tiny batch: a whole-method row per (setup, batch), agent-steps
 counted from the episodes' own steps, the streamed-vs-batch-by-batch row, and the setup names
 checked."""
 import pytest
 
-from experiments import bench_run
-
-
+from experiments.bench import bench_run
 def test_one_tiny_row(capsys):
     rows = bench_run.main(["--batch-sizes", "2", "--setups", "geometric+map", "--max-steps",
                            "6", "--repeats", "1", "--resolution", "48x36"])

@@ -1,7 +1,7 @@
 """`ofjax bench sim` on a tiny batch: every path timed, memory plan reported, table printed."""
 import math
 
-from experiments.bench_sim import MEMORY_BUDGET, PATHS, bench_sim, format_table
+from experiments.bench.bench_sim import MEMORY_BUDGET, PATHS, bench_sim, format_table
 
 
 def test_bench_sim_rows_and_table():

@@ -1,12 +1,11 @@
-"""experiments.bench_sparse_while on a tiny batch: every way's fields equal the dense loop's (the
+"""experiments.bench.bench_sparse_while on a tiny batch: every way's fields equal the dense loop's (the
 script raises otherwise), a baseline tree's package loads beside this one, and the trip counts
 follow the shares asked for."""
 from pathlib import Path
 
 import numpy as np
 
-from experiments import bench_sparse_while
-
+from experiments.bench import bench_sparse_while
 REPO = Path(__file__).resolve().parents[1]
 
 

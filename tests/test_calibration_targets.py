@@ -1,4 +1,4 @@
-"""experiments.calibration_targets on hand-written calibration folders (no simulation): each
+"""experiments.studies.calibration_targets on hand-written calibration folders (no simulation): each
 target's figure against stats on the rows, its verdict, and the claims' paired differences."""
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from experiments import calibration_targets as ct
-from experiments import stats
-
+from experiments.studies import calibration_targets as ct
+from experiments.studies import stats
 RNG = np.random.default_rng(3)
 EPISODES = 60
 SR = dict(random_actions=0.0, gt_path=1.0, nearest_frontier=0.5, exploration_only=0.55,

@@ -199,7 +199,6 @@ def test_a_folder_that_cannot_be_written_is_one_line(capsys):
     """An OSError from the user's file system (here: an --out under /proc) is a one-line error
     naming the path, exit status 1, no traceback."""
     from experiments import cli
-
     assert cli.main(["world", "export", "--seed", "0", "--out", "/proc/no/such/dir"]) == 1
     err = capsys.readouterr().err
     assert ERROR_LINE.match(err) and "/proc/no" in err and "Traceback" not in err
@@ -543,7 +542,6 @@ def test_same_seed_same_results(run_out):
 
 def test_default_run_folders_are_new_and_resume_needs_one(tmp_path, capsys, monkeypatch):
     from experiments import cli, cli_args
-
     monkeypatch.chdir(tmp_path)
     first = cli_args.new_run_dir()
     os.makedirs(first)
@@ -558,14 +556,13 @@ def test_default_run_folders_are_new_and_resume_needs_one(tmp_path, capsys, monk
 # --help: every command's, from the parser alone (no JAX, no simulator), and quick
 
 REPO = Path(__file__).resolve().parents[1]
-HEAVY_MODULES = ("jax", "flax", "mujoco", "experiments.runner")
+HEAVY_MODULES = ("jax", "flax", "mujoco", "experiments.eval.runner")
 HELP_SECONDS = 2.0  # measured ~0.6 s wall on the 2-core CI machine; headroom for a busy one
 # Every command's --help in one process: (command, exit code, output) as JSON, and which heavy
 # modules the process loaded. The commands are read from the parser, so new ones are covered.
 HELP_PROBE = """
 import argparse, contextlib, io, json, sys
 from experiments import cli
-
 def commands(parser, prefix=()):
     yield prefix
     for action in parser._actions:
@@ -638,7 +635,6 @@ MISSING_PROBE = """
 import contextlib, io, json, sys
 sys.modules.update({name: None for name in sys.argv[1].split(",")})  # as if not installed
 from experiments import cli
-
 out = []
 for argv in json.loads(sys.argv[2]):
     err = io.StringIO()

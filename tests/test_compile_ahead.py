@@ -8,8 +8,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import program_cache, report, runner
-
+from experiments.eval import program_cache, report, runner
 TINY = dict(episodes=2, width=64, height=48, max_steps=20, plots=0, progress=False)
 
 

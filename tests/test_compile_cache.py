@@ -4,8 +4,6 @@ import subprocess
 import sys
 
 from experiments import cli
-
-
 def test_cache_dir_precedence(monkeypatch, tmp_path):
     monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "explicit"))
     assert cli.compile_cache_dir() == str(tmp_path / "explicit")

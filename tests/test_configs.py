@@ -3,7 +3,9 @@ the field they replace, and `ofjax run` layers config < given flags < --set."""
 import numpy as np
 import pytest
 
-from experiments import cli, cli_args, configs, runner
+from experiments import cli, cli_args
+
+from experiments.eval import configs, runner
 from ofjax.manager import default_params
 
 
@@ -93,7 +95,7 @@ def test_run_layers_config_flags_and_sets():
 
 
 def test_run_config_applies_manager_overrides():
-    from experiments.runner import RunConfig
+    from experiments.eval.runner import RunConfig
     cfg = RunConfig(manager={"t_stall": 30, "tau_merge": 2.5})
     p = cfg.manager_params()
     assert p.t_stall.dtype == np.int32 and int(p.t_stall) == 30

@@ -1,4 +1,4 @@
-"""Episode videos (experiments/episode_video.py) of a tiny run folder: the MP4 is H.264 in
+"""Episode videos (experiments/studies/episode_video.py) of a tiny run folder: the MP4 is H.264 in
 yuv420p with its index first (what browsers play) and reads back with its frame count and
 size, the replay reproduces the results.jsonl row, the camera moves, and ``ofjax report
 --videos`` writes and links the video; a bad row or a missing PyAV is a one-line error."""
@@ -14,8 +14,12 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments import cli, episode_video, report
-from experiments.runner import RunConfig, run
+from experiments import cli
+
+from experiments.eval import report
+
+from experiments.studies import episode_video
+from experiments.eval.runner import RunConfig, run
 
 
 @pytest.fixture(scope="module")

@@ -78,13 +78,13 @@ def test_resolver_on_synthetic_sources():
         "from ... import sims",
         "def f():",
         "    import policies.mapping_planner",
-        "    importlib.import_module('experiments.loop')",
+        "    importlib.import_module('experiments.eval.loop')",
         "    __import__('sims')",
     ])
     got = [m for m, _ in imported_modules(src, ["ofjax", "reference", "frontiers"], False)]
     assert sorted(got) == sorted([
         "numpy", "sims.house", "ofjax.reference", "ofjax", "ofjax.reference.manager", OUTSIDE,
-        "policies.mapping_planner", "experiments.loop", "sims"])
+        "policies.mapping_planner", "experiments.eval.loop", "sims"])
     got = [m for m, _ in imported_modules("from . import camera", ["ofjax"], True)]
     assert got == ["ofjax"]
 

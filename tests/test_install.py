@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from packaging.specifiers import SpecifierSet
 
-from experiments import configs, runner
+from experiments.eval import configs, runner
 from ofjax import prompts
 from sims import splits, vocabulary
 
@@ -32,7 +32,7 @@ PROBE = """
 import dataclasses, json, sys
 import jax
 import experiments, ofjax, policies, robot, sims, sparse_batch, weightio
-from experiments import configs, runner
+from experiments.eval import configs, runner
 from ofjax import prompts
 from sims import splits, vocabulary
 params, policy = runner.controller_weights(runner.SHIPPED_POINTNAV)

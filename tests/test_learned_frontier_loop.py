@@ -22,7 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import cli, loop, runner
+from experiments import cli
+
+from experiments.eval import loop, runner
 from ofjax import frontiernet as fn
 from ofjax import learned_frontiers as lf
 from ofjax.frontiernet_convert import save_params

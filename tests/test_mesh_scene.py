@@ -462,7 +462,6 @@ def test_episode_file_errors(tmp_path, exported):
 
 def test_ofjax_run_on_a_mesh_scene(scene_files, exported, tmp_path, capsys):
     from experiments import cli
-
     paths, eps = exported
     files = scene_files["glb"]
     out = tmp_path / "run"
@@ -484,8 +483,7 @@ def test_ofjax_run_on_a_mesh_scene(scene_files, exported, tmp_path, capsys):
 
 def test_scene_episodes_share_one_mesh(scene_files, exported):
     """The mesh rides once for all episodes (unmapped under the loop's vmap), not once each."""
-    from experiments import batches, runner
-
+    from experiments.eval import batches, runner
     paths, _ = exported
     files = scene_files["glb"]
     cfg = runner.RunConfig(scene=str(files["mesh"]), semantics=str(files["semantics"]),
@@ -500,7 +498,6 @@ def test_scene_episodes_share_one_mesh(scene_files, exported):
 
 def test_ofjax_run_scene_flags_go_together(scene_files, capsys):
     from experiments import cli
-
     assert cli.main(["run", "--scene", str(scene_files["glb"]["mesh"])]) == 2
     assert "go together" in capsys.readouterr().err
     assert cli.main(["run", "--scene", "nowhere.glb", "--semantics", "x.json",

@@ -1,4 +1,4 @@
-"""experiments.methods: the methods as ManagerParams values, and what each changes."""
+"""experiments.eval.methods: the methods as ManagerParams values, and what each changes."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sims.perception import VLM_KINDS
-from experiments.methods import METHODS, manager_params, stack_params
+from experiments.eval.methods import METHODS, manager_params, stack_params
 from ofjax import manager as M
 
 P = M.default_params()

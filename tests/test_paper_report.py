@@ -17,7 +17,11 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments import cli, paper_report, plots, prompt_study, report, stats, sweep
+from experiments import cli
+
+from experiments.eval import report, sweep
+
+from experiments.studies import paper_report, plots, prompt_study, stats
 from experiments.cli import UsageError
 
 CATEGORIES = ("chair", "bed", "plant")
@@ -525,7 +529,7 @@ def test_prompt_study_csv_equals_the_printed_table(tmp_path):
 
 
 def test_table_cells_of_another_kind_are_refused(tmp_path):
-    from experiments.tables import Interval, Table
+    from experiments.studies.tables import Interval, Table
 
     with pytest.raises(TypeError, match="Interval cell in a column of plain"):
         Table("t", ["a"], [[Interval(0.5, 0.1, 0.9)]]).write_csv(str(tmp_path))

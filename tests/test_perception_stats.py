@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import perception_stats as ps
+from experiments.studies import perception_stats as ps
 from sims.perception import lookalike_matrix
 from sims import episode_cache
 from sims import episodes as ep_lib

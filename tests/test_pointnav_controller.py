@@ -121,7 +121,7 @@ def test_the_shipped_policy_is_the_default_pointnav_weights():
     """policies/weights/pointnav_mjx (PPO-trained here, float16 on disk) loads as the float32
     network its config names, and is what `--controller pointnav` drives with when no --weights
     is given."""
-    from experiments import runner
+    from experiments.eval import runner
     cfg = runner.RunConfig(controller="pointnav")
     assert cfg.weights == runner.SHIPPED_POINTNAV
     assert not cfg.loop_config((40, 40)).pointnav.sample

@@ -1,4 +1,4 @@
-"""experiments.profile_loop: scope chains from op names, the HLO map, exclusive times, and a real
+"""experiments.bench.profile_loop: scope chains from op names, the HLO map, exclusive times, and a real
 CPU trace of a small jitted function with named scopes."""
 from __future__ import annotations
 
@@ -6,9 +6,7 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments import profile_loop as pl
-
-
+from experiments.bench import profile_loop as pl
 def test_scope_chain():
     assert pl.scope_chain("jit(f)/vmap()/while/body/act/cond/branch_1_fun/vmap(controller)/"
                           "relax/while/body/add") == "act/controller/relax"

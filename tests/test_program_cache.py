@@ -1,4 +1,4 @@
-"""experiments.program_cache: a program's trace is written once and read back by a later
+"""experiments.eval.program_cache: a program's trace is written once and read back by a later
 compile (the function is not traced again), with outputs bitwise those of plain jit; another
 static key or input shape is another entry; a torn entry is replaced; what cannot be exported
 compiles directly; the output tree is checked; entries past MAX_ENTRIES go, oldest first;
@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 from flax import struct
 
-from experiments import program_cache as pc
-
-
+from experiments.eval import program_cache as pc
 @struct.dataclass
 class State:
     x: jax.Array

@@ -5,9 +5,11 @@ import sqlite3
 
 import pytest
 
-from experiments import cli, stats
-from experiments.chat_server import ChatServer
-from experiments.report import read_jsonl
+from experiments import cli
+
+from experiments.studies import stats
+from experiments.bench.chat_server import ChatServer
+from experiments.eval.report import read_jsonl
 from ofjax.serving.cache import cache_key
 from ofjax.serving.query import Query
 

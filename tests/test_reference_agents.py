@@ -59,8 +59,7 @@ def test_the_reference_agents_as_methods_of_a_run(tmp_path):
     stops by itself; gt_semantics (the method until a goal is in view, then the shortest path)
     succeeds wherever the method does; a random agent's failures are read from its outcome,
     not from the frontiers of the agent stepping unheard beside it."""
-    from experiments import report, runner
-
+    from experiments.eval import report, runner
     cfg = runner.RunConfig(episodes=4, method=("gt_path", "random_actions", "gt_semantics",
                                                "openfrontier"), max_steps=200,
                            plots=0, progress=False, out=str(tmp_path / "run"))

@@ -13,8 +13,8 @@ import jax
 import numpy as np
 import pytest
 
-from experiments import loop, runner
-from experiments.batches import Batches, sim_batch, sim_stream
+from experiments.eval import loop, runner
+from experiments.eval.batches import Batches, sim_batch, sim_stream
 
 EPISODES, SLOTS = 10, 4
 

@@ -6,9 +6,7 @@ import json
 
 import pytest
 
-from experiments import report
-
-
+from experiments.eval import report
 def _rows(order):
     return [dict(index=i, episode_id=str(i), spl=0.1 * i) for i in order]
 

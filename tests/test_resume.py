@@ -129,8 +129,8 @@ def test_a_start_that_fails_before_its_first_row_leaves_nothing_in_the_way(
     """Ctrl-C while the episode loop compiles: the run folder holds no config.json after it, so
     the same command then runs (into a folder it made: gone; into the user's: left as it was).
     In this process, with the progress bar on: it says when it is compiling."""
-    from experiments import batches, cli, runner
-
+    from experiments import cli
+    from experiments.eval import batches, runner
     def interrupted(*_):
         raise KeyboardInterrupt
 
@@ -158,8 +158,7 @@ def test_a_run_from_before_a_new_run_field_resumes(tmp_path):
     the field is at its default, and names the field when it is not."""
     import dataclasses
 
-    from experiments import runner
-
+    from experiments.eval import runner
     cfg = runner.RunConfig(out=str(tmp_path))
     resolved = json.loads(json.dumps(dict(run=dataclasses.asdict(cfg)), default=str))
     old = json.loads(json.dumps(resolved))

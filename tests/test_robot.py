@@ -6,7 +6,7 @@ import jax
 import numpy as np
 import pytest
 
-from experiments.chat_server import ChatServer
+from experiments.bench.chat_server import ChatServer
 from ofjax.serving.openai_backend import OpenAIBackend, OpenAIConfig
 from ofjax.serving.queue import VLMQueue
 from robot import replay as rp

@@ -142,7 +142,7 @@ def test_mp3d_export_carries_the_splits_category_ids(tmp_path):
 
 
 def test_runner_inputs_match_goal_objects_and_fields_on_mp3d():
-    from experiments import runner
+    from experiments.eval import runner
     cfg = runner.RunConfig(split="mp3d-like", episodes=4)
     chunks, rows, _ = runner.select_episodes(cfg, ep_lib.EpisodeConfig())
     truth, start, meta = objectnav_episodes.episode_inputs(chunks, rows)
@@ -155,7 +155,7 @@ def test_runner_inputs_match_goal_objects_and_fields_on_mp3d():
 
 
 def test_split_stats_agree_with_the_episodes():
-    from experiments.split_stats import format_stats, split_stats
+    from experiments.studies.split_stats import format_stats, split_stats
     s = split_stats("hm3d-like", houses=1, seed=3)
     eps = ep_lib.make_episodes("hm3d-like", 3, range(1))
     d0 = eps.d0[eps.feasible]
@@ -176,7 +176,7 @@ def test_split_stats_agree_with_the_episodes():
 def test_world_stats_print_the_benchmark_s_figures_with_their_sources():
     """Every figure the split reports that the benchmark file records is printed beside it,
     with its source tag; every recorded figure is one the split reports."""
-    from experiments.split_stats import benchmark_stats, format_stats, split_stats
+    from experiments.studies.split_stats import benchmark_stats, format_stats, split_stats
     s = split_stats("hm3d-like", houses=1, seed=3)
     real = benchmark_stats("hm3d-like")
     assert set(real["figures"]) <= set(s["figures"])

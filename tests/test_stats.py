@@ -3,9 +3,7 @@ interval it approaches, paired differences against hand-built pairs."""
 import numpy as np
 import pytest
 
-from experiments import stats
-
-
+from experiments.studies import stats
 def test_wilson_matches_published_values():
     # Newcombe (1998), Table I: 81/263 -> 0.2553 to 0.3662; 15/148 -> 0.0624 to 0.1605
     _, lo, hi = stats.proportion_ci([1] * 81 + [0] * 182)

@@ -1,9 +1,7 @@
-"""experiments.step_model: the streamed schedule's steps against a hand count, and the CLI."""
+"""experiments.bench.step_model: the streamed schedule's steps against a hand count, and the CLI."""
 import json
 
-from experiments import step_model as sm
-
-
+from experiments.bench import step_model as sm
 def test_streamed_steps_and_cost_by_hand():
     flat = sm.StepCost(fixed_ms=1.0, row_us=0.0)
     # one batch: as long as its longest episode

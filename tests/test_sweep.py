@@ -4,8 +4,9 @@ import json
 
 import pytest
 
-from experiments import cli, cli_args, configs, sweep
+from experiments import cli, cli_args
 
+from experiments.eval import configs, sweep
 TINY = ["--set", "run.episodes=2", "--set", "run.max_steps=24", "--set", "run.width=64",
         "--set", "run.height=48", "--set", "run.plots=0", "--no-progress"]
 # the same through the flags `sweep` shares with `run`
@@ -143,7 +144,7 @@ def test_the_prediction_interval_is_a_traced_threshold():
     import jax
     import jax.numpy as jnp
 
-    from experiments import methods
+    from experiments.eval import methods
     from ofjax import agent as ofa
 
     state = ofa.init(ofa.AgentConfig())

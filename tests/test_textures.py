@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import gallery
+from experiments.studies import gallery
 from sims import textures as tx
 from sims.generator import ROOM_TEXTURES, generate_house
 from sims.house import CATEGORIES, ROOM_TYPES

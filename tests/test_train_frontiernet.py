@@ -1,4 +1,4 @@
-"""experiments.frontiernet_data and train_frontiernet: batches, a fixed-batch fit, a tiny
+"""experiments.train.frontiernet_data and train_frontiernet: batches, a fixed-batch fit, a tiny
 resumed run with its log, curves, weights and held-out scores, and the CLI's flag errors."""
 import dataclasses
 import json
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from experiments import cli
-from experiments import frontiernet_data as fd
-from experiments import train_frontiernet as tf
+from experiments.train import frontiernet_data as fd
+from experiments.train import train_frontiernet as tf
 from ofjax import frontiernet as fnet
 from ofjax.frontiernet_convert import load_params
 from sims.render import Camera

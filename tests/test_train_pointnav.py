@@ -1,4 +1,4 @@
-"""experiments.train_pointnav: a tiny run, resumed, with its log, curves, weights and eval."""
+"""experiments.train.train_pointnav: a tiny run, resumed, with its log, curves, weights and eval."""
 import dataclasses
 import json
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from experiments import cli
-from experiments import train_pointnav as tp
+from experiments.train import train_pointnav as tp
 from policies import pointnav, ppo
 from policies.pointnav_convert import load_params
 from sims import pointnav_task as pt

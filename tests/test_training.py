@@ -1,4 +1,4 @@
-"""The shared training loop (experiments.training.run): resume, checkpoints and the stop at the
+"""The shared training loop (experiments.train.training.run): resume, checkpoints and the stop at the
 first non-finite gradient norm, on a toy state so that no network is compiled."""
 import json
 import time
@@ -7,9 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import training
-
-
+from experiments.train import training
 def _run(out, step, iterations=6, checkpoint_every=2, minutes=5.0):
     state = {"w": jnp.zeros(3), "iteration": jnp.int32(0)}
     return training.run(str(out), state, step, iterations=iterations, minutes=minutes,
@@ -71,8 +69,8 @@ def test_a_non_finite_gradient_norm_stops_the_run_and_keeps_the_last_good_checkp
 
 
 def test_a_diverged_run_is_one_error_line_and_exit_status_1(tmp_path, monkeypatch, capsys):
-    from experiments import cli, train_pointnav
-
+    from experiments import cli
+    from experiments.train import train_pointnav
     def diverge(cfg, out, progress=True):
         raise training.TrainingDiverged("iteration 3: the gradient norm is nan")
     monkeypatch.setattr(train_pointnav, "train", diverge)

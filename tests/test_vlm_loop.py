@@ -4,7 +4,7 @@ import json
 import pytest
 
 from experiments import cli
-from experiments.chat_server import ChatServer, closed_port_url
+from experiments.bench.chat_server import ChatServer, closed_port_url
 
 RUN = ["run", "--episodes", "3", "--max-steps", "24", "--plots", "0", "--no-progress",
        "--resolution", "64x48"]

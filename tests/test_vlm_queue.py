@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments.chat_server import (FAULTS, ChatServer, closed_port_url,
+from experiments.bench.chat_server import (FAULTS, ChatServer, closed_port_url,
                                      expected_frontier_answer, expected_presence)
 from ofjax.serving.cache import FORMAT, AnswerCache, cache_key
 from ofjax.serving.openai_backend import (OpenAIBackend, OpenAIConfig, check_server,

@@ -1,0 +1,1 @@
+"""experiments.eval: the evaluation engine: the compiled episode loop, the runner and its batches, a user's agent on the env, the host-stepped loop for external VLMs, methods as values, run configs, the results file and sweeps."""

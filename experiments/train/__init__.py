@@ -1,0 +1,1 @@
+"""experiments.train: training the PointNav policy and FrontierNet."""
