@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments.eval import report
+from experiments.eval import report, runner
 from sims.objectnav import ObjectNav
 
 
@@ -114,8 +114,6 @@ def rows_of(env: ObjectNav, state, paths, meta: list[dict]) -> list[dict]:
 def run(cfg, resume: bool = False) -> dict:
     """Evaluates ``cfg.agent`` on ``cfg.episodes`` episodes into the run folder ``cfg.out``;
     returns the summary."""
-    from experiments import runner  # the run folder's rules are the runner's
-
     t_start = time.perf_counter()
     runner.check_out(cfg.out, resume)
     env = env_of(cfg)

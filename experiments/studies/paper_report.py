@@ -83,7 +83,7 @@ def handle(args) -> None:
     out = args.out or os.path.join(args.dirs[0], "report")
     rows = None
     if args.videos is not None:
-        from experiments import episode_video  # late: loads JAX and the simulator
+        from experiments.studies import episode_video  # late: loads JAX and the simulator
         try:
             rows = episode_video.parse_rows(args.videos)
             episode_video.check_rows(load_runs(args.dirs), rows)  # before report.md is written
