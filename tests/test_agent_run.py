@@ -74,3 +74,13 @@ def test_openfrontier_as_an_agent_on_the_env_gives_the_fused_loops_rows(tmp_path
     keys = ("episode_id", "success", "spl", "soft_spl", "num_steps", "path_length",
             "distance_to_goal", "collisions", "paper_success", "failure_mode")
     assert [[r[k] for k in keys] for r in agent] == [[r[k] for k in keys] for r in fused]
+    # and those rows are what the loop gave before the env and the step were split out of it
+    # (the same run on the tree before: its results.jsonl byte-identical to this one's)
+    assert [(r["episode_id"], r["success"], r["num_steps"], r["collisions"], r["failure_mode"],
+             round(r["spl"], 4), round(r["path_length"], 3), round(r["distance_to_goal"], 3))
+            for r in fused] == BEFORE_THE_SPLIT
+
+
+BEFORE_THE_SPLIT = [("0", 0, 60, 0, "max_steps", 0.0, 8.25, 14.743),
+                    ("1", 1, 32, 0, "success", 0.8816, 2.75, 0.025),
+                    ("2", 0, 48, 0, "false_positive", 0.0, 7.0, 0.396)]
