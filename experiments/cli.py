@@ -186,6 +186,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="image columns sharing one candidate list")
     sim.add_argument("--distinct", type=_positive, default=4096,
                      help="distinct houses; larger batches repeat them")
+    mesh = bsub.add_parser("mesh", help="frames/s and rays/s of the mesh renderers (BVH, "
+                                        "brute force, the box renderer) side by side")
+    mesh.add_argument("--scene", default="", help="a mesh file (.glb/.obj); default: a "
+                                                  "procedural house of --split as triangles")
+    mesh.add_argument("--semantics", default="", help="the scene's annotation file")
+    add_split_flag(mesh)
+    mesh.add_argument("--seed", type=int, default=0, help="the procedural house")
+    mesh.add_argument("--max-edge", type=float, default=0.0,
+                      help="split the house's triangles until no edge is longer than this, m "
+                           "(scan-sized meshes; 0: 12 triangles a box)")
+    mesh.add_argument("--batch-sizes", default="1,16")
+    mesh.add_argument("--resolution", default="160x120")
+    mesh.add_argument("--repeats", type=_positive, default=3)
+    mesh.add_argument("--paths", default="bvh,brute,box")
     pointnav_cli.add_parser(sub)
     frontiernet_cli.add_parser(sub)
     paper_report.add_parser(sub)
@@ -279,6 +293,8 @@ def _cmd_world(args):
 
 
 def _cmd_bench(args):
+    if args.bench_command == "mesh":
+        return _cmd_bench_mesh(args)
     from experiments.bench import bench_sim
     try:
         sizes = tuple(int(v) for v in args.batch_sizes.split(","))
@@ -292,6 +308,31 @@ def _cmd_bench(args):
     rows = bench_sim.bench_sim(sizes, width, height, args.repeats, paths=paths, block=args.block,
                                sector=args.sector, distinct=args.distinct)
     print(bench_sim.format_table(rows))
+
+
+def _cmd_bench_mesh(args):
+    from experiments.bench import bench_mesh
+    from sims.render import Camera
+    try:
+        sizes = tuple(int(v) for v in args.batch_sizes.split(","))
+    except ValueError:
+        raise UsageError(f"bad --batch-sizes {args.batch_sizes!r}: expected e.g. 1,16,256")
+    paths = tuple(p for p in args.paths.split(",") if p)
+    if not paths or set(paths) - set(bench_mesh.PATHS):
+        raise UsageError(f"bad --paths {args.paths!r}: expected names from "
+                         f"{','.join(bench_mesh.PATHS)}")
+    if args.max_edge < 0 or (args.scene and args.max_edge):
+        raise UsageError("--max-edge M >= 0 splits a procedural house's triangles, not a "
+                         "--scene's")
+    width, height = parse_resolution(args.resolution)
+    try:
+        house, mesh = bench_mesh.load_scene(args.scene, args.semantics, args.split, args.seed,
+                                            args.max_edge)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    rows = bench_mesh.bench_mesh(mesh, house, sizes, Camera(width=width, height=height),
+                                 args.repeats, paths)
+    print(bench_mesh.format_table(rows))
 
 
 # Bound of the on-disk compile cache (oldest entries go first). A bound also makes JAX lock the

@@ -184,7 +184,7 @@ def trace(scenes: BVHScenes, scene, origin, direction, max_t):
         ids = start + jnp.arange(leaf)
         t = _triangles(origin, direction, scenes.tri[ids], scenes.valid[ids])
         k = jnp.argmin(t)
-        closer = live & is_leaf & (t[k] < best_t) & (t[k] <= max_t)
+        closer = live & is_leaf & (t[k] < best_t)
         best_t, best = jnp.where(closer, t[k], best_t), jnp.where(closer, ids[k], best)
         # an interior node: its children, the nearer next, the farther on the stack
         kids = 2 * node + 1 + jnp.arange(2)
@@ -208,12 +208,15 @@ def trace(scenes: BVHScenes, scene, origin, direction, max_t):
         sp = sp - (pop & (sp > 0)).astype(jnp.int32)
         return node, entry, stack, stack_t, sp, best_t, best
 
+    # the search starts bounded by max_t: boxes entered beyond it are never opened (a ray
+    # with nothing within max_t would otherwise visit every box along its whole length)
+    bound = jnp.nextafter(jnp.asarray(max_t, jnp.float32), jnp.float32(jnp.inf))
     root_t = _box_entry(origin, inv, scenes.lo[off], scenes.hi[off])
-    start = (jnp.where(jnp.isfinite(root_t), 0, -1), root_t,
+    start = (jnp.where(root_t <= bound, 0, -1), root_t,
              jnp.zeros(stack_size, jnp.int32), jnp.full(stack_size, jnp.inf), jnp.int32(0),
-             jnp.asarray(jnp.inf, jnp.float32), jnp.int32(-1))
+             bound, jnp.int32(-1))
     out = jax.lax.while_loop(lambda c: c[0] >= 0, body, start)
-    return out[5], out[6]
+    return jnp.where(out[6] >= 0, out[5], jnp.inf), out[6]
 
 
 def render_bvh(scenes: BVHScenes, scene, pose_xyyaw, cam: Camera) -> Frame:
