@@ -154,8 +154,18 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--out", required=True)
     add_split_flag(exp, help="the house is house 0 of (split, seed), as in `ofjax run`; ")
     ren = wsub.add_parser("render", help="depth.npy, rgb.png, semantic.npy at a pose")
-    ren.add_argument("--seed", type=int, required=True)
-    ren.add_argument("--pose", required=True, help="X,Y,YAW in the MuJoCo frame (m, m, rad)")
+    ren.add_argument("--seed", type=int, help="a procedural house of --split")
+    ren.add_argument("--scene", default="",
+                     help="a scan or mesh file (HM3D's NAME.basis.glb with NAME.semantic.glb "
+                          "and NAME.semantic.txt beside it, any .glb / .obj)")
+    ren.add_argument("--pose", required=True,
+                     help="--seed: X,Y,YAW in the MuJoCo frame (m, m, rad); --scene: X,Y,Z,YAW, "
+                          "the camera in habitat's frame of the scene (+Y up, m) and its yaw "
+                          "about +Y (0 looks along -Z, increasing turns left), rad")
+    ren.add_argument("--up", choices=("auto", "y", "z"), default="auto",
+                     help="--scene: the file's up axis (auto: z for *.basis.glb, y otherwise)")
+    ren.add_argument("--max-depth", type=float, default=100.0,
+                     help="--scene: m beyond which a pixel reads 0")
     ren.add_argument("--out", required=True)
     ren.add_argument("--resolution", default="640x480")
     ren.add_argument("--hfov", type=float, default=79.0)
@@ -283,12 +293,29 @@ def _cmd_world(args):
         print(f"wrote {args.out}/rooms.png and {args.out}/objects.png"
               + (f"; no view found of: {', '.join(missing)}" if missing else ""))
         return
-    from experiments.studies.world_render import render_to_files
+    from experiments.studies.world_render import render_scan_to_files, render_to_files
     width, height = parse_resolution(args.resolution)
     if not 1.0 <= args.hfov <= 170.0:
         raise UsageError(f"bad --hfov {args.hfov}: expected degrees in [1, 170]")
-    for path in render_to_files(args.seed, parse_pose(args.pose), args.out, width, height,
-                                args.hfov, split=args.split):
+    if (args.seed is None) == (not args.scene):
+        raise UsageError("world render takes --seed (a procedural house) or --scene (a file)")
+    if args.scene:
+        try:
+            pose = tuple(float(v) for v in args.pose.split(","))
+        except ValueError:
+            pose = ()
+        if len(pose) != 4:
+            raise UsageError(f"bad --pose {args.pose!r}: a scene takes X,Y,Z,YAW (habitat's "
+                             f"frame, m, rad)")
+        try:
+            paths = render_scan_to_files(args.scene, pose, args.out, width, height, args.hfov,
+                                         args.up, args.max_depth)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    else:
+        paths = render_to_files(args.seed, parse_pose(args.pose), args.out, width, height,
+                                args.hfov, split=args.split)
+    for path in paths:
         print(path)
 
 
