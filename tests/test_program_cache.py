@@ -111,7 +111,8 @@ def test_the_key_covers_the_code_and_the_environment(monkeypatch):
     base = pc.key(flat, tree, "k")
     assert pc.key(flat, tree, "k") == base and pc.key(flat, tree, "k2") != base
     pc.source_digest.cache_clear()
-    monkeypatch.setattr(pc, "SOURCES", pc.SOURCES[:-1])  # other sources: another key
+    # the digest reads the packages' files: dropping one package's gives another key
+    monkeypatch.setattr(pc, "SOURCES", pc.SOURCES[:-1])
     assert pc.key(flat, tree, "k") != base
     pc.source_digest.cache_clear()
     monkeypatch.setenv("OFJAX_PROGRAM_CACHE", "0")

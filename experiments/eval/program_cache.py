@@ -27,6 +27,7 @@ import dataclasses
 import functools
 import hashlib
 import importlib.metadata
+import importlib.util
 import os
 import tempfile
 import threading
@@ -40,7 +41,6 @@ from jax import export
 SOURCES = ("experiments", "ofjax", "policies", "sims", "sparse_batch", "weightio")
 LIBRARIES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "numpy", "optax")
 MAX_ENTRIES = 256  # oldest entries go first beyond this
-_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def cache_dir() -> str:
@@ -58,13 +58,15 @@ def source_digest() -> str:
     """SHA-256 over the names and contents of SOURCES' .py, .json and .toml files."""
     h = hashlib.sha256()
     for package in SOURCES:
-        top = os.path.join(_ROOT, package)
+        # where the package is, as the import system finds it (a checkout or an installation)
+        top = importlib.util.find_spec(package).submodule_search_locations[0]
+        root = os.path.dirname(top)
         for base, dirs, files in os.walk(top):
             dirs[:] = sorted(d for d in dirs if d != "__pycache__")
             for name in sorted(files):
                 if name.endswith((".py", ".json", ".toml")):
                     path = os.path.join(base, name)
-                    h.update(os.path.relpath(path, _ROOT).encode() + b"\0")
+                    h.update(os.path.relpath(path, root).encode() + b"\0")
                     with open(path, "rb") as f:
                         h.update(f.read() + b"\0")
     return h.hexdigest()
