@@ -319,18 +319,23 @@ def _cmd_world(args):
         print(path)
 
 
-def _cmd_bench(args):
-    if args.bench_command == "mesh":
-        return _cmd_bench_mesh(args)
-    from experiments.bench import bench_sim
+def _sizes_and_paths(args, known: tuple) -> tuple[tuple, tuple]:
+    """A bench command's --batch-sizes and --paths (names from ``known``), or UsageError."""
     try:
         sizes = tuple(int(v) for v in args.batch_sizes.split(","))
     except ValueError:
         raise UsageError(f"bad --batch-sizes {args.batch_sizes!r}: expected e.g. 1,16,256")
     paths = tuple(p for p in args.paths.split(",") if p)
-    if not paths or set(paths) - set(bench_sim.PATHS):
-        raise UsageError(f"bad --paths {args.paths!r}: expected names from "
-                         f"{','.join(bench_sim.PATHS)}")
+    if not paths or set(paths) - set(known):
+        raise UsageError(f"bad --paths {args.paths!r}: expected names from {','.join(known)}")
+    return sizes, paths
+
+
+def _cmd_bench(args):
+    if args.bench_command == "mesh":
+        return _cmd_bench_mesh(args)
+    from experiments.bench import bench_sim
+    sizes, paths = _sizes_and_paths(args, bench_sim.PATHS)
     width, height = parse_resolution(args.resolution)
     rows = bench_sim.bench_sim(sizes, width, height, args.repeats, paths=paths, block=args.block,
                                sector=args.sector, distinct=args.distinct)
@@ -340,14 +345,7 @@ def _cmd_bench(args):
 def _cmd_bench_mesh(args):
     from experiments.bench import bench_mesh
     from sims.render import Camera
-    try:
-        sizes = tuple(int(v) for v in args.batch_sizes.split(","))
-    except ValueError:
-        raise UsageError(f"bad --batch-sizes {args.batch_sizes!r}: expected e.g. 1,16,256")
-    paths = tuple(p for p in args.paths.split(",") if p)
-    if not paths or set(paths) - set(bench_mesh.PATHS):
-        raise UsageError(f"bad --paths {args.paths!r}: expected names from "
-                         f"{','.join(bench_mesh.PATHS)}")
+    sizes, paths = _sizes_and_paths(args, bench_mesh.PATHS)
     if args.max_edge < 0 or (args.scene and args.max_edge):
         raise UsageError("--max-edge M >= 0 splits a procedural house's triangles, not a "
                          "--scene's")
