@@ -168,3 +168,18 @@ def test_stream_hands_over_while_the_next_chunk_runs():
     assert paths == {0: [0, 1, 1], 1: [0, 1, 1, 2, 2], 2: [0, 2, 2, 2, 2], 3: [0, 3, 3]}
     # a chunk end's host time is reading `done` and admitting, not the chunk's call
     assert counts["host_s"] < b.CHUNK_S
+
+
+def test_a_run_that_fits_one_batch_has_fewer_block_sizes():
+    """One batch (no streaming tail to hold down): two block sizes, a smaller program; a run
+    streaming more episodes than slots, and a caller that names no count, keep the loop's."""
+    cfg = runner.RunConfig(episodes=EPISODES, batch=SLOTS, progress=False)
+    default = loop.LoopConfig()
+    one = cfg.loop_config((40, 40), SLOTS)
+    assert (one.sparse_levels, one.sparse_ratio) == runner.SINGLE_BATCH_SPARSE
+    assert one.sparse_levels < default.sparse_levels
+    for streamed in (cfg.loop_config((40, 40), EPISODES), cfg.loop_config((40, 40))):
+        assert (streamed.sparse_levels, streamed.sparse_ratio) == (default.sparse_levels,
+                                                                   default.sparse_ratio)
+    assert dataclasses.replace(one, sparse_levels=default.sparse_levels,
+                               sparse_ratio=default.sparse_ratio) == cfg.loop_config((40, 40))

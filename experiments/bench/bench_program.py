@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import os
 import re
 import tempfile
@@ -59,6 +60,9 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--resolution", default="160x120")
     p.add_argument("--no-compile", action="store_true", help="count only (no XLA compile)")
+    p.add_argument("--sparse", default="", metavar="LEVELS:RATIO",
+                   help="the loop's sparse block sizes (LoopConfig.sparse_levels, sparse_ratio) "
+                        "instead of the run's: what one level less or more costs")
     a = p.parse_args(argv)
     # the load is timed as a warm run does it: from a persistent cache entry, here a fresh one
     cache = tempfile.mkdtemp(prefix="bench-program-")
@@ -70,11 +74,15 @@ def main(argv=None):
                            vlm=("semantic",), progress=False)
     inp = runner.standin_inputs(cfg)
     lcfg = cfg.loop_config(inp.truth.goal_field.shape[-2:])
+    if a.sparse:
+        levels, ratio = (int(v) for v in a.sparse.split(":"))
+        lcfg = dataclasses.replace(lcfg, sparse_levels=levels, sparse_ratio=ratio)
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, a.batch,
                 runner.network_weights(cfg))
     args = b.inputs_of(np.arange(1))
     counts = stage_counts(jax.make_jaxpr(b._chunk)(*args))
-    print(f"{a.split}, batch {a.batch}, {a.resolution}, on {jax.devices()[0].device_kind}")
+    print(f"{a.split}, batch {a.batch}, {a.resolution}, sparse levels {lcfg.sparse_levels} "
+          f"ratio {lcfg.sparse_ratio}, on {jax.devices()[0].device_kind}")
     print(f"jaxpr equations {sum(counts.values())}: "
           + ", ".join(f"{k} {v}" for k, v in counts.most_common()))
     t = time.perf_counter()

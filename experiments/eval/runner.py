@@ -51,6 +51,9 @@ MAX_BATCH = 1024
 # that wait on the longest episodes; the default CPU job's loop took 3.1 s through 2 slots and
 # 18.0 s through 16, the same rows (BENCHMARKS.md). Streamed runs on a CPU default to this.
 CPU_STREAM_SLOTS = 2
+# (LoopConfig.sparse_levels, sparse_ratio) of a run whose episodes fit in one batch: the batch
+# and a quarter of it (RunConfig.loop_config)
+SINGLE_BATCH_SPARSE = (2, 4)
 FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.eval.vlm_loop)
 HF_MODULES = ("torch", "transformers", "PIL")  # what --vlm hf loads (pyproject's hf extra)
@@ -304,12 +307,20 @@ class RunConfig:
                              f"20}}'; got {self.vlm_extra_body!r}")
         return body
 
-    def loop_config(self, grid_shape: tuple[int, int]) -> loop.LoopConfig:
+    def loop_config(self, grid_shape: tuple[int, int],
+                    episodes: int | None = None) -> loop.LoopConfig:
         """The loop settings for houses whose navigation grid is ``grid_shape`` (Hg, Wg) cells.
 
         The controller's start-centred map gets twice the grid's longer side, so that it holds
         the whole house from any start (a capacity, not knowledge the agent uses). Success is
-        the split's (OVON counts 0.25 m from a view point, HM3D and MP3D 0.1 m)."""
+        the split's (OVON counts 0.25 m from a view point, HM3D and MP3D 0.1 m).
+
+        ``episodes``: the run's episode count (all variants). A run whose episodes fit in one
+        batch skips finished episodes in blocks of the batch and a quarter of it
+        (``SINGLE_BATCH_SPARSE``) instead of the loop's default three sizes: its wait is
+        mostly compiling or loading the program, which one size less makes a third smaller,
+        while its loop gets 6% slower (BENCHMARKS.md). A run streaming more episodes than
+        slots keeps the three sizes, which hold its tail's cost down."""
         cells = 2 * max(grid_shape)
         pointnav = (pointnav_controller.ControllerConfig(controller_weights(self.weights)[1],
                                                          sample=self.pointnav_sample)
@@ -320,12 +331,16 @@ class RunConfig:
                                      network_frames=self.network_frames,
                                      network_dtype=self.network_dtype))
                  if self.frontier_weights else ofa.AgentConfig())
+        sparse = {}
+        if episodes is not None and episodes <= batch_size(self, episodes):
+            sparse = dict(zip(("sparse_levels", "sparse_ratio"), SINGLE_BATCH_SPARSE))
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height), agent=agent,
                                controller=self.controller, pointnav=pointnav,
                                planner=planner.PlannerConfig(map_size=cells),
                                vlm=SimVLM(split=self.split), max_steps=self.max_steps,
                                chunk_steps=self.chunk_steps,
-                               success_distance=load_split(self.split).success_distance)
+                               success_distance=load_split(self.split).success_distance,
+                               **sparse)
 
 
 @functools.lru_cache(maxsize=2)
@@ -452,7 +467,7 @@ def run_batches(truth, start, keys, manager: ManagerParams, cfg: RunConfig, prog
     timing row each. With ``queue`` (an external-VLM run) every step asks it the loop's
     questions (``experiments.eval.vlm_loop``) about ``targets`` (goal text per episode), batch after
     batch, and an episode is handed over at the end of the step it ends in."""
-    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
+    lcfg = cfg.loop_config(truth.goal_field.shape[-2:], start.shape[0])
     batches = Batches(truth, start, keys, manager, lcfg, batch_size(cfg, start.shape[0]),
                       network_weights(cfg), external=queue is not None)
     n, bsz = batches.n, batches.size
@@ -626,10 +641,12 @@ class RunFolderError(ValueError):
 
 
 RUN_FILES = ("config.json", "results.jsonl", "summary.json")
-# Where a run is written, whether it draws a progress bar, when a failing VLM stops it and how
-# much its answer cache keeps: free to change on --resume.
+# Where a run is written, whether it draws a progress bar, when a failing VLM stops it, how
+# much its answer cache keeps and the loop's block sizes (RunConfig.loop_config: the rows do
+# not depend on them): free to change on --resume.
 UNCHECKED_FIELDS = ("run.out", "run.progress", "run.vlm_max_failure_share",
-                    "run.vlm_failure_min_queries", "run.vlm_cache_gb")
+                    "run.vlm_failure_min_queries", "run.vlm_cache_gb", "loop.sparse_levels",
+                    "loop.sparse_ratio")
 
 
 def check_out(out: str, resume: bool) -> None:
@@ -799,10 +816,10 @@ def compile_ahead(cfg: RunConfig) -> threading.Thread | None:
     def work():
         try:
             inp = standin_inputs(cfg)
+            n = cfg.episodes * len(inp.variants)
             batches = Batches(inp.truth, inp.start, inp.keys, inp.manager,
-                              cfg.loop_config(inp.truth.goal_field.shape[-2:]),
-                              batch_size(cfg, cfg.episodes * len(inp.variants)),
-                              network_weights(cfg))
+                              cfg.loop_config(inp.truth.goal_field.shape[-2:], n),
+                              batch_size(cfg, n), network_weights(cfg))
             model, tr, s, params = batches.inputs_of(np.arange(1))
             batches.compile(model, tr, s, params, ahead=True)
             if cfg.refill:
@@ -848,7 +865,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     ahead_s = time.perf_counter() - t_start - prepared_s
     truth, start, keys, manager, meta = inp.truth, inp.start, inp.keys, inp.manager, inp.meta
     variants, excluded = inp.variants, inp.excluded
-    lcfg = cfg.loop_config(truth.goal_field.shape[-2:])
+    lcfg = cfg.loop_config(truth.goal_field.shape[-2:], len(meta))
     resolved = dict(run=dataclasses.asdict(cfg), loop=dataclasses.asdict(lcfg),
                     manager_params={k: np.asarray(v).item() for k, v in
                                     dataclasses.asdict(cfg.manager_params()).items()},
