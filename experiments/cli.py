@@ -103,6 +103,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--goal-context", type=float, default=0.0,
                      help="share of goals with a relation: 'plant in the bathroom', 'chair near "
                           "a tv monitor', 'the red sofa' (success counts only those instances)")
+    run.add_argument("--context-twins", action="store_true",
+                     help="also run each goal with a relation told only its category ('plant' "
+                          "for 'plant in the bathroom'), scored against the same instances: "
+                          "rows say told=goal or told=category")
     run.add_argument("--batch", type=_positive, default=None,
                      help="episodes in the device batch at once (default: all, at most 1024; "
                           "on a CPU 2, where a slot costs time); more stream through its slots")

@@ -7,6 +7,10 @@
 #                                                VLM's floor cue off and on (1,000 episodes)
 #   bash scripts/calibration_runs.sh mp3d        mp3d-like, 1,000 episodes
 #   bash scripts/calibration_runs.sh ovon        ovon-like:val_unseen, 1,000 episodes
+#   bash scripts/calibration_runs.sh context     hm3d-like, 1,000 episodes with relations
+#                                                ("plant in the bathroom"), each beside its
+#                                                twin told only the category, openfrontier and
+#                                                exploration_only (does the context steer?)
 #   bash scripts/calibration_runs.sh choice      hm3d-like, 1,000 episodes: the three ways of
 #                                                choosing frontiers with the segmenter's false
 #                                                detections off and at the default (is
@@ -50,10 +54,14 @@ record() {  # $1: folder under $out, then the CLI's arguments
     ovon)
       record ovon-like run --config ovon-like --split ovon-like:val_unseen \
         --episodes "${EPISODES:-1000}" --method $methods --batch 4096 --plots 0 "${common[@]}" ;;
+    context)
+      record context run --config hm3d-like --episodes "${EPISODES:-1000}" --goal-context 1 \
+        --context-twins --method openfrontier,exploration_only --batch 4096 \
+        --plots 0 "${common[@]}" ;;
     choice)
       record frontier_choice sweep hm3d-like --episodes "${EPISODES:-1000}" \
         --grid method=openfrontier,nearest_frontier,random_frontier --grid seg_false=0,0.34 \
         --set run.batch=4096 --no-compare "${common[@]}" ;;
-    *) echo "usage: $0 hm3d|mp3d|ovon|choice" >&2; exit 2 ;;
+    *) echo "usage: $0 hm3d|mp3d|ovon|context|choice" >&2; exit 2 ;;
   esac
 } 2>&1 | tee -a "$out/calibration_$1.log"

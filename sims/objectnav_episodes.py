@@ -7,6 +7,7 @@ poses and the host-side metadata of each (ids, goal text) that a results row car
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -79,3 +80,41 @@ def episode_inputs(chunks, rows):
                  goal_text=chunks[c].goal_text[i], relation=chunks[c].goal[i].relation,
                  geodesic_distance=float(chunks[c].d0[i])) for c, i in rows]
     return truth, start, meta
+
+
+def category_twins(chunks, rows, truth: EpisodeTruth, start, meta):
+    """The episodes of ``episode_inputs(chunks, rows)`` whose goal has a relation picking a
+    strict subset of its category's reachable instances ("plant in the bathroom" in a house
+    with plants elsewhere too), each told only its category ("plant"; the goal's own word for
+    it) and scored as the original is: the same house, start and DistanceToGoal field, so
+    success still means reaching an instance that satisfies the relation. The segmenter, the
+    VLM's frontier scores and its verification see the category's reachable instances as the
+    goal, as a plain goal's would.
+
+    Beside the originals these measure how the relation changes the route (the paper's "plant"
+    against "plant in the bathroom"): told the goal an agent reaches its instances at the
+    original's SR; told only the category, at its twin's.
+
+    Returns (twins' EpisodeTruth, start poses (M, 3), metadata with ``told`` "category";
+    ``twin_of`` (M,) the originals' indices into ``meta``).
+    """
+    plain, twin_of = [], []
+    for n, (c, i) in enumerate(rows):
+        eps, goal = chunks[c], chunks[c].goal[i]
+        b = eps.house_index[i]
+        reachable = eps.view_points[b].any(axis=(1, 2)) & eps.houses.obj_valid[b]
+        category = reachable & (eps.houses.obj_category[b] == goal.category)
+        if goal.relation != "none" and truth.goal_mask[n].sum() < category.sum():
+            plain.append(category)
+            twin_of.append(n)
+    twin_of = np.asarray(twin_of, np.int64)
+    twins = jax.tree.map(lambda v: np.asarray(v)[twin_of], truth)
+    twins = twins.replace(goal_mask=np.asarray(plain, bool).reshape(truth.goal_mask[twin_of].shape),
+                          goal_room=np.full(len(twin_of), -1, np.int32))
+    twin_meta = []
+    for n in twin_of:
+        c, i = rows[n]
+        goal = chunks[c].goal[i]
+        told = dataclasses.replace(goal, relation="none", arg=-1).text
+        twin_meta.append(dict(meta[n], goal_text=told, told="category"))
+    return twins, np.asarray(start)[twin_of], twin_meta, twin_of

@@ -7,6 +7,7 @@ import pytest
 
 from sims.perception import EpisodeTruth, SimVLM, perception_params
 from sims import episodes as ep_lib
+from sims import objectnav_episodes
 from sims import goals
 from sims.furniture import COLOURED_PARTS
 from sims.generator import generate_house
@@ -105,6 +106,42 @@ def test_context_episodes_count_only_admitted_instances(context_episodes):
         assert eps.goal_mask[n][eps.closest_object[n]]
         i, j = ((eps.start_pose[n, 1::-1] - eps.houses.bounds[b, 1::-1]) / res).astype(int)
         assert eps.goal_field[n, i, j] == pytest.approx(eps.d0[n])
+
+
+def test_category_twins_keep_the_episode_and_tell_only_the_category(context_episodes):
+    eps = context_episodes
+    chunks, rows = [eps], [(0, n) for n in np.flatnonzero(eps.feasible)]
+    truth, start, meta = objectnav_episodes.episode_inputs(chunks, rows)
+    twins, twin_start, twin_meta, of = objectnav_episodes.category_twins(
+        chunks, rows, truth, start, meta)
+    assert 0 < len(of) <= len(rows) and len(twin_meta) == len(of)
+    for t, n in enumerate(of):
+        b, g = eps.house_index[rows[n][1]], eps.goal[rows[n][1]]
+        house = jax.tree.map(lambda v: v[b], eps.houses)
+        reachable = eps.view_points[b].any(axis=(1, 2))
+        category = goals.satisfies(house, goals.Goal(g.category)) & reachable
+        assert g.relation != "none"
+        # scored as the original: the same start, house and DistanceToGoal field ...
+        np.testing.assert_array_equal(twin_start[t], start[n])
+        np.testing.assert_array_equal(twins.goal_field[t], truth.goal_field[n])
+        np.testing.assert_array_equal(twins.house.obj_aabb[t], truth.house.obj_aabb[n])
+        assert twins.goal[t] == truth.goal[n]
+        # ... told only the category: all its reachable instances, no room named
+        np.testing.assert_array_equal(twins.goal_mask[t], category)
+        assert truth.goal_mask[n].sum() < category.sum()
+        assert not (truth.goal_mask[n] & ~twins.goal_mask[t]).any()
+        assert twins.goal_room[t] == -1
+        assert twin_meta[t]["goal_text"] == goals.Goal(g.category, name=g.name).text
+        assert twin_meta[t]["told"] == "category"
+        assert twin_meta[t]["relation"] == g.relation == meta[n]["relation"]
+        assert twin_meta[t]["episode_id"] == meta[n]["episode_id"]
+    # an episode left out is one whose relation admits every reachable instance of its category
+    for n in sorted(set(range(len(rows))) - set(of.tolist())):
+        b, g = eps.house_index[rows[n][1]], eps.goal[rows[n][1]]
+        house = jax.tree.map(lambda v: v[b], eps.houses)
+        category = (goals.satisfies(house, goals.Goal(g.category))
+                    & eps.view_points[b].any(axis=(1, 2)))
+        assert g.relation == "none" or truth.goal_mask[n].sum() == category.sum()
 
 
 def test_context_episodes_are_reproducible(context_episodes):

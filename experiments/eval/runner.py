@@ -41,7 +41,7 @@ from policies import pointnav_controller
 from policies.pointnav_convert import load_params
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid, objectnav_episodes
-from sims.objectnav_episodes import default_perception, episode_inputs
+from sims.objectnav_episodes import category_twins, default_perception, episode_inputs
 from sims.house import House, empty_house
 from sims.splits import load_split
 from sims.render import Camera
@@ -115,6 +115,9 @@ class RunConfig:
     split: str = "hm3d-like"
     categories: tuple = ()
     goal_context: float = 0.0  # share of goals with a relation ("plant in the bathroom")
+    # each episode whose relation picks some of its category's instances also runs told only
+    # the category, scored as the original (objectnav_episodes.category_twins); rows say told
+    context_twins: bool = False
     batch: int | None = None
     max_steps: int = 500
     # steps per compiled chunk: how often the host sees the batch (progress, finished rows),
@@ -204,6 +207,9 @@ class RunConfig:
             raise ValueError("--episodes and --max-steps must be positive")
         if not 0.0 <= self.goal_context <= 1.0:
             raise ValueError(f"--goal-context {self.goal_context} is not a probability in [0, 1]")
+        if self.context_twins and (self.goal_context <= 0 or self.scene):
+            raise ValueError("--context-twins needs goals with relations: --goal-context above "
+                             "0, on a procedural split (not --scene)")
         if self.controller not in loop.CONTROLLERS:
             raise ValueError(f"unknown --controller {self.controller!r}; choose from "
                              f"{', '.join(loop.CONTROLLERS)}")
@@ -631,6 +637,20 @@ def with_variants(truth: EpisodeTruth, start, meta, variants: list[Variant],
     return truth, tile(start), meta, params
 
 
+def told_rates(rows: list[dict]) -> dict:
+    """{"goal": ..., "category": ...}: episodes, SR and SPL of a --context-twins run's rows
+    told the goal and told only its category, on the episodes that have a twin."""
+    twinned = {(r["episode_id"], r["scene_id"]) for r in rows if r.get("told") == "category"}
+    out = {}
+    for how in ("goal", "category"):
+        part = [r for r in rows if r.get("told") == how
+                and (r["episode_id"], r["scene_id"]) in twinned]
+        out[how] = dict(episodes=len(part),
+                        success_rate=float(np.mean([r["success"] for r in part])) if part else 0.0,
+                        spl=float(np.mean([r["spl"] for r in part])) if part else 0.0)
+    return out
+
+
 def _tagged(row: dict, v: Variant) -> bool:
     return all(row.get(k) == t for k, t in v.tags().items())
 
@@ -771,6 +791,11 @@ def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
         ep_cfg = ep_lib.EpisodeConfig(context=cfg.goal_context)
         chunks, rows, excluded = select_episodes(cfg, ep_cfg)
         truth, start, meta = episode_inputs(chunks, rows)
+        if cfg.context_twins:
+            twins, twin_start, twin_meta, _ = category_twins(chunks, rows, truth, start, meta)
+            truth = jax.tree.map(lambda a, b: np.concatenate([a, b]), truth, twins)
+            start = np.concatenate([start, twin_start])
+            meta = [dict(m, told="goal") for m in meta] + twin_meta
     n_eps = len(meta)
     variants = cfg.variants()
     truth, start, meta, manager = with_variants(truth, start, meta, variants,
@@ -975,6 +1000,9 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
             model=cfg.vlm[0] if cfg.vlm_service else cfg.vlm_model, mode=cfg.vlm_mode,
             history=cfg.vlm_history, prompt_set=prompt_set, queue=queue_metrics,
             loop=asked.summary())
+    if cfg.context_twins:  # the same episodes told the goal, and told only its category
+        summary["context_twins"] = {v.label: told_rates([r for r in rows_out if _tagged(r, v)])
+                                    for v in variants}
     summary["controller"] = cfg.controller
     summary["frontiers"] = cfg.frontiers
     summary["agent_steps_per_second"] = agent_steps / loop_s if loop_s > 0 else 0.0
@@ -987,5 +1015,9 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     for label, sub in parts.items():
         print(label)
         print(report.table(sub))
+        if cfg.context_twins:
+            print("told the goal / only its category, on the episodes with a twin: " + " / ".join(
+                f"SR {t['success_rate']:.3f} ({t['episodes']})"
+                for t in summary["context_twins"][label].values()))
     print(f"run folder: {cfg.out}")
     return summary

@@ -3,8 +3,8 @@
     python -m experiments.studies.calibration_targets docs/runs/calibration
 
 reads ``DIR/<split>/`` (every method and reference agent side by side on the same episodes,
-``scripts/calibration_runs.sh``) and ``DIR/vlm_quality/`` (openfrontier over the VLM quality
-q), and writes ``DIR/targets.{md,csv}`` and ``DIR/claims.{md,csv}``: each target with the
+``scripts/calibration_runs.sh``), ``DIR/vlm_quality/`` (openfrontier over the VLM quality
+q) and ``DIR/context/`` (goals with relations and their category-only twins), and writes ``DIR/targets.{md,csv}`` and ``DIR/claims.{md,csv}``: each target with the
 measured figure, its 95% interval from a bootstrap over houses (episodes of one house are not
 independent) and whether it holds; each claim of the paper with the figure measured here.
 Differences between methods are paired on the same episodes.
@@ -113,8 +113,17 @@ def targets(hm3d: list[dict], quality: list[dict] | None) -> Table:
                  intervals=("measured (95% CI over houses)",))
 
 
-def claims(splits: dict[str, list[dict]], quality: list[dict] | None) -> Table:
-    """The paper's claims against the figures measured here, per split where the runs exist."""
+def told(rows: list[dict], method: str, how: str) -> dict[tuple, dict]:
+    """``method``'s rows of a --context-twins run told the goal (``how`` "goal") or only its
+    category ("category"), by (episode_id, scene_id): an original and its twin share a key."""
+    return {(str(r["episode_id"]), str(r["scene_id"])): r for r in rows
+            if r["method"] == method and r.get("told") == how}
+
+
+def claims(splits: dict[str, list[dict]], quality: list[dict] | None,
+           context: list[dict] | None = None) -> Table:
+    """The paper's claims against the figures measured here, per split where the runs exist;
+    ``context``: a --context-twins run's rows (hm3d-like)."""
     body = []
     for split, rows in splits.items():
         methods = by_method(rows)
@@ -141,6 +150,12 @@ def claims(splits: dict[str, list[dict]], quality: list[dict] | None) -> Table:
             body.append(["SR moves little across VLMs (<= 3 points over four backbones)",
                          "hm3d-like", f"SR at q={qs[-1]:g} minus q={qs[-2]:g}, paired",
                          Interval(d["mean"], d["low"], d["high"])])
+    for method in sorted({r["method"] for r in context or []}):
+        d = paired(told(context, method, "category"), told(context, method, "goal"))
+        body.append(["context goals change the route", "hm3d-like",
+                     f"{method}: SR told the goal with its relation minus told only its "
+                     f"category (same episodes and instances, paired, n={d['n']})",
+                     Interval(d["mean"], d["low"], d["high"])])
     return Table("claims", ["claim", "split", "figure", "measured (95% CI over houses)"], body,
                  intervals=("measured (95% CI over houses)",))
 
@@ -154,8 +169,10 @@ def main(argv=None) -> None:
     qdirs = paper_report.find_run_dirs([os.path.join(args.dir, "vlm_quality")]) if os.path.isdir(
         os.path.join(args.dir, "vlm_quality")) else []
     quality = [r for d in qdirs for r in load(d)] or None
+    context = (load(os.path.join(args.dir, "context"))
+               if os.path.isdir(os.path.join(args.dir, "context")) else None)
     for table in ([targets(splits["hm3d-like"], quality)] if "hm3d-like" in splits else []) + [
-            claims(splits, quality)]:
+            claims(splits, quality, context)]:
         table.write_csv(args.dir)
         md = table.markdown()
         with open(os.path.join(args.dir, f"{table.name}.md"), "w") as f:
