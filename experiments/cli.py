@@ -156,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
     exp = wsub.add_parser("export", help="scene.xml, world.json, navgrid.npz, episodes")
     exp.add_argument("--seed", type=int, required=True)
     exp.add_argument("--out", required=True)
+    exp.add_argument("--mesh", action="store_true",
+                     help="also the house as a scan in HM3D's layout: NAME.basis.glb (Z-up), "
+                          "NAME.semantic.glb and NAME.semantic.txt (sims/scan.py)")
+    exp.add_argument("--max-edge", type=float, default=0.0,
+                     help="--mesh: split triangles until no edge is longer than this, m (a "
+                          "scan's triangle sizes; 0: 12 triangles a box)")
     add_split_flag(exp, help="the house is house 0 of (split, seed), as in `ofjax run`; ")
     ren = wsub.add_parser("render", help="depth.npy, rgb.png, semantic.npy at a pose")
     ren.add_argument("--seed", type=int, help="a procedural house of --split")
@@ -281,8 +287,15 @@ def _cmd_sweep(args):
 
 def _cmd_world(args):
     if args.world_command == "export":
-        from sims.export import export_world
-        for path in export_world(args.seed, args.out, split=args.split).values():
+        if args.max_edge < 0 or (args.max_edge and not args.mesh):
+            raise UsageError("--max-edge is a length in m >= 0, for --mesh")
+        if args.mesh:
+            from sims.scan import export_scan
+            paths = export_scan(args.seed, args.out, split=args.split, max_edge=args.max_edge)
+        else:
+            from sims.export import export_world
+            paths = export_world(args.seed, args.out, split=args.split)
+        for path in paths.values():
             print(path)
         return
     if args.world_command == "stats":

@@ -174,11 +174,17 @@ def export_world(seed: int, out_dir, split: str = "hm3d-like", index: int = 0,
     Returns:
       dict of the written paths: scene, world, navgrid, episodes.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     cfg = cfg.for_split(split)
     eps = ep_lib.make_episodes(split, seed, [index], cfg,
                                houses=None if house is None else [house])
+    return write_world(eps, out_dir, cfg)
+
+
+def write_world(eps: ep_lib.Episodes, out_dir, cfg: ep_lib.EpisodeConfig) -> dict:
+    """``export_world``'s files of the first house of ``eps`` (made with ``cfg``, resolved for
+    its split). Returns the written paths: scene, world, navgrid, episodes."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     one = _row(eps.houses, 0)
     paths = dict(scene=out / "scene.xml", world=out / "world.json",
                  navgrid=out / "navgrid.npz", episodes=out / "episodes.json.gz")

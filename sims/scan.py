@@ -16,9 +16,13 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from sims import episodes as ep_lib
+from sims import export, mesh_scene
 from sims.export import habitat_to_mujoco
+from sims.house import CATEGORIES, House
 from sims.mesh_scene import file_error, read_mesh
 from sims.trirender import TriMesh
 
@@ -86,6 +90,25 @@ def load_semantic_scan(semantic_mesh, table_path, up: str = "auto") -> TriMesh:
     return TriMesh(tri=tri, inst=ids, rgb=rgb.astype(np.float32), valid=np.ones(len(tri), bool))
 
 
+def split_triangles(tri: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each triangle (T, 3, 3) split at its edge midpoints into 4, again and again, until no
+    edge is longer than ``max_edge`` m (a scan's small, even triangles from a box house's
+    large ones). Returns (triangles (T', 3, 3), the index of each one's source triangle)."""
+    done, source = [], []
+    todo, src = np.asarray(tri, np.float64), np.arange(len(tri))
+    while len(todo):
+        edge = np.linalg.norm(todo - np.roll(todo, 1, axis=1), axis=-1).max(axis=1)
+        small = edge <= max_edge
+        done.append(todo[small])
+        source.append(src[small])
+        a, b, c = (todo[~small][:, k] for k in range(3))
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        todo = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c),
+                                                       (ab, bc, ca))])
+        src = np.tile(src[~small], 4)
+    return np.concatenate(done).astype(np.float32), np.concatenate(source)
+
+
 def beside(mesh_path) -> tuple[Path | None, Path | None]:
     """(NAME.semantic.glb, NAME.semantic.txt) next to ``NAME[.basis].glb`` where they exist."""
     path = Path(mesh_path)
@@ -96,3 +119,71 @@ def beside(mesh_path) -> tuple[Path | None, Path | None]:
             break
     glb, txt = path.with_name(stem + ".semantic.glb"), path.with_name(stem + ".semantic.txt")
     return (glb if glb.is_file() else None), (txt if txt.is_file() else None)
+
+
+SEMANTIC_HEADER = "HM3D Semantic Annotations"
+
+
+def object_colour(instance: int) -> int:
+    """The semantic mesh's 0xRRGGBB colour of instance id ``instance`` (> 0): distinct for
+    every id below 2^24, never black, which marks structure."""
+    return (instance * 0x9E3779) % 0xFFFFFF + 1  # a stride coprime with 2^24 - 1 spreads them
+
+
+def write_scan(house: House, out_dir, name: str, max_edge: float = 0.0) -> dict:
+    """A procedural house as a scan in HM3D's layout, Z-up as HM3D's raw files are (the
+    simulator's frame as it is):
+
+      * ``NAME.basis.glb``: the house's boxes as triangles with their colours (vertex colours:
+        HM3D's textures are not made here), each split until no edge is longer than
+        ``max_edge`` m (0: 12 triangles a box), so that a scan's triangle count and sizes can
+        be had from any house;
+      * ``NAME.semantic.glb``: the same triangles, each object's in its own colour
+        (``object_colour``), structure black;
+      * ``NAME.semantic.txt``: the header line, then ``id,HEXCOLOUR,"category",room`` for every
+        object, id its instance id (object index + 1, as the box renderer's frames give it).
+
+    Returns {"mesh", "semantic_mesh", "semantic_table": path}.
+    """
+    import trimesh
+
+    parts = mesh_scene._house_parts(house)
+    tri = np.concatenate([t for _, t, _, _ in parts])
+    rgba = np.concatenate([c for _, _, c, _ in parts])
+    inst = np.concatenate([np.full(len(t), i) for _, t, _, i in parts])
+    if max_edge > 0:
+        tri, src = split_triangles(tri, max_edge)
+        rgba, inst = rgba[src], inst[src]
+    labels = np.array([[(c >> 16) & 255, (c >> 8) & 255, c & 255, 255] if i > 0 else
+                       [0, 0, 0, 255] for i in inst for c in [object_colour(int(i))]], np.uint8)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = dict(mesh=out / f"{name}.basis.glb", semantic_mesh=out / f"{name}.semantic.glb",
+                 semantic_table=out / f"{name}.semantic.txt")
+    vertices = tri.reshape(-1, 3).astype(np.float32)
+    faces = np.arange(len(vertices)).reshape(-1, 3)
+    for key, colours in (("mesh", rgba), ("semantic_mesh", labels)):
+        mesh = trimesh.Trimesh(vertices, faces, process=False,
+                               vertex_colors=np.repeat(colours, 3, axis=0))
+        mesh.export(str(paths[key]), file_type="glb")
+    lines = [SEMANTIC_HEADER]
+    for o in np.flatnonzero(house.obj_valid):
+        category = CATEGORIES[int(house.obj_category[o])]
+        lines.append(f'{o + 1},{object_colour(int(o) + 1):06X},"{category}",'
+                     f'{int(house.obj_room[o])}')
+    paths["semantic_table"].write_text("\n".join(lines) + "\n")
+    return paths
+
+
+def export_scan(seed: int, out_dir, split: str = "hm3d-like", max_edge: float = 0.0,
+                cfg: ep_lib.EpisodeConfig = ep_lib.EpisodeConfig()) -> dict:
+    """``sims.export.export_world``'s files of house 0 of (split, seed) and the same house as a
+    scan in HM3D's layout beside them (``write_scan``, named as the episodes' scene: e.g.
+    ``house_00000.basis.glb``): one house that runs as boxes and as a scan. Returns the paths
+    of both."""
+    cfg = cfg.for_split(split)
+    eps = ep_lib.make_episodes(split, seed, [0], cfg)
+    paths = export.write_world(eps, out_dir, cfg)
+    house = jax.tree.map(lambda v: np.asarray(v[0]), eps.houses)
+    name = ep_lib.scene_name(int(eps.house_ids[0]))
+    return {**paths, **write_scan(house, out_dir, name, max_edge)}

@@ -3,7 +3,7 @@
 import numpy as np
 
 from experiments import cli
-from experiments.bench.bench_mesh import split_triangles
+from sims.scan import split_triangles
 
 
 def _area(tri):

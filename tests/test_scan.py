@@ -95,3 +95,50 @@ def test_bad_render_requests_are_one_line_errors(scan_dir, tmp_path, capsys):
     assert cli.main(["world", "render", "--scene", str(tmp_path / "none.glb"),
                      "--pose=0,1,0,0", "--out", out]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_an_exported_house_renders_as_its_boxes(tmp_path):
+    """`ofjax world export --mesh`: the house of `ofjax run` as a dense scan in HM3D's layout,
+    rendered through `ofjax world render --scene` from a habitat-frame pose, gives the box
+    renderer's z-depth and instance ids at the same pose."""
+    import jax
+    import jax.numpy as jnp
+    from sims import episodes as ep_lib
+    from sims.render import Camera, render
+
+    out = tmp_path / "house"
+    assert cli.main(["world", "export", "--seed", "0", "--out", str(out), "--mesh",
+                     "--max-edge", "1.0"]) in (0, None)
+    name = out / "house_00000"
+    for suffix in (".basis.glb", ".semantic.glb", ".semantic.txt"):
+        assert (name.parent / (name.name + suffix)).is_file()
+    assert (out / "episodes.json.gz").is_file()
+    table = scan.read_semantic_txt(str(name) + ".semantic.txt")
+    assert len(table) >= 10  # one row per object, distinct colours
+    triangles = len(scan.load_scan(str(name) + ".basis.glb").tri)
+    cfg = ep_lib.EpisodeConfig().for_split("hm3d-like")
+    eps = ep_lib.make_episodes("hm3d-like", 0, [0], cfg)
+    house = jax.tree.map(lambda v: np.asarray(v[0]), eps.houses)
+    assert triangles > 12 * int(house.box_valid.sum())  # split: a scan's small triangles
+    cam = Camera(width=40, height=30, hfov_deg=79.0, height_m=0.88, max_depth=5.0)
+    checked = 0
+    for n in np.flatnonzero(eps.feasible)[:1]:
+        x, y, yaw = (float(v) for v in eps.start_pose[n])
+        box = render(jax.tree.map(jnp.asarray, house), jnp.asarray([x, y, yaw]), cam)
+        depth, ids = _render(str(name) + ".basis.glb", f"{x},0.88,{-y},{yaw - np.pi / 2}",
+                             tmp_path, ["--resolution", "40x30", "--hfov", "79", "--max-depth", "5"])
+        both = (np.asarray(box.depth) > 0) & (depth > 0)
+        assert both.mean() > 0.9
+        assert np.median(np.abs(depth[both] - np.asarray(box.depth)[both])) < 1e-3
+        assert (ids[both] == np.asarray(box.inst)[both]).mean() > 0.99
+        checked += 1
+    assert checked == 1
+
+
+@pytest.mark.parametrize("flags", [["--max-edge", "0.5"], ["--mesh", "--max-edge", "-1"]])
+def test_bad_export_requests_are_one_line_errors(flags, tmp_path, capsys):
+    assert cli.main(["world", "export", "--seed", "0", "--out", str(tmp_path / "x"),
+                     *flags]) == 2
+    err = capsys.readouterr().err
+    assert "--max-edge" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()

@@ -18,31 +18,13 @@ import jax.numpy as jnp
 
 from experiments.bench.bench_sim import median_seconds
 from sims import bvh, mesh_scene
+from sims.scan import split_triangles
 from sims.generator import generate_house
 from sims.render import Camera, render
 from sims.splits import load_split
 from sims.trirender import MAX_TRIANGLES, TriMesh, render_mesh
 
 PATHS = ("bvh", "brute", "box")
-
-
-def split_triangles(tri: np.ndarray, max_edge: float) -> tuple[np.ndarray, np.ndarray]:
-    """Each triangle (T, 3, 3) split at its edge midpoints into 4, again and again, until no
-    edge is longer than ``max_edge`` m (a scan's small, even triangles from a box house's
-    large ones). Returns (triangles (T', 3, 3), the index of each one's source triangle)."""
-    done, source = [], []
-    todo, src = np.asarray(tri, np.float64), np.arange(len(tri))
-    while len(todo):
-        edge = np.linalg.norm(todo - np.roll(todo, 1, axis=1), axis=-1).max(axis=1)
-        small = edge <= max_edge
-        done.append(todo[small])
-        source.append(src[small])
-        a, b, c = (todo[~small][:, k] for k in range(3))
-        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
-        todo = np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c),
-                                                       (ab, bc, ca))])
-        src = np.tile(src[~small], 4)
-    return np.concatenate(done).astype(np.float32), np.concatenate(source)
 
 
 def house_scene(split: str, seed: int, max_edge: float):
