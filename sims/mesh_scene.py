@@ -53,7 +53,9 @@ class SceneSpec:
     """Static capacities and the collision band of mesh scenes.
 
     Attributes:
-      max_triangles: T triangle slots (at most ``sims.trirender.MAX_TRIANGLES``).
+      max_triangles: T triangle slots (at most ``sims.trirender.MAX_TRIANGLES``, the
+        brute-force caster's capacity); None: as many as the file has (``sims.bvh`` renders
+        any count).
       max_boxes, max_rooms, max_objects: the House capacities (G, R, O).
       cell: occupancy cell side, m.
       z_lo, z_hi: the agent's height band, m: faces reaching into it are obstacles, and the
@@ -62,7 +64,7 @@ class SceneSpec:
       floor_height: habitat y of the floor top in the mesh file, m (becomes z = 0).
     """
 
-    max_triangles: int = 4096
+    max_triangles: int | None = 4096
     max_boxes: int = 256
     max_rooms: int = 8
     max_objects: int = 32
@@ -72,7 +74,7 @@ class SceneSpec:
     floor_height: float = 0.0
 
     def __post_init__(self):
-        if self.max_triangles > MAX_TRIANGLES:
+        if self.max_triangles is not None and self.max_triangles > MAX_TRIANGLES:
             raise ValueError(f"SceneSpec.max_triangles {self.max_triangles} exceeds the "
                              f"renderer's {MAX_TRIANGLES}")
 
@@ -286,7 +288,9 @@ def load_mesh_scene(mesh_path, semantics_path, spec: SceneSpec = SceneSpec()) ->
     """
     tris_h, rgb, nodes = read_mesh(mesh_path)
     rooms, objects = read_semantics(semantics_path, nodes)
-    _check_capacity(mesh_path, "triangles", len(tris_h), spec.max_triangles, "max_triangles")
+    if spec.max_triangles is not None:
+        _check_capacity(mesh_path, "triangles", len(tris_h), spec.max_triangles,
+                        "max_triangles")
     tris = habitat_to_mujoco(tris_h)
     tris[..., 2] -= spec.floor_height
     v = tris.reshape(-1, 3)
@@ -301,7 +305,8 @@ def load_mesh_scene(mesh_path, semantics_path, spec: SceneSpec = SceneSpec()) ->
                   obj_aabb=aabb, obj_valid=ovalid, bounds=bounds)
     fields["box_rgba"][:] = (0.5, 0.5, 0.5, 1.0)  # collision proxies, drawn only in top views
     house = House(**fields)
-    t, n = spec.max_triangles, len(tris)
+    n = len(tris)
+    t = n if spec.max_triangles is None else spec.max_triangles
     mesh = TriMesh(tri=np.zeros((t, 3, 3), np.float32), inst=np.zeros(t, np.int32),
                    rgb=np.zeros((t, 3), np.float32), valid=np.arange(t) < n)
     mesh.tri[:n], mesh.inst[:n], mesh.rgb[:n] = tris, inst, rgb

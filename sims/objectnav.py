@@ -40,14 +40,18 @@ from sims import world as sim_world
 from sims.navgrid import distance_at
 from sims.perception import EpisodeTruth, SimSegmenter, SimVLM, perception_params
 from sims.render import Camera, Frame, camera_pose, intrinsics, render, visible_instances
+from sims import bvh
+from sims.bvh import BVHScenes, render_bvh
 from sims.splits import load_split
-from sims.trirender import render_mesh
+from sims.trirender import MAX_TRIANGLES, TriMesh, render_mesh
 from sims.vlm_kinds import VLM_KINDS
 
 STOP, MOVE_FORWARD, TURN_LEFT, TURN_RIGHT = (sim_world.STOP, sim_world.MOVE_FORWARD,
                                              sim_world.TURN_LEFT, sim_world.TURN_RIGHT)
 NUM_ACTIONS = 4
 GRID_RES = 0.1  # m per cell of the DistanceToGoal field (``sims.navgrid``'s resolution)
+# a mesh scene up to this many triangles renders with the brute-force caster (``scene_mesh``)
+BRUTE_FORCE_TRIANGLES = MAX_TRIANGLES
 
 
 @struct.dataclass
@@ -127,11 +131,25 @@ class EnvState:
 
 def look(truth: EpisodeTruth, pose, cam: Camera) -> tuple[Frame, jax.Array]:
     """(frame, T_wc (4, 4)) of the camera at ``pose`` (3,): the house's boxes, or a mesh
-    scene's triangles where ``truth.mesh`` is set."""
+    scene's triangles where ``truth.mesh`` is set (a TriMesh for the brute-force caster, a
+    one-scene ``sims.bvh.BVHScenes`` for the BVH caster: ``scene_mesh``)."""
     with jax.named_scope("render"):
-        frame = (render(truth.house, pose, cam) if truth.mesh is None
-                 else render_mesh(truth.mesh, pose, cam))
+        if truth.mesh is None:
+            frame = render(truth.house, pose, cam)
+        elif isinstance(truth.mesh, BVHScenes):
+            frame = render_bvh(truth.mesh, jnp.int32(0), pose, cam)
+        else:
+            frame = render_mesh(truth.mesh, pose, cam)
     return frame, camera_pose(pose, cam)
+
+
+def scene_mesh(mesh: TriMesh) -> TriMesh | BVHScenes:
+    """A mesh scene's triangles as the loop renders them: the brute-force caster's TriMesh
+    while it holds them (up to ``BRUTE_FORCE_TRIANGLES``; on the CPU it was the faster up to
+    there, BENCHMARKS.md), the BVH caster's hierarchy beyond."""
+    if int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
+        return mesh
+    return bvh.build([mesh])
 
 
 def goals_in_view(truth: EpisodeTruth, inst) -> tuple[jax.Array, jax.Array]:

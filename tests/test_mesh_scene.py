@@ -481,6 +481,32 @@ def test_ofjax_run_on_a_mesh_scene(scene_files, exported, tmp_path, capsys):
     assert "vlm=oracle" in capsys.readouterr().out
 
 
+def test_a_scene_past_the_brute_force_cap_runs_on_the_bvh(scene_files, exported, tmp_path,
+                                                          monkeypatch):
+    """A scene with more triangles than the brute-force caster takes renders in the loop with
+    the BVH caster (``objectnav.scene_mesh``): the same episodes give the same rows."""
+    from experiments import cli
+    from experiments.eval import runner
+    from sims import bvh, objectnav
+    paths, _ = exported
+    files = scene_files["glb"]
+    argv = ["run", "--scene", str(files["mesh"]), "--semantics", str(files["semantics"]),
+            "--episodes-file", str(paths["episodes"]), "--episodes", "2", "--max-steps", "24",
+            "--resolution", "32x24", "--plots", "0", "--no-progress"]
+    assert cli.main(argv + ["--out", str(tmp_path / "brute")]) == 0
+    monkeypatch.setattr(objectnav, "BRUTE_FORCE_TRIANGLES", 100)
+    cfg = runner.RunConfig(scene=str(files["mesh"]), semantics=str(files["semantics"]),
+                           episodes_file=str(paths["episodes"]), episodes=2)
+    assert isinstance(runner.scene_inputs(cfg)[0].mesh, bvh.BVHScenes)
+    assert cli.main(argv + ["--out", str(tmp_path / "bvh")]) == 0
+    rows = {k: [json.loads(line) for line in (tmp_path / k / "results.jsonl").read_text()
+                .splitlines()] for k in ("brute", "bvh")}
+    keys = ("episode_id", "success", "num_steps", "path_length", "distance_to_goal",
+            "collisions", "failure_mode")
+    assert [[r[k] for k in keys] for r in rows["bvh"]] == [[r[k] for k in keys]
+                                                           for r in rows["brute"]]
+
+
 def test_scene_episodes_share_one_mesh(scene_files, exported):
     """The mesh rides once for all episodes (unmapped under the loop's vmap), not once each."""
     from experiments.eval import batches, runner

@@ -40,7 +40,7 @@ from policies import mapping_planner as planner
 from policies import pointnav_controller
 from policies.pointnav_convert import load_params
 from sims import episodes as ep_lib
-from sims import habitat_episodes, mesh_scene, navgrid, objectnav_episodes
+from sims import habitat_episodes, mesh_scene, navgrid, objectnav, objectnav_episodes
 from sims.objectnav_episodes import category_twins, default_perception, episode_inputs
 from sims.house import House, empty_house
 from sims.splits import load_split
@@ -380,7 +380,8 @@ def scene_inputs(cfg: RunConfig):
     Returns (EpisodeTruth batch, start poses (N, 3), metadata list, excluded count). Raises
     ValueError (naming the file) on a bad scene, annotation or episode file.
     """
-    scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(cfg.scene, cfg.semantics))
+    scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(
+        cfg.scene, cfg.semantics, mesh_scene.SceneSpec(max_triangles=None)))
     nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
     eps = habitat_episodes.load_habitat_episodes(cfg.episodes_file, nav, scene.house.bounds[:2])
     wanted = set(cfg.categories) or set(load_split(cfg.split).goal_categories)
@@ -398,7 +399,7 @@ def scene_inputs(cfg: RunConfig):
                          goal_room=np.full_like(cat, -1),
                          vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
                          perception=default_perception(len(rows)),
-                         mesh=scene.mesh)  # shared: loop.TRUTH_AXES
+                         mesh=objectnav.scene_mesh(scene.mesh))  # shared: loop.TRUTH_AXES
     meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
                  object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
                  geodesic_distance=float(eps.d0[i]))
