@@ -117,7 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "episodes of --episodes-file on instead of procedural houses "
                           "(--split is then unused, --episodes caps the count)")
     run.add_argument("--semantics", default="",
-                     help="the scene's object annotation JSON (format: sims/mesh_scene.py)")
+                     help="the scene's object annotation JSON (format: sims/mesh_scene.py); "
+                          "without it --scene is a scan in HM3D's layout (NAME.semantic.glb "
+                          "and NAME.semantic.txt beside NAME.basis.glb)")
     run.add_argument("--episodes-file", default="",
                      help="habitat ObjectNav episodes (.json.gz) for --scene")
     run.add_argument("--num-processes", type=_positive, default=None,

@@ -56,7 +56,8 @@ class SceneSpec:
       max_triangles: T triangle slots (at most ``sims.trirender.MAX_TRIANGLES``, the
         brute-force caster's capacity); None: as many as the file has (``sims.bvh`` renders
         any count).
-      max_boxes, max_rooms, max_objects: the House capacities (G, R, O).
+      max_boxes, max_rooms, max_objects: the House capacities (G, R, O); None for boxes or
+        objects: as many as the scene has.
       cell: occupancy cell side, m.
       z_lo, z_hi: the agent's height band, m: faces reaching into it are obstacles, and the
         collision boxes span it (the floor slab stays below z_lo, the agent's capsule
@@ -65,9 +66,9 @@ class SceneSpec:
     """
 
     max_triangles: int | None = 4096
-    max_boxes: int = 256
+    max_boxes: int | None = 256
     max_rooms: int = 8
-    max_objects: int = 32
+    max_objects: int | None = 32
     cell: float = 0.05
     z_lo: float = 0.02
     z_hi: float = 0.88
@@ -270,6 +271,8 @@ def _collision_boxes(tris, bounds, spec: SceneSpec, path):
     shape = tuple(int(np.ceil((bounds[k + 2] - bounds[k]) / spec.cell - 1e-6)) for k in (1, 0))
     grid = occupancy.rasterize(tris, bounds[:2], spec.cell, shape, spec.z_lo, spec.z_hi)
     rects = occupancy.merge_rectangles(grid)
+    if spec.max_boxes is None:
+        spec = dataclasses.replace(spec, max_boxes=max(1, len(rects)))
     _check_capacity(path, "collision boxes", len(rects), spec.max_boxes, "max_boxes")
     pos, half = occupancy.rectangles_to_boxes(rects, bounds[:2], spec.cell, spec.z_lo, spec.z_hi)
     empty = empty_house(spec.house_spec)
@@ -288,10 +291,21 @@ def load_mesh_scene(mesh_path, semantics_path, spec: SceneSpec = SceneSpec()) ->
     """
     tris_h, rgb, nodes = read_mesh(mesh_path)
     rooms, objects = read_semantics(semantics_path, nodes)
+    return scene_of(habitat_to_mujoco(tris_h), rgb, rooms, objects, nodes, spec, mesh_path,
+                    semantics_path)
+
+
+def scene_of(tris, rgb, rooms, objects, nodes, spec: SceneSpec, mesh_path,
+             semantics_path) -> MeshScene:
+    """The MeshScene of triangles ``tris`` (T, 3, 3) in the simulator's frame before the floor
+    shift, their colours ``rgb`` (T, 3) and ``read_semantics``' rooms and objects (each
+    object's faces one range of ``tris``); ``mesh_path`` and ``semantics_path`` name the files
+    in errors."""
     if spec.max_triangles is not None:
-        _check_capacity(mesh_path, "triangles", len(tris_h), spec.max_triangles,
-                        "max_triangles")
-    tris = habitat_to_mujoco(tris_h)
+        _check_capacity(mesh_path, "triangles", len(tris), spec.max_triangles, "max_triangles")
+    if spec.max_objects is None:
+        spec = dataclasses.replace(spec, max_objects=max(1, len(objects)))
+    tris = np.array(tris, np.float64)
     tris[..., 2] -= spec.floor_height
     v = tris.reshape(-1, 3)
     bounds = np.array([*v[:, :2].min(0), *v[:, :2].max(0)], np.float32)
@@ -299,6 +313,7 @@ def load_mesh_scene(mesh_path, semantics_path, spec: SceneSpec = SceneSpec()) ->
     cat, room, aabb, ovalid, inst = _object_tables(objects, tris, rect, room_slot, spec,
                                                    semantics_path)
     grid, box_pos, box_half, bvalid = _collision_boxes(tris, bounds, spec, mesh_path)
+    spec = dataclasses.replace(spec, max_boxes=len(bvalid))
     fields = empty_house(spec.house_spec)  # every House field, also ones added later
     fields.update(box_pos=box_pos, box_half=box_half, box_valid=bvalid, room_rect=rect,
                   room_type=rtype, room_valid=rvalid, obj_category=cat, obj_room=room,

@@ -187,3 +187,50 @@ def export_scan(seed: int, out_dir, split: str = "hm3d-like", max_edge: float = 
     house = jax.tree.map(lambda v: np.asarray(v[0]), eps.houses)
     name = ep_lib.scene_name(int(eps.house_ids[0]))
     return {**paths, **write_scan(house, out_dir, name, max_edge)}
+
+
+SCAN_SPEC = mesh_scene.SceneSpec(max_triangles=None, max_boxes=None, max_objects=None)
+
+
+def load_scan_scene(mesh_path, spec: mesh_scene.SceneSpec = SCAN_SPEC,
+                    up: str = "auto") -> mesh_scene.MeshScene:
+    """A scan in HM3D's layout as the episode loop's MeshScene: the geometry and colours of
+    ``mesh_path``, each triangle's object from ``NAME.semantic.glb``'s colour and
+    ``NAME.semantic.txt`` beside it, an object's category its table name where that names one
+    of ``CATEGORIES`` (with spaces for underscores or the other way: "tv monitor"). The layout gives regions but
+    no room types or extents: the scene is one room of ``mesh_scene.DEFAULT_ROOM_TYPE`` over
+    its footprint. Objects whose names are no category are structure.
+
+    The semantic mesh must hold the scan's triangles in the scan's order (as
+    ``write_scan`` writes them), since ids pass from triangle to triangle of the same index.
+    ValueError naming the file otherwise, or where the semantic files are missing.
+    """
+    sem_glb, sem_txt = beside(mesh_path)
+    if sem_glb is None or sem_txt is None:
+        file_error(mesh_path, "no NAME.semantic.glb and NAME.semantic.txt beside it (or give "
+                              "--semantics, the project's annotation JSON)")
+    up = file_up(mesh_path, up)  # the semantic mesh shares the scan's frame
+    geometry, labels = load_scan(mesh_path, up), load_semantic_scan(sem_glb, sem_txt, up)
+    if geometry.tri.shape != labels.tri.shape or not np.allclose(geometry.tri, labels.tri,
+                                                                 atol=1e-5):
+        file_error(sem_glb, "its triangles are not the scan's, in the scan's order: object ids "
+                            "pass from a semantic triangle to the scan's of the same index")
+    category = {}
+    for obj, name, _ in read_semantic_txt(sem_txt).values():
+        word = name.strip().lower()
+        for key in (word, word.replace(" ", "_"), word.replace("_", " ")):
+            if key in CATEGORIES:
+                category[obj] = CATEGORIES.index(key)
+                break
+    ids = np.where(np.isin(labels.inst, list(category)), labels.inst, 0)
+    # each object's faces one range: the objects by id, then the structure
+    present = sorted(int(i) for i in np.unique(ids) if i > 0)
+    rank = np.where(ids > 0, ids, np.iinfo(np.int32).max)
+    order = np.argsort(rank, kind="stable")
+    objects = []
+    for obj in present:
+        lo, hi = np.searchsorted(rank[order], [obj, obj + 1])
+        objects.append((obj, category[obj], int(lo), int(hi), None))
+    tris = geometry.tri[order].astype(np.float64)
+    return mesh_scene.scene_of(tris, geometry.rgb[order], [], objects, {}, spec, mesh_path,
+                               sem_txt)

@@ -97,18 +97,25 @@ def test_bad_render_requests_are_one_line_errors(scan_dir, tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
-def test_an_exported_house_renders_as_its_boxes(tmp_path):
-    """`ofjax world export --mesh`: the house of `ofjax run` as a dense scan in HM3D's layout,
-    rendered through `ofjax world render --scene` from a habitat-frame pose, gives the box
-    renderer's z-depth and instance ids at the same pose."""
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """`ofjax world export --mesh`: house 0 of hm3d-like seed 0 and its episodes, as a scan."""
+    out = tmp_path_factory.mktemp("house")
+    assert cli.main(["world", "export", "--seed", "0", "--out", str(out), "--mesh",
+                     "--max-edge", "1.0"]) in (0, None)
+    return out
+
+
+def test_an_exported_house_renders_as_its_boxes(exported, tmp_path):
+    """The house of `ofjax run` as a dense scan in HM3D's layout, rendered through `ofjax world
+    render --scene` from a habitat-frame pose, gives the box renderer's z-depth and instance
+    ids at the same pose."""
     import jax
     import jax.numpy as jnp
     from sims import episodes as ep_lib
     from sims.render import Camera, render
 
-    out = tmp_path / "house"
-    assert cli.main(["world", "export", "--seed", "0", "--out", str(out), "--mesh",
-                     "--max-edge", "1.0"]) in (0, None)
+    out = exported
     name = out / "house_00000"
     for suffix in (".basis.glb", ".semantic.glb", ".semantic.txt"):
         assert (name.parent / (name.name + suffix)).is_file()
@@ -142,3 +149,32 @@ def test_bad_export_requests_are_one_line_errors(flags, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--max-edge" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_ofjax_run_on_an_exported_scan_reads_hm3d_layout(exported, tmp_path):
+    """`ofjax run --scene NAME.basis.glb --episodes-file` with no --semantics: the objects come
+    from NAME.semantic.glb and NAME.semantic.txt beside the scan, and the export's episodes
+    run on it (its goals the box house's objects)."""
+    import gzip
+    import json
+    from experiments.eval import runner
+
+    scene, episodes = exported / "house_00000.basis.glb", exported / "episodes.json.gz"
+    loaded = scan.load_scan_scene(scene)
+    table = scan.read_semantic_txt(exported / "house_00000.semantic.txt")
+    assert loaded.object_ids == tuple(sorted(obj for obj, _, _ in table.values()))
+    cfg = runner.RunConfig(scene=str(scene), episodes_file=str(episodes), episodes=2)
+    truth, _, meta, _ = runner.scene_inputs(cfg)
+    assert len(meta) == 2
+    out = tmp_path / "run"
+    assert cli.main(["run", "--scene", str(scene), "--episodes-file", str(episodes),
+                     "--episodes", "2", "--max-steps", "24", "--resolution", "32x24",
+                     "--plots", "0", "--no-progress", "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    with gzip.open(episodes, "rt") as f:
+        listed = json.load(f)["episodes"]
+    assert [r["episode_id"] for r in rows] == [e["episode_id"] for e in listed[:2]]
+    for r, e in zip(rows, listed):
+        assert r["object_category"] == e["object_category"]
+        # the scan's own grid (from its occupancy) against the box house's
+        assert abs(r["geodesic_distance"] - e["info"]["geodesic_distance"]) < 0.5

@@ -40,7 +40,7 @@ from policies import mapping_planner as planner
 from policies import pointnav_controller
 from policies.pointnav_convert import load_params
 from sims import episodes as ep_lib
-from sims import habitat_episodes, mesh_scene, navgrid, objectnav, objectnav_episodes
+from sims import habitat_episodes, mesh_scene, navgrid, objectnav, objectnav_episodes, scan
 from sims.objectnav_episodes import category_twins, default_perception, episode_inputs
 from sims.house import House, empty_house
 from sims.splits import load_split
@@ -230,9 +230,10 @@ class RunConfig:
             raise ValueError("--frontiers learned and --frontier-weights go together")
         if self.frontier_weights:  # load now: a bad folder fails before compiling
             detector_weights(self.frontier_weights)
-        given = [bool(self.scene), bool(self.semantics), bool(self.episodes_file)]
-        if any(given) and not all(given):
-            raise ValueError("--scene, --semantics and --episodes-file go together")
+        if bool(self.scene) != bool(self.episodes_file) or (self.semantics and not self.scene):
+            raise ValueError("--scene and --episodes-file go together, and --semantics with "
+                             "them (without it the scene is a scan in HM3D's layout, its "
+                             "NAME.semantic.glb and NAME.semantic.txt beside it)")
         if self.agent and (self.method != ("openfrontier",) or self.grid or self.scene
                            or len(self.vlm) > 1 or self.external):
             raise ValueError("--agent runs one agent on a split's episodes with one simulated "
@@ -380,8 +381,9 @@ def scene_inputs(cfg: RunConfig):
     Returns (EpisodeTruth batch, start poses (N, 3), metadata list, excluded count). Raises
     ValueError (naming the file) on a bad scene, annotation or episode file.
     """
-    scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(
-        cfg.scene, cfg.semantics, mesh_scene.SceneSpec(max_triangles=None)))
+    spec = mesh_scene.SceneSpec(max_triangles=None, max_boxes=None, max_objects=None)
+    scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(cfg.scene, cfg.semantics, spec)
+                               if cfg.semantics else scan.load_scan_scene(cfg.scene, spec))
     nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
     eps = habitat_episodes.load_habitat_episodes(cfg.episodes_file, nav, scene.house.bounds[:2])
     wanted = set(cfg.categories) or set(load_split(cfg.split).goal_categories)
