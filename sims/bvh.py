@@ -39,7 +39,13 @@ class BVHScenes:
       lo, hi: (N, 3) float32 node boxes, m (an empty box has lo > hi).
       tri: (T, 3, 3) float32 vertices in tree order [triangle, corner, xyz], m.
       inst: (T,) int32 instance id per triangle (0 for structure and padding).
-      rgb: (T, 3) float32 colour in [0, 1].  valid: (T,) bool, False for padding.
+      rgb: (T, 3) float32 colour in [0, 1] (a textured triangle's where it has no texture).
+      valid: (T,) bool, False for padding.
+      uv: (T, 3, 2) float32 texture coordinates of each corner (trimesh's convention: v up, the
+        image's bottom-left at (0, 0); repeating beyond [0, 1]).
+      tex: (T,) int32 the triangle's texture in ``textures``, -1 for none (``rgb`` then).
+      textures: (K, Ht, Wt, 3) uint8 every scene's textures, padded to the largest.
+      tex_size: (K, 2) int32 each texture's own (height, width), texels.
       node_offset, tri_offset: (S,) int32 where each scene's nodes and triangles start.
       depth: (S,) int32 levels below each scene's root (its leaves are at this depth).
       leaf_size: triangles a leaf (static).  max_depth: the deepest scene's depth (static).
@@ -51,6 +57,10 @@ class BVHScenes:
     inst: jax.Array
     rgb: jax.Array
     valid: jax.Array
+    uv: jax.Array
+    tex: jax.Array
+    textures: jax.Array
+    tex_size: jax.Array
     node_offset: jax.Array
     tri_offset: jax.Array
     depth: jax.Array
@@ -96,21 +106,24 @@ def _build_one(tri: np.ndarray, leaf_size: int):
 
 
 def build(meshes, leaf_size: int = LEAF_SIZE) -> BVHScenes:
-    """The hierarchies of several scenes, each ``(tri (T, 3, 3), inst (T,), rgb (T, 3))``
-    (NumPy; a ``sims.trirender.TriMesh`` works too: its invalid triangles are dropped)."""
-    parts = []
+    """The hierarchies of several scenes, each ``(tri (T, 3, 3), inst (T,), rgb (T, 3))`` or
+    with textures ``(tri, inst, rgb, uv (T, 3, 2), tex (T,) int, [images (h, w, 3) uint8])``
+    (tex indexes the scene's own images, -1 for none) (NumPy; a ``sims.trirender.TriMesh``
+    works too: its invalid triangles are dropped)."""
+    parts, images = [], []
     for mesh in meshes:
         if hasattr(mesh, "valid"):
             keep = np.asarray(mesh.valid, bool)
             mesh = (np.asarray(mesh.tri)[keep], np.asarray(mesh.inst)[keep],
                     np.asarray(mesh.rgb)[keep])
-        tri, inst, rgb = (np.asarray(a) for a in mesh)
+        tri, inst, rgb = (np.asarray(a) for a in mesh[:3])
         if tri.ndim != 3 or tri.shape[1:] != (3, 3) or len(inst) != len(tri) \
                 or rgb.shape != (len(tri), 3):
             raise ValueError(f"a scene needs tri (T, 3, 3), inst (T,) and rgb (T, 3); got "
                              f"{tri.shape}, {inst.shape}, {rgb.shape}")
         if not np.isfinite(tri).all():
             raise ValueError("a scene's triangles hold non-finite vertices")
+        uv, tex, own = _texture_part(mesh, len(tri))
         order, lo, hi, depth = _build_one(tri.astype(np.float32), leaf_size)
         pad = order < 0
         take = np.maximum(order, 0)
@@ -118,26 +131,60 @@ def build(meshes, leaf_size: int = LEAF_SIZE) -> BVHScenes:
             lo=lo, hi=hi, depth=depth,
             tri=np.where(pad[:, None, None], 0.0, tri[take]).astype(np.float32),
             inst=np.where(pad, 0, inst[take]).astype(np.int32),
-            rgb=np.where(pad[:, None], 0.0, rgb[take]).astype(np.float32), valid=~pad))
+            rgb=np.where(pad[:, None], 0.0, rgb[take]).astype(np.float32), valid=~pad,
+            uv=np.where(pad[:, None, None], 0.0, uv[take]).astype(np.float32),
+            tex=np.where(pad | (tex[take] < 0), -1, tex[take] + len(images)).astype(np.int32)))
+        images += own
     if not parts:
         raise ValueError("no scenes to build")
     node_offset = np.cumsum([0] + [len(p["lo"]) for p in parts[:-1]]).astype(np.int32)
     tri_offset = np.cumsum([0] + [len(p["tri"]) for p in parts[:-1]]).astype(np.int32)
     cat = {k: np.concatenate([p[k] for p in parts]) for k in ("lo", "hi", "tri", "inst", "rgb",
-                                                                "valid")}
+                                                                "valid", "uv", "tex")}
     depth = np.array([p["depth"] for p in parts], np.int32)
-    return BVHScenes(**cat, node_offset=node_offset, tri_offset=tri_offset, depth=depth,
-                     leaf_size=leaf_size, max_depth=int(depth.max()))
+    return BVHScenes(**cat, **_atlas(images), node_offset=node_offset, tri_offset=tri_offset,
+                     depth=depth, leaf_size=leaf_size, max_depth=int(depth.max()))
+
+
+def _texture_part(mesh, n: int):
+    """(uv (n, 3, 2), tex (n,), images) of one scene given to ``build``: none (tex -1) for a
+    3-tuple or a TriMesh."""
+    if len(mesh) == 3 or hasattr(mesh, "valid"):
+        return np.zeros((n, 3, 2), np.float32), np.full(n, -1, np.int64), []
+    uv, tex = np.asarray(mesh[3], np.float32), np.asarray(mesh[4], np.int64)
+    images = [np.asarray(im, np.uint8) for im in (mesh[5] if len(mesh) > 5 else [])]
+    if uv.shape != (n, 3, 2) or tex.shape != (n,) or (tex >= len(images)).any():
+        raise ValueError(f"a textured scene needs uv ({n}, 3, 2) and tex ({n},) indexing its "
+                         f"{len(images)} images; got {uv.shape}, {tex.shape}")
+    if any(im.ndim != 3 or im.shape[2] != 3 or 0 in im.shape for im in images):
+        raise ValueError("a scene's textures must be (h, w, 3) uint8 images")
+    return uv, tex, images
+
+
+def _atlas(images) -> dict:
+    """``textures`` (K, Ht, Wt, 3) padded to the largest and ``tex_size`` (K, 2); one black
+    texel for none."""
+    images = images or [np.zeros((1, 1, 3), np.uint8)]
+    h, w = max(im.shape[0] for im in images), max(im.shape[1] for im in images)
+    atlas = np.zeros((len(images), h, w, 3), np.uint8)
+    for k, im in enumerate(images):
+        atlas[k, :im.shape[0], :im.shape[1]] = im
+    return dict(textures=atlas, tex_size=np.array([im.shape[:2] for im in images], np.int32))
 
 
 def memory_bytes(scenes: BVHScenes) -> list[int]:
     """Device bytes each scene takes (its nodes' boxes and its triangle slots with their ids,
     colours and masks)."""
-    node_b, tri_b = 2 * 3 * 4, 3 * 3 * 4 + 4 + 3 * 4 + 1
+    node_b, tri_b = 2 * 3 * 4, 3 * 3 * 4 + 4 + 3 * 4 + 1 + 3 * 2 * 4 + 4
+    tex = np.asarray(scenes.tex)
+    texel_b = int(np.prod(np.asarray(scenes.textures).shape[1:]))
     out = []
     for s, d in enumerate(np.asarray(scenes.depth)):
         nodes = (2 << int(d)) - 1
-        out.append(nodes * node_b + (scenes.leaf_size << int(d)) * tri_b)
+        lo = int(scenes.tri_offset[s])
+        used = np.unique(tex[lo:lo + (scenes.leaf_size << int(d))])
+        out.append(nodes * node_b + (scenes.leaf_size << int(d)) * tri_b
+                   + int((used >= 0).sum()) * texel_b)
     return out
 
 
@@ -240,6 +287,30 @@ def render_bvh(scenes: BVHScenes, scene, pose_xyyaw, cam: Camera) -> Frame:
     nrm = nrm / jnp.maximum(jnp.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12)
     facing = jnp.where(jnp.sum(nrm * dirs, axis=-1, keepdims=True) > 0.0, -nrm, nrm)
     lambert = jnp.maximum(facing @ jnp.asarray(LIGHT), 0.0)
-    return Frame(rgb=shade(scenes.rgb[idx], lambert, t, hit),
+    point = origin + jnp.where(hit, t, 0.0)[..., None] * dirs
+    base = jnp.where((scenes.tex[idx] >= 0)[..., None],
+                     _texel(scenes, idx, v, point), scenes.rgb[idx])
+    return Frame(rgb=shade(base, lambert, t, hit),
                  depth=jnp.where(hit, t, 0.0).astype(jnp.float32),
                  inst=jnp.where(hit, scenes.inst[idx], 0).astype(jnp.int32))
+
+
+def _texel(scenes: BVHScenes, idx, v, point):
+    """(..., 3) colour in [0, 1] of the texel under ``point`` (..., 3) on triangles ``idx``
+    (...,) with vertices ``v`` (..., 3, 3): the corners' uv interpolated at the point's
+    barycentric coordinates, the nearest texel, repeating beyond [0, 1]."""
+    e1, e2, p = v[..., 1, :] - v[..., 0, :], v[..., 2, :] - v[..., 0, :], point - v[..., 0, :]
+    d00, d01, d11 = (e1 * e1).sum(-1), (e1 * e2).sum(-1), (e2 * e2).sum(-1)
+    d20, d21 = (p * e1).sum(-1), (p * e2).sum(-1)
+    den = d00 * d11 - d01 * d01
+    den = jnp.where(den == 0.0, 1.0, den)
+    b1, b2 = (d11 * d20 - d01 * d21) / den, (d00 * d21 - d01 * d20) / den
+    w = jnp.stack([1.0 - b1 - b2, b1, b2], -1)
+    uv = jnp.sum(w[..., None] * scenes.uv[idx], axis=-2)
+    k = jnp.maximum(scenes.tex[idx], 0)
+    size = scenes.tex_size[k]
+    frac = uv - jnp.floor(uv)
+    col = jnp.clip(jnp.floor(frac[..., 0] * size[..., 1]), 0, size[..., 1] - 1).astype(jnp.int32)
+    row = jnp.clip(jnp.floor((1.0 - frac[..., 1]) * size[..., 0]), 0,
+                   size[..., 0] - 1).astype(jnp.int32)
+    return scenes.textures[k, row, col].astype(jnp.float32) / 255.0

@@ -114,17 +114,42 @@ def file_error(path, what: str):
 def _face_colours(geom) -> np.ndarray:
     """(F, 3) float colours in [0, 1] of a trimesh mesh (trimesh samples textures per vertex)."""
     visual = geom.visual
-    if visual.kind == "texture":
-        visual = visual.to_color()
+    if visual.kind == "texture":  # the texture at each vertex, averaged over the face
+        vertex = np.asarray(visual.to_color().vertex_colors, np.float64)[:, :3]
+        return vertex[np.asarray(geom.faces)].mean(axis=1) / 255.0
     return np.asarray(visual.face_colors, np.float64)[:, :3] / 255.0
 
 
-def read_mesh(path) -> tuple[np.ndarray, np.ndarray, dict]:
+def _face_texture(geom, images: list):
+    """(uv (F, 3, 2), tex (F,)) of a trimesh mesh's faces: its texture coordinates and the
+    index in ``images`` of its base colour image (appended there if new), or tex -1 where it
+    has none."""
+    visual, n = geom.visual, len(geom.faces)
+    image, uv = None, getattr(visual, "uv", None)
+    if visual.kind == "texture" and uv is not None:
+        material = visual.material
+        image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
+    if image is None:
+        return np.zeros((n, 3, 2), np.float32), np.full(n, -1, np.int32)
+    array = np.asarray(image.convert("RGB"), np.uint8)
+    key = next((k for k, im in enumerate(images) if im is array or (
+        im.shape == array.shape and np.array_equal(im, array))), None)
+    if key is None:
+        images.append(array)
+        key = len(images) - 1
+    return (np.asarray(uv, np.float32)[np.asarray(geom.faces)],
+            np.full(n, key, np.int32))
+
+
+def read_mesh(path, textures: bool = False):
     """Triangles of a GLB / glTF / OBJ file in the file's own frame.
 
     Returns:
       tris (F, 3, 3) float64 world vertices of every node's faces (node transforms applied,
-      nodes in sorted name order), rgb (F, 3) float64 in [0, 1], nodes {name: (start, count)}.
+      nodes in sorted name order), rgb (F, 3) float64 in [0, 1] (a textured face's colour
+      sampled at its corners), nodes {name: (start, count)}; with ``textures`` also
+      (uv (F, 3, 2), tex (F,) int32 into images, -1 for none, images [(h, w, 3) uint8]) as
+      ``sims.bvh.build`` takes them.
     """
     import trimesh  # only mesh scenes need it
 
@@ -140,6 +165,7 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray, dict]:
     except Exception as e:  # trimesh raises many types on malformed files
         file_error(path, f"cannot read mesh ({type(e).__name__}: {e})")
     tris, rgbs, nodes, start = [], [], {}, 0
+    uvs, texs, images = [], [], []
     for name in sorted(scene.graph.nodes_geometry):
         transform, geom_name = scene.graph[name]
         geom = scene.geometry[geom_name]
@@ -148,11 +174,16 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray, dict]:
         v = np.asarray(geom.vertices, np.float64) @ transform[:3, :3].T + transform[:3, 3]
         tris.append(v[np.asarray(geom.faces)])
         rgbs.append(_face_colours(geom))
+        if textures:
+            uv, tex = _face_texture(geom, images)
+            uvs.append(uv)
+            texs.append(tex)
         nodes[name] = (start, len(geom.faces))
         start += len(geom.faces)
     if start == 0:
         file_error(path, "the mesh has no triangle faces")
-    return np.concatenate(tris), np.concatenate(rgbs), nodes
+    out = (np.concatenate(tris), np.concatenate(rgbs), nodes)
+    return out + ((np.concatenate(uvs), np.concatenate(texs), images),) if textures else out
 
 
 def require_field(path, rec: dict, key: str, kind, where: str):

@@ -78,6 +78,15 @@ def load_scan(mesh_path, up: str = "auto") -> TriMesh:
                    valid=np.ones(n, bool))
 
 
+def load_textured_scan(mesh_path, up: str = "auto") -> tuple:
+    """The scan as ``sims.bvh.build`` takes a textured scene: (tri (T, 3, 3) in the simulator's
+    frame, inst (T,) zeros, rgb (T, 3), uv (T, 3, 2), tex (T,), images), so that the BVH
+    caster colours each hit from its texture at the hit's uv."""
+    tri, rgb, _, (uv, tex, images) = read_mesh(mesh_path, textures=True)
+    tri = to_simulator(tri, file_up(mesh_path, up)).astype(np.float32)
+    return (tri, np.zeros(len(tri), np.int32), rgb.astype(np.float32), uv, tex, images)
+
+
 def load_semantic_scan(semantic_mesh, table_path, up: str = "auto") -> TriMesh:
     """The semantic mesh's triangles in the simulator's frame, each with the object id its
     colour has in the table (0 for a colour the table does not list)."""

@@ -138,3 +138,11 @@ def test_bad_scenes_are_clear_errors():
         bvh.build([(np.zeros((4, 3)), np.zeros(4), np.zeros((4, 3)))])
     with pytest.raises(ValueError, match="non-finite"):
         bvh.build([(np.full((2, 3, 3), np.nan), np.zeros(2), np.zeros((2, 3)))])
+    tri, inst, rgb = np.zeros((2, 3, 3)), np.zeros(2), np.zeros((2, 3))
+    tri[:, 1, 0] = tri[:, 2, 1] = 1.0
+    with pytest.raises(ValueError, match="uv"):  # a texture index past the scene's images
+        bvh.build([(tri, inst, rgb, np.zeros((2, 3, 2)), np.array([0, 1]),
+                    [np.zeros((2, 2, 3), np.uint8)])])
+    with pytest.raises(ValueError, match="images"):
+        bvh.build([(tri, inst, rgb, np.zeros((2, 3, 2)), np.zeros(2, int),
+                    [np.zeros((2, 2), np.uint8)])])

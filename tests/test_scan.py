@@ -178,3 +178,39 @@ def test_ofjax_run_on_an_exported_scan_reads_hm3d_layout(exported, tmp_path):
         assert r["object_category"] == e["object_category"]
         # the scan's own grid (from its occupancy) against the box house's
         assert abs(r["geodesic_distance"] - e["info"]["geodesic_distance"]) < 0.5
+
+
+def test_a_textured_scan_renders_its_texels(tmp_path):
+    """The BVH caster colours a hit from its triangle's texture at the hit's uv: a quad 2 m
+    ahead textured with a 2 x 2 image shows each texel in its quarter of the view."""
+    import trimesh
+    from PIL import Image
+
+    texels = np.array([[[255, 0, 0], [0, 255, 0]], [[0, 0, 255], [255, 255, 255]]], np.uint8)
+    # habitat's frame: the quad at z = -2 facing the camera, x in [-1, 1], y in [0, 2]
+    v = np.array([[-1, 2, -2], [1, 2, -2], [-1, 0, -2], [1, 0, -2]], np.float64)
+    uv = np.array([[0, 1], [1, 1], [0, 0], [1, 0]], np.float64)  # v up: the image's top row
+    quad = trimesh.Trimesh(v, [[0, 2, 1], [1, 2, 3]], process=False,
+                           visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(
+                               texels)))
+    path = tmp_path / "quad.glb"
+    quad.export(str(path), file_type="glb")
+    tri, inst, rgb, uvs, tex, images = scan.load_textured_scan(path)
+    assert len(images) == 1 and (tex == 0).all() and uvs.shape == (2, 3, 2)
+    out = tmp_path / "frame"
+    assert cli.main(["world", "render", "--scene", str(path), "--pose=0,1,0,0",
+                     "--resolution", "32x32", "--hfov", "90", "--out", str(out)]) in (0, None)
+    import cv2
+    seen = cv2.cvtColor(cv2.imread(str(out / "rgb.png")), cv2.COLOR_BGR2RGB).astype(int)
+    # each quarter of the quad (pixels 12 and 20 are 0.5 m off its centre) shows its texel,
+    # shaded: the same hue, the texel's brightest channels brightest
+    for (row, col), want in {(12, 12): texels[0, 0], (12, 20): texels[0, 1],
+                             (20, 12): texels[1, 0], (20, 20): texels[1, 1]}.items():
+        got = seen[row, col]
+        assert got.max() > 40, (row, col, got)
+        assert (np.argsort(got)[-int((want > 0).sum()):] ==
+                np.sort(np.flatnonzero(want))).all() or (want > 0).all(), (row, col, got)
+        if not (want > 0).all():
+            assert got[want == 0].max() < 0.2 * got.max(), (row, col, got)
+        else:
+            assert got.min() > 0.8 * got.max(), (row, col, got)

@@ -46,7 +46,7 @@ def render_scan_to_files(scene: str, pose, out_dir: str, width: int = 640, heigh
     where none or no table). Returns the paths."""
     x, y, z, yaw = (float(v) for v in pose)
     up = scan.file_up(scene, up)  # the semantic mesh shares the scan's frame
-    meshes = [scan.load_scan(scene, up)]
+    meshes = [scan.load_textured_scan(scene, up)]
     sem_glb, sem_txt = scan.beside(scene)
     if sem_glb is not None and sem_txt is not None:
         meshes.append(scan.load_semantic_scan(sem_glb, sem_txt, up))
