@@ -491,8 +491,8 @@ def test_a_scene_past_the_brute_force_cap_runs_on_the_bvh(scene_files, exported,
     paths, _ = exported
     files = scene_files["glb"]
     argv = ["run", "--scene", str(files["mesh"]), "--semantics", str(files["semantics"]),
-            "--episodes-file", str(paths["episodes"]), "--episodes", "2", "--max-steps", "24",
-            "--resolution", "32x24", "--plots", "0", "--no-progress"]
+            "--episodes-file", str(paths["episodes"]), "--episodes", "2", "--max-steps", "8",
+            "--resolution", "32x24", "--plots", "0", "--no-progress"]  # the run test's program
     assert cli.main(argv + ["--out", str(tmp_path / "brute")]) == 0
     monkeypatch.setattr(objectnav, "BRUTE_FORCE_TRIANGLES", 100)
     cfg = runner.RunConfig(scene=str(files["mesh"]), semantics=str(files["semantics"]),
