@@ -109,7 +109,7 @@ def category_twins(chunks, rows, truth: EpisodeTruth, start, meta):
             twin_of.append(n)
     twin_of = np.asarray(twin_of, np.int64)
     twins = jax.tree.map(lambda v: np.asarray(v)[twin_of], truth)
-    twins = twins.replace(goal_mask=np.asarray(plain, bool).reshape(truth.goal_mask[twin_of].shape),
+    twins = twins.replace(goal_mask=np.asarray(plain, bool).reshape(twins.goal_mask.shape),
                           goal_room=np.full(len(twin_of), -1, np.int32))
     twin_meta = []
     for n in twin_of:

@@ -134,8 +134,8 @@ SEMANTIC_HEADER = "HM3D Semantic Annotations"
 
 
 def object_colour(instance: int) -> int:
-    """The semantic mesh's 0xRRGGBB colour of instance id ``instance`` (> 0): distinct for
-    every id below 2^24, never black, which marks structure."""
+    """The semantic mesh's 0xRRGGBB colour of instance id ``instance`` (> 0; an int or an int64
+    array): distinct for every id below 2^24, never black, which marks structure."""
     return (instance * 0x9E3779) % 0xFFFFFF + 1  # a stride coprime with 2^24 - 1 spreads them
 
 
@@ -163,8 +163,9 @@ def write_scan(house: House, out_dir, name: str, max_edge: float = 0.0) -> dict:
     if max_edge > 0:
         tri, src = split_triangles(tri, max_edge)
         rgba, inst = rgba[src], inst[src]
-    labels = np.array([[(c >> 16) & 255, (c >> 8) & 255, c & 255, 255] if i > 0 else
-                       [0, 0, 0, 255] for i in inst for c in [object_colour(int(i))]], np.uint8)
+    code = np.where(inst > 0, object_colour(inst.astype(np.int64)), 0)
+    labels = np.stack([(code >> 16) & 255, (code >> 8) & 255, code & 255,
+                       np.full_like(code, 255)], -1).astype(np.uint8)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = dict(mesh=out / f"{name}.basis.glb", semantic_mesh=out / f"{name}.semantic.glb",
@@ -206,9 +207,10 @@ def load_scan_scene(mesh_path, spec: mesh_scene.SceneSpec = SCAN_SPEC,
     """A scan in HM3D's layout as the episode loop's MeshScene: the geometry and colours of
     ``mesh_path``, each triangle's object from ``NAME.semantic.glb``'s colour and
     ``NAME.semantic.txt`` beside it, an object's category its table name where that names one
-    of ``CATEGORIES`` (with spaces for underscores or the other way: "tv monitor"). The layout gives regions but
-    no room types or extents: the scene is one room of ``mesh_scene.DEFAULT_ROOM_TYPE`` over
-    its footprint. Objects whose names are no category are structure.
+    of ``CATEGORIES`` (with spaces for underscores or the other way: "tv monitor"). The
+    layout gives regions but no room types or extents: the scene is one room of
+    ``mesh_scene.DEFAULT_ROOM_TYPE`` over its footprint. Objects whose names are no category
+    are structure.
 
     The semantic mesh must hold the scan's triangles in the scan's order (as
     ``write_scan`` writes them), since ids pass from triangle to triangle of the same index.

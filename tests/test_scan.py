@@ -133,7 +133,8 @@ def test_an_exported_house_renders_as_its_boxes(exported, tmp_path):
         x, y, yaw = (float(v) for v in eps.start_pose[n])
         box = render(jax.tree.map(jnp.asarray, house), jnp.asarray([x, y, yaw]), cam)
         depth, ids = _render(str(name) + ".basis.glb", f"{x},0.88,{-y},{yaw - np.pi / 2}",
-                             tmp_path, ["--resolution", "40x30", "--hfov", "79", "--max-depth", "5"])
+                             tmp_path,
+                             ["--resolution", "40x30", "--hfov", "79", "--max-depth", "5"])
         both = (np.asarray(box.depth) > 0) & (depth > 0)
         assert both.mean() > 0.9
         assert np.median(np.abs(depth[both] - np.asarray(box.depth)[both])) < 1e-3

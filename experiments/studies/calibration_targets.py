@@ -4,9 +4,10 @@
 
 reads ``DIR/<split>/`` (every method and reference agent side by side on the same episodes,
 ``scripts/calibration_runs.sh``), ``DIR/vlm_quality/`` (openfrontier over the VLM quality
-q) and ``DIR/context/`` (goals with relations and their category-only twins), and writes ``DIR/targets.{md,csv}`` and ``DIR/claims.{md,csv}``: each target with the
-measured figure, its 95% interval from a bootstrap over houses (episodes of one house are not
-independent) and whether it holds; each claim of the paper with the figure measured here.
+q) and ``DIR/context/`` (goals with relations and their category-only twins), and writes
+``DIR/targets.{md,csv}`` and ``DIR/claims.{md,csv}``: each target with the measured figure,
+its 95% interval from a bootstrap over houses (episodes of one house are not independent) and
+whether it holds; each claim of the paper with the figure measured here.
 Differences between methods are paired on the same episodes.
 """
 from __future__ import annotations
