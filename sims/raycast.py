@@ -43,9 +43,13 @@ def cast_rays(lo, hi, valid, origins, directions, max_dist=jnp.inf):
     """
     def one(o, d):
         t = jnp.where(valid, ray_box_t(o, d, lo, hi), jnp.inf)
-        i = jnp.argmin(t)
-        ti = t[i]
-        ok = ti <= max_dist
+        # argmin's first index of the minimum as two plain reductions: the nearest distance,
+        # then the least index holding it. XLA's GPU compiler takes seconds per variadic
+        # (value, index) reduction fused with the slab test, and episode generation runs one
+        # over every view-point ray of a house.
+        ti = jnp.min(t)
+        i = jnp.min(jnp.where(t == ti, jnp.arange(t.shape[0], dtype=jnp.int32), t.shape[0]))
+        ok = (ti < jnp.inf) & (ti <= max_dist)
         return jnp.where(ok, ti, jnp.inf), jnp.where(ok, i, -1).astype(jnp.int32)
 
     return jax.vmap(one)(origins, directions)
