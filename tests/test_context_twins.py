@@ -6,7 +6,7 @@ import re
 
 from experiments import cli
 from experiments.eval import report
-from experiments.studies import calibration_targets
+from experiments.studies import calibration_targets, paper_report
 
 # test_agent_run's fused-loop flags: the same chunk program
 ARGS = ["--episodes", "3", "--max-steps", "60", "--resolution", "64x48", "--batch", "2",
@@ -32,7 +32,25 @@ def test_twins_run_beside_their_originals_and_the_claim_pairs_them(tmp_path, cap
     summary = json.loads((out / "summary.json").read_text())
     for rates in summary["context_twins"].values():
         assert rates["goal"]["episodes"] == rates["category"]["episodes"] > 0
-    assert "told the goal / only its category" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "told the goal / only its category" in printed
+    # the benchmark's episodes and the twins in tables of their own, never pooled
+    parts = summary["per_variant"]
+    assert len(parts) == 4
+    for method in ("openfrontier", "exploration_only"):
+        label = next(k for k in parts if k.split()[0] == method
+                     and not k.endswith(report.TOLD_CATEGORY))
+        twin_table = parts[label + report.TOLD_CATEGORY]
+        assert parts[label]["episodes"] == 3
+        assert twin_table["episodes"] == sum(r["method"] == method and r["told"] == "category"
+                                        for r in rows)
+        assert label + report.TOLD_CATEGORY in printed
+    assert summary["episodes"] == 3
+    metrics = (out / "metrics.csv").read_text()
+    assert sum(f"{report.TOLD_CATEGORY},all," in line for line in metrics.splitlines()) == 2
+    variants = {paper_report.normalize_row(r, {}, "run")["variant"] for r in rows}
+    assert variants == {"openfrontier", "exploration_only", "openfrontier" + report.TOLD_CATEGORY,
+                        "exploration_only" + report.TOLD_CATEGORY}
     table = calibration_targets.claims({}, None, rows)
     figures = [row for row in table.rows if row[0] == "context goals change the route"]
     assert len(figures) == 2 and all(f"n={len(twins)}" in row[2] for row in figures)

@@ -9,6 +9,10 @@ import numpy as np
 
 from experiments.studies.tables import Table
 
+# The label suffix of the twins of a --context-twins run (the episodes told only the goal's
+# category): their own tables and report variants, never pooled with the benchmark's episodes.
+TOLD_CATEGORY = " [told the category]"
+
 FAILURE_MODES = ("success", "max_steps", "false_positive", "stuck", "no_frontiers")
 STUCK_WINDOW = 100  # steps: a timed-out agent that moved less than STUCK_RADIUS in them is stuck
 STUCK_RADIUS = 1.0  # m

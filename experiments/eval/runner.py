@@ -976,10 +976,17 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     agent_steps = sum(b["agent_steps"] for b in timing)
     env = environment(queue is not None)
     wall = time.perf_counter() - t_start
-    parts = {v.label: report.summarize([r for r in rows_out if _tagged(r, v)], wall,
-                                       agent_steps, env["device"], excluded) for v in variants}
+    parts = {}
+    for v in variants:
+        mine = [r for r in rows_out if _tagged(r, v)]
+        # a --context-twins run's twins are extra episodes, not the benchmark's: a table apiece
+        for how, suffix in (("goal", ""), ("category", report.TOLD_CATEGORY)):
+            part = [r for r in mine if r.get("told", "goal") == how]
+            if part or not suffix:
+                parts[v.label + suffix] = report.summarize(part, wall, agent_steps,
+                                                           env["device"], excluded)
     summary = dict(parts[variants[0].label])  # the first variant's, as a one-variant run's
-    if len(variants) > 1:
+    if len(parts) > 1:
         summary["per_variant"] = parts
     summary["vlm"] = variants[0].vlm
     summary["method"] = variants[0].method
@@ -1018,7 +1025,7 @@ def run(cfg: RunConfig, inputs=None, resume: bool = False) -> dict:
     for label, sub in parts.items():
         print(label)
         print(report.table(sub))
-        if cfg.context_twins:
+        if label in summary.get("context_twins", {}):
             print("told the goal / only its category, on the episodes with a twin: " + " / ".join(
                 f"SR {t['success_rate']:.3f} ({t['episodes']})"
                 for t in summary["context_twins"][label].values()))

@@ -208,8 +208,9 @@ def normalize_row(row: dict, config: dict, run: str) -> dict:
 
 
 def variant_label(row: dict, point: dict, vlm: bool = False) -> str:
-    """What tells apart rows that must not be pooled: method, setup, prompt set, grid point,
-    and the row's VLM backend where ``vlm`` (a run that asks one method's rows of several)."""
+    """What tells apart rows that must not be pooled: method, setup, prompt set, whether the
+    agent was told only the goal's category (``--context-twins``), grid point, and the row's VLM
+    backend where ``vlm`` (a run that asks one method's rows of several)."""
     label = row["method"]
     if vlm:
         label += f" [vlm={row.get('vlm')}]"
@@ -217,6 +218,8 @@ def variant_label(row: dict, point: dict, vlm: bool = False) -> str:
         label += f" [{row['setup']}]"
     if row.get("prompt_set"):
         label += f" [prompts {row['prompt_set']}]"
+    if row.get("told") == "category":  # a --context-twins run's twin of an episode
+        label += report.TOLD_CATEGORY
     return label + (f" [{point_text(point)}]" if point else "")
 
 
