@@ -36,8 +36,8 @@ def test_episodes_and_observations(episodes):
     info = ENV.episode_info(N, seed=0)
     assert len(info) == N and episodes.start.shape == (N, 3)
     assert [CATEGORIES[g] for g in episodes.truth.goal] == [i["object_category"] for i in info]
-    state = jax.vmap(ENV.reset)(episodes, jax.random.split(jax.random.PRNGKey(0), N))
-    obs = jax.vmap(ENV.observe)(state)
+    state = jax.jit(jax.vmap(ENV.reset))(episodes, jax.random.split(jax.random.PRNGKey(0), N))
+    obs = jax.jit(jax.vmap(ENV.observe))(state)
     assert obs.rgb.shape == (N, 24, 32, 3) and obs.rgb.dtype == jnp.uint8
     assert obs.depth.shape == (N, 24, 32) and obs.depth.dtype == jnp.float32
     assert obs.T_wc.shape == (N, 4, 4) and obs.K.shape == (N, 3, 3)
@@ -47,12 +47,13 @@ def test_episodes_and_observations(episodes):
     assert (obs.t == 0).all() and not state.done.any()
     # at the start the agent is at the geodesic distance the episode file records
     d0 = np.array([i["geodesic_distance"] for i in info])
-    np.testing.assert_allclose(jax.vmap(ENV.metrics)(state)["distance_to_goal"], d0, rtol=1e-5)
+    dtg = jax.jit(jax.vmap(ENV.metrics))(state)["distance_to_goal"]
+    np.testing.assert_allclose(dtg, d0, rtol=1e-5)
 
 
 def test_the_oracle_reaches_every_goal_and_ended_episodes_stay(episodes):
     state, actions = _rollout(ENV, episodes, ENV.oracle_action, ENV.max_steps)
-    m = jax.vmap(ENV.metrics)(state)
+    m = jax.jit(jax.vmap(ENV.metrics))(state)
     assert state.done.all() and (m["success"] == 1).all() and (m["collisions"] == 0).all(), m
     assert ((m["spl"] > 0.5) & (m["spl"] <= 1)).all(), m["spl"]
     # each episode's last action was STOP and its step count is where it stopped
@@ -68,7 +69,7 @@ def test_step_limit_turns_and_blocked_moves():
     env = ObjectNav(width=32, height=24, max_steps=5)
     eps = env.episodes(N, seed=0)
     state, _ = _rollout(env, eps, lambda s: jnp.int32(TURN_LEFT), 5)
-    m = jax.vmap(env.metrics)(state)
+    m = jax.jit(jax.vmap(env.metrics))(state)
     assert state.done.all() and (m["num_steps"] == 5).all() and (m["success"] == 0).all()
     # five 30-degree left turns in place: the heading moved by 150 degrees, the agent did not
     np.testing.assert_allclose(state.pose[:, :2], eps.start[:, :2])
@@ -78,28 +79,29 @@ def test_step_limit_turns_and_blocked_moves():
     # walking straight into the house's walls: some forward steps are blocked, none passes
     state, _ = _rollout(ObjectNav(width=32, height=24, max_steps=60), eps,
                         lambda s: jnp.int32(MOVE_FORWARD), 60)
-    m = jax.vmap(env.metrics)(state)
+    m = jax.jit(jax.vmap(env.metrics))(state)
     assert (m["collisions"] > 0).all()
     assert (m["path_length"] <= 0.25 * (60 - m["collisions"]) + 1e-4).all()
 
 
 def test_simulated_perception_reads_the_observation(episodes):
-    state = jax.vmap(ENV.reset)(episodes, jax.random.split(jax.random.PRNGKey(1), N))
-    obs = jax.vmap(ENV.observe)(state)
+    state = jax.jit(jax.vmap(ENV.reset))(episodes, jax.random.split(jax.random.PRNGKey(1), N))
+    obs = jax.jit(jax.vmap(ENV.observe))(state)
     sim = ENV.simulated_perception
     assert isinstance(sim, SimulatedPerception)
     k = 5
     pos = jnp.zeros((N, k, 3)).at[..., :2].set(episodes.start[:, None, :2] + 1.0)
     valid = jnp.zeros((N, k), bool).at[:, :2].set(True)
-    probs = jax.vmap(sim.frontier_probs)(obs, pos, valid)
+    probs = jax.jit(jax.vmap(sim.frontier_probs))(obs, pos, valid)
     assert probs.shape == (N, k) and ((probs >= 0) & (probs <= 1)).all()
     np.testing.assert_allclose(probs[:, 2:], 0.5)  # invalid slots read "unseen"
-    masks = jax.vmap(sim.target_masks)(obs)
+    masks = jax.jit(jax.vmap(sim.target_masks))(obs)
     assert masks.shape == (N, 24, 32) and masks.dtype == jnp.int32
-    presence = jax.vmap(sim.presence)(obs)
+    presence = jax.jit(jax.vmap(sim.presence))(obs)
     assert presence.shape == (N,) and ((presence > 0) & (presence < 1)).all()
     # the noise keys advance with every step, so two frames are not answered alike
-    later = jax.vmap(ENV.observe)(jax.vmap(ENV.step)(state, jnp.full(N, TURN_LEFT, jnp.int32)))
+    turned = jax.jit(jax.vmap(ENV.step))(state, jnp.full(N, TURN_LEFT, jnp.int32))
+    later = jax.jit(jax.vmap(ENV.observe))(turned)
     assert not np.array_equal(obs.sim.keys, later.sim.keys)
 
 
