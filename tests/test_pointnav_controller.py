@@ -62,16 +62,18 @@ def test_sampled_actions_follow_the_policy_and_need_a_key(weights):
     sample = dataclasses.replace(CFG, sample=True)
     pose, goal = jnp.array([0.0, 0.0, 0.0]), jnp.array([4.0, 1.0])
 
-    def actions(bias, n):
+    # the weights are an argument, not closed-over constants: one compile for both actors
+    step = jax.jit(jax.vmap(lambda w, k: pc.act(w, pc.init(sample), _depth(), pose, goal, 0.0,
+                                                False, sample, k)[1], in_axes=(None, 0)))
+    keys = jax.random.split(jax.random.PRNGKey(3), 300)
+
+    def actions(bias):
         w = {**weights, "actor": {"kernel": np.zeros_like(weights["actor"]["kernel"]),
                                   "bias": np.asarray(bias, np.float32)}}
-        keys = jax.random.split(jax.random.PRNGKey(3), n)
-        step = jax.jit(jax.vmap(lambda k: pc.act(w, pc.init(sample), _depth(), pose, goal, 0.0,
-                                                 False, sample, k)[1]))
-        return np.asarray(step(keys))
+        return np.asarray(step(w, keys))
 
-    assert set(actions([-1e4, -1e4, 1e4, -1e4], 16)) == {2}
-    counts = np.bincount(actions([-1e4, 0.0, 0.0, 0.0], 300), minlength=4)
+    assert set(actions([-1e4, -1e4, 1e4, -1e4])) == {2}
+    counts = np.bincount(actions([-1e4, 0.0, 0.0, 0.0]), minlength=4)
     assert counts[0] == 0 and np.all(counts[1:] > 60), counts  # ~100 each
     with pytest.raises(ValueError, match="needs a key"):
         pc.act(weights, pc.init(sample), _depth(), pose, goal, 0.0, False, sample)
