@@ -68,7 +68,8 @@ def test_the_loop_hands_the_agent_the_networks_frontiers(weights_dir, sparse_min
     assert lcfg.agent.frontiers == "learned" and lcfg.agent.frontiernet == NET
     assert lcfg.agent.learned == lf.LearnedFrontierConfig(network_frames=1)
     variables, _ = runner.detector_weights(weights_dir)
-    s = jax.vmap(lambda tr, p, k: loop.reset(tr, p, k, lcfg), in_axes=(loop.TRUTH_AXES, 0, 0))(
+    s = jax.jit(jax.vmap(lambda tr, p, k: loop.reset(tr, p, k, lcfg),
+                         in_axes=(loop.TRUTH_AXES, 0, 0)))(
         truth, jnp.asarray(start), jax.random.split(jax.random.PRNGKey(0), 2))
     # Episode 1's threshold is out of reach: its slots must all drop, episode 0's must not.
     scale = jnp.array([1.0, 1e6], jnp.float32)

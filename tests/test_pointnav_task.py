@@ -78,8 +78,8 @@ def test_stop_far_from_the_goal_fails_and_the_step_limit_ends_episodes(eps):
 
 def test_observation_and_vmap_over_houses(eps):
     pool = pt.HousePool.from_episodes(eps)
-    s = jax.vmap(pt.reset, (0, 0, None))(pool, jax.random.split(jax.random.PRNGKey(2), 2),
-                                         eps.res)
+    s = jax.jit(jax.vmap(pt.reset, (0, 0, None)))(pool, jax.random.split(jax.random.PRNGKey(2), 2),
+                                                  eps.res)
     obs = jax.jit(jax.vmap(lambda p, s: pt.observe(p, s, CFG)))(pool, s)
     assert obs["depth"].shape == (2, 32, 32) and obs["pose"].shape == (2, 3)
     assert np.all(np.asarray(obs["depth"]) >= 0) and np.any(np.asarray(obs["depth"]) > 0)

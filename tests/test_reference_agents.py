@@ -79,11 +79,12 @@ def test_the_reference_agents_as_methods_of_a_run(tmp_path):
     # the ObjectNav env stepped by its oracle in a plain loop gives gt_path's rows (the same
     # physics and metrics; the camera does not steer it, so a small one does)
     env = ObjectNav(width=32, height=24, max_steps=200)
-    state = jax.vmap(env.reset)(env.episodes(4), jax.random.split(jax.random.PRNGKey(0), 4))
+    state = jax.jit(jax.vmap(env.reset))(env.episodes(4),
+                                         jax.random.split(jax.random.PRNGKey(0), 4))
     step, act = jax.jit(jax.vmap(env.step)), jax.jit(jax.vmap(env.oracle_action))
     while not bool(state.done.all()):
         state = step(state, act(state))
-    got = jax.vmap(env.metrics)(state)
+    got = jax.jit(jax.vmap(env.metrics))(state)
     ids = [i["episode_id"] for i in env.episode_info(4)]
     by_id = {r["episode_id"]: r for r in gt}
     for k in ("success", "spl", "soft_spl", "num_steps", "distance_to_goal", "path_length",
