@@ -96,6 +96,9 @@ class MeshScene:
       object_ids: annotation ``id`` of each object slot (len = number of objects).
       nodes: {node name: (first face, face count)} in the concatenated face order.
       spec: the SceneSpec it was loaded with.
+      textures: None, or (uv (T, 3, 2) float32, tex (T,) int32 index into images, -1 for
+        none, images: list of (h, w, 3) uint8) for the mesh's slots: a textured scan, which
+        the BVH caster colours from its texture at each hit's uv (``sims.bvh.build``).
     """
 
     mesh: TriMesh
@@ -104,6 +107,7 @@ class MeshScene:
     object_ids: tuple
     nodes: dict
     spec: SceneSpec
+    textures: tuple | None = None
 
 
 def file_error(path, what: str):
@@ -327,11 +331,11 @@ def load_mesh_scene(mesh_path, semantics_path, spec: SceneSpec = SceneSpec()) ->
 
 
 def scene_of(tris, rgb, rooms, objects, nodes, spec: SceneSpec, mesh_path,
-             semantics_path) -> MeshScene:
+             semantics_path, textures: tuple | None = None) -> MeshScene:
     """The MeshScene of triangles ``tris`` (T, 3, 3) in the simulator's frame before the floor
     shift, their colours ``rgb`` (T, 3) and ``read_semantics``' rooms and objects (each
     object's faces one range of ``tris``); ``mesh_path`` and ``semantics_path`` name the files
-    in errors."""
+    in errors. ``textures``: (uv (T, 3, 2), tex (T,), images) of the triangles, or None."""
     if spec.max_triangles is not None:
         _check_capacity(mesh_path, "triangles", len(tris), spec.max_triangles, "max_triangles")
     if spec.max_objects is None:
@@ -356,8 +360,14 @@ def scene_of(tris, rgb, rooms, objects, nodes, spec: SceneSpec, mesh_path,
     mesh = TriMesh(tri=np.zeros((t, 3, 3), np.float32), inst=np.zeros(t, np.int32),
                    rgb=np.zeros((t, 3), np.float32), valid=np.arange(t) < n)
     mesh.tri[:n], mesh.inst[:n], mesh.rgb[:n] = tris, inst, rgb
+    if textures is not None:
+        uv, tex, images = textures
+        slots_uv, slots_tex = np.zeros((t, 3, 2), np.float32), np.full(t, -1, np.int32)
+        slots_uv[:n], slots_tex[:n] = uv, tex
+        textures = (slots_uv, slots_tex, list(images))
     return MeshScene(mesh=mesh, house=house, occupancy=grid,
-                     object_ids=tuple(o[0] for o in objects), nodes=nodes, spec=spec)
+                     object_ids=tuple(o[0] for o in objects), nodes=nodes, spec=spec,
+                     textures=textures)
 
 
 def trimmed(scene: MeshScene) -> MeshScene:
@@ -369,7 +379,9 @@ def trimmed(scene: MeshScene) -> MeshScene:
                                    for f in dataclasses.fields(scene.house)
                                    if f.name.startswith("box_")})
     spec = dataclasses.replace(scene.spec, max_triangles=t, max_boxes=g)
-    return dataclasses.replace(scene, mesh=mesh, house=house, spec=spec)
+    textures = scene.textures and (scene.textures[0][:t], scene.textures[1][:t],
+                                   scene.textures[2])
+    return dataclasses.replace(scene, mesh=mesh, house=house, spec=spec, textures=textures)
 
 
 def navgrid_config(scene: MeshScene, resolution: float = 0.1) -> NavGridConfig:

@@ -143,13 +143,20 @@ def look(truth: EpisodeTruth, pose, cam: Camera) -> tuple[Frame, jax.Array]:
     return frame, camera_pose(pose, cam)
 
 
-def scene_mesh(mesh: TriMesh) -> TriMesh | BVHScenes:
+def scene_mesh(mesh: TriMesh, textures: tuple | None = None) -> TriMesh | BVHScenes:
     """A mesh scene's triangles as the loop renders them: the brute-force caster's TriMesh
     while it holds them (up to ``BRUTE_FORCE_TRIANGLES``; on the CPU it was the faster up to
-    there, BENCHMARKS.md), the BVH caster's hierarchy beyond."""
-    if int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
+    there, BENCHMARKS.md), the BVH caster's hierarchy beyond, and always for a textured scene
+    (``MeshScene.textures``: only the BVH caster samples textures)."""
+    if textures is None and int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
         return mesh
-    return bvh.build([mesh])
+    if textures is None:
+        return bvh.build([mesh])
+    keep = np.asarray(mesh.valid, bool)
+    uv, tex, images = textures
+    return bvh.build([(np.asarray(mesh.tri)[keep], np.asarray(mesh.inst)[keep],
+                       np.asarray(mesh.rgb)[keep], np.asarray(uv)[keep], np.asarray(tex)[keep],
+                       images)])
 
 
 def goals_in_view(truth: EpisodeTruth, inst) -> tuple[jax.Array, jax.Array]:

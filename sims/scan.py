@@ -214,16 +214,17 @@ def load_scan_scene(mesh_path, spec: mesh_scene.SceneSpec = SCAN_SPEC,
 
     The semantic mesh must hold the scan's triangles in the scan's order (as
     ``write_scan`` writes them), since ids pass from triangle to triangle of the same index.
-    ValueError naming the file otherwise, or where the semantic files are missing.
+    A textured scan keeps its textures (``MeshScene.textures``), which the loop's BVH caster
+    samples. ValueError naming the file otherwise, or where the semantic files are missing.
     """
     sem_glb, sem_txt = beside(mesh_path)
     if sem_glb is None or sem_txt is None:
         file_error(mesh_path, "no NAME.semantic.glb and NAME.semantic.txt beside it (or give "
                               "--semantics, the project's annotation JSON)")
     up = file_up(mesh_path, up)  # the semantic mesh shares the scan's frame
-    geometry, labels = load_scan(mesh_path, up), load_semantic_scan(sem_glb, sem_txt, up)
-    if geometry.tri.shape != labels.tri.shape or not np.allclose(geometry.tri, labels.tri,
-                                                                 atol=1e-5):
+    tri, _, rgb, uv, tex, images = load_textured_scan(mesh_path, up)
+    labels = load_semantic_scan(sem_glb, sem_txt, up)
+    if tri.shape != labels.tri.shape or not np.allclose(tri, labels.tri, atol=1e-5):
         file_error(sem_glb, "its triangles are not the scan's, in the scan's order: object ids "
                             "pass from a semantic triangle to the scan's of the same index")
     category = {}
@@ -242,6 +243,6 @@ def load_scan_scene(mesh_path, spec: mesh_scene.SceneSpec = SCAN_SPEC,
     for obj in present:
         lo, hi = np.searchsorted(rank[order], [obj, obj + 1])
         objects.append((obj, category[obj], int(lo), int(hi), None))
-    tris = geometry.tri[order].astype(np.float64)
-    return mesh_scene.scene_of(tris, geometry.rgb[order], [], objects, {}, spec, mesh_path,
-                               sem_txt)
+    textures = (uv[order], tex[order], images) if (tex >= 0).any() else None
+    return mesh_scene.scene_of(tri[order].astype(np.float64), rgb[order], [], objects, {}, spec,
+                               mesh_path, sem_txt, textures)

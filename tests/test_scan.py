@@ -2,6 +2,8 @@
 chair; the mesh, NAME.semantic.glb with per-object vertex colours and NAME.semantic.txt with a
 comma in a name), rendered from habitat-frame poses: depth where the geometry says, the
 semantic table's ids, and the same frame from the Y-up file and from its Z-up twin."""
+import types
+
 import numpy as np
 import pytest
 
@@ -181,21 +183,28 @@ def test_ofjax_run_on_an_exported_scan_reads_hm3d_layout(exported, tmp_path):
         assert abs(r["geodesic_distance"] - e["info"]["geodesic_distance"]) < 0.5
 
 
-def test_a_textured_scan_renders_its_texels(tmp_path):
-    """The BVH caster colours a hit from its triangle's texture at the hit's uv: a quad 2 m
-    ahead textured with a 2 x 2 image shows each texel in its quarter of the view."""
+TEXELS = np.array([[[255, 0, 0], [0, 255, 0]], [[0, 0, 255], [255, 255, 255]]], np.uint8)
+# habitat's frame: a quad at z = -2 facing a camera at the origin, x in [-1, 1], y in [0, 2]
+QUAD = (np.array([[-1, 2, -2], [1, 2, -2], [-1, 0, -2], [1, 0, -2]], np.float64),
+        np.array([[0, 2, 1], [1, 2, 3]]))
+
+
+def _textured_quad(path):
+    """QUAD textured with the 2 x 2 image TEXELS (v up: the image's top row at the top)."""
     import trimesh
     from PIL import Image
 
-    texels = np.array([[[255, 0, 0], [0, 255, 0]], [[0, 0, 255], [255, 255, 255]]], np.uint8)
-    # habitat's frame: the quad at z = -2 facing the camera, x in [-1, 1], y in [0, 2]
-    v = np.array([[-1, 2, -2], [1, 2, -2], [-1, 0, -2], [1, 0, -2]], np.float64)
-    uv = np.array([[0, 1], [1, 1], [0, 0], [1, 0]], np.float64)  # v up: the image's top row
-    quad = trimesh.Trimesh(v, [[0, 2, 1], [1, 2, 3]], process=False,
-                           visual=trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(
-                               texels)))
-    path = tmp_path / "quad.glb"
-    quad.export(str(path), file_type="glb")
+    uv = np.array([[0, 1], [1, 1], [0, 0], [1, 0]], np.float64)
+    trimesh.Trimesh(*QUAD, process=False, visual=trimesh.visual.TextureVisuals(
+        uv=uv, image=Image.fromarray(TEXELS))).export(str(path), file_type="glb")
+    return path
+
+
+def test_a_textured_scan_renders_its_texels(tmp_path):
+    """The BVH caster colours a hit from its triangle's texture at the hit's uv: a quad 2 m
+    ahead textured with a 2 x 2 image shows each texel in its quarter of the view."""
+    texels = TEXELS
+    path = _textured_quad(tmp_path / "quad.glb")
     tri, inst, rgb, uvs, tex, images = scan.load_textured_scan(path)
     assert len(images) == 1 and (tex == 0).all() and uvs.shape == (2, 3, 2)
     out = tmp_path / "frame"
@@ -215,3 +224,37 @@ def test_a_textured_scan_renders_its_texels(tmp_path):
             assert got[want == 0].max() < 0.2 * got.max(), (row, col, got)
         else:
             assert got.min() > 0.8 * got.max(), (row, col, got)
+
+
+def test_the_loop_sees_a_scans_textures_as_world_render_does(tmp_path):
+    """A textured scan run by the loop (``load_scan_scene`` -> ``objectnav.scene_mesh``) is
+    coloured from its textures by the BVH caster: the frame the loop's ``look`` renders is the
+    one `ofjax world render` writes for the same pose in habitat's frame, and not the flat
+    per-face colours."""
+    import cv2
+    import jax.numpy as jnp
+    from sims import objectnav
+    from sims.bvh import BVHScenes
+    from sims.render import Camera
+
+    path = _textured_quad(tmp_path / "quad.glb")
+    _write(tmp_path / "quad.semantic.glb", [(*QUAD, 0xFF0000)], z_up=False)
+    (tmp_path / "quad.semantic.txt").write_text('HM3D Semantic Annotations\n1,FF0000,"chair",0\n')
+    scene = scan.load_scan_scene(path)
+    assert scene.textures is not None and (scene.textures[1] >= 0).any()
+    textured = objectnav.scene_mesh(scene.mesh, scene.textures)
+    assert isinstance(textured, BVHScenes)
+    cam = Camera(width=32, height=32, hfov_deg=90.0, height_m=1.0, max_depth=100.0)
+    pose = jnp.asarray([0.0, 0.0, np.pi / 2])  # habitat's origin looking along -Z
+    frame, _ = objectnav.look(types.SimpleNamespace(mesh=textured, house=None), pose, cam)
+    out = tmp_path / "frame"
+    assert cli.main(["world", "render", "--scene", str(path), "--pose=0,1,0,0",
+                     "--resolution", "32x32", "--hfov", "90", "--out", str(out)]) in (0, None)
+    written = cv2.cvtColor(cv2.imread(str(out / "rgb.png")), cv2.COLOR_BGR2RGB)
+    hit = np.asarray(frame.depth) > 0
+    assert hit.mean() > 0.2
+    same = np.abs(np.asarray(frame.rgb, int) - written.astype(int)).max(-1) <= 1
+    assert same[hit].mean() > 0.99
+    flat, _ = objectnav.look(types.SimpleNamespace(mesh=objectnav.scene_mesh(scene.mesh),
+                                                   house=None), pose, cam)
+    assert (np.asarray(flat.rgb) != np.asarray(frame.rgb)).any(-1)[hit].mean() > 0.5

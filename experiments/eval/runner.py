@@ -401,7 +401,8 @@ def scene_inputs(cfg: RunConfig):
                          goal_room=np.full_like(cat, -1),
                          vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
                          perception=default_perception(len(rows)),
-                         mesh=objectnav.scene_mesh(scene.mesh))  # shared: loop.TRUTH_AXES
+                         # shared by the episodes: loop.TRUTH_AXES
+                         mesh=objectnav.scene_mesh(scene.mesh, scene.textures))
     meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
                  object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
                  geodesic_distance=float(eps.d0[i]))
