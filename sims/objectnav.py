@@ -148,14 +148,13 @@ def scene_mesh(mesh: TriMesh, textures: tuple | None = None) -> TriMesh | BVHSce
     while it holds them (up to ``BRUTE_FORCE_TRIANGLES``; on the CPU it was the faster up to
     there, BENCHMARKS.md), the BVH caster's hierarchy beyond, and always for a textured scene
     (``MeshScene.textures``: only the BVH caster samples textures)."""
-    if textures is None and int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
-        return mesh
     if textures is None:
+        if int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
+            return mesh
         return bvh.build([mesh])
     keep = np.asarray(mesh.valid, bool)
     uv, tex, images = textures
-    return bvh.build([(np.asarray(mesh.tri)[keep], np.asarray(mesh.inst)[keep],
-                       np.asarray(mesh.rgb)[keep], np.asarray(uv)[keep], np.asarray(tex)[keep],
+    return bvh.build([(*(np.asarray(a)[keep] for a in (mesh.tri, mesh.inst, mesh.rgb, uv, tex)),
                        images)])
 
 

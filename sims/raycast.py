@@ -44,9 +44,9 @@ def cast_rays(lo, hi, valid, origins, directions, max_dist=jnp.inf):
     def one(o, d):
         t = jnp.where(valid, ray_box_t(o, d, lo, hi), jnp.inf)
         # argmin's first index of the minimum as two plain reductions: the nearest distance,
-        # then the least index holding it. XLA's GPU compiler takes seconds per variadic
-        # (value, index) reduction fused with the slab test, and episode generation runs one
-        # over every view-point ray of a house.
+        # then the least index holding it. XLA's GPU compiler is slower on a variadic (value,
+        # index) reduction fused with the slab test (view-point visibility: 2.5 s against 2.1 s
+        # on an H100, the same view points).
         ti = jnp.min(t)
         i = jnp.min(jnp.where(t == ti, jnp.arange(t.shape[0], dtype=jnp.int32), t.shape[0]))
         ok = (ti < jnp.inf) & (ti <= max_dist)

@@ -15,12 +15,12 @@ Usage: ``python -m experiments.bench.bench_grid_compile --houses 64 --split hm3d
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 
+from experiments.bench.bench_sim import median_seconds
 from sims import episodes as ep_lib
 from sims import navgrid
 from sims.generator import generate_houses
@@ -32,13 +32,7 @@ def _time(fn, args, repeats: int) -> dict:
     t0 = time.perf_counter()
     compiled = jax.jit(fn).lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))
-    runs = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(*args))
-        runs.append(time.perf_counter() - t0)
-    return {"compile_s": compile_s, "run_s": statistics.median(runs)}
+    return {"compile_s": compile_s, "run_s": median_seconds(compiled, args, repeats)}
 
 
 def bench(houses: int, split: str = "hm3d-like", seed: int = 0, repeats: int = 3) -> list[dict]:
@@ -48,13 +42,11 @@ def bench(houses: int, split: str = "hm3d-like", seed: int = 0, repeats: int = 3
         [ep_lib.house_seed(split, seed, k) for k in range(houses)], cfg.house, split))
     batch = jax.tree.map(jnp.asarray, batch)
     nav_cfg = cfg.nav
-    navigable = jax.vmap(lambda h: navgrid.navigable(h, nav_cfg))
-    nav = navigable(batch)
-    vp = jax.vmap(lambda h, n: navgrid.view_points(h, n, nav_cfg))(batch, nav)
+    nav, vp = ep_lib._house_grids(batch, nav_cfg)  # the fields' inputs, as episodes get them
     sources = jnp.any(vp, axis=1)  # every object's view points: one field per house
     res = nav_cfg.resolution
     programs = [
-        ("navigable", navigable, (batch,)),
+        ("navigable", jax.vmap(lambda h: navgrid.navigable(h, nav_cfg)), (batch,)),
         ("visibility", jax.vmap(lambda h, n: navgrid.visibility(h, n, nav_cfg)), (batch, nav)),
         ("grids (navigable + view points)", lambda h: ep_lib._house_grids(h, nav_cfg), (batch,)),
         ("geodesic fields", lambda n, s: ep_lib._geodesic_fields(n, s, res), (nav, sources)),
