@@ -120,8 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the scene's object annotation JSON (format: sims/mesh_scene.py); "
                           "without it --scene is a scan in HM3D's layout (NAME.semantic.glb "
                           "and NAME.semantic.txt beside NAME.basis.glb)")
+    run.add_argument("--scenes-dir", default="",
+                     help="scans in HM3D's layout under this folder: each episode of "
+                          "--episodes-file runs in the scan its scene_id names (joined to the "
+                          "folder as habitat does, or a shorter tail of it), all in one batch")
     run.add_argument("--episodes-file", default="",
-                     help="habitat ObjectNav episodes (.json.gz) for --scene")
+                     help="habitat ObjectNav episodes (.json.gz) for --scene or --scenes-dir")
     run.add_argument("--num-processes", type=_positive, default=None,
                      help="one run over N processes (hosts; jax.distributed): start all N with "
                           "the same flags and --out, each with its --process-id")
@@ -247,7 +251,7 @@ def _cmd_run(args):
         kwargs = run_config_kwargs(args, given_flags(args.parser, args.argv[1:]))
         cfg = runner.RunConfig(**kwargs, out=args.out or new_run_dir())
         # a bad scene, annotation or episode file is bad input: fail before compiling
-        inputs = runner.scene_inputs(cfg) if cfg.scene else None
+        inputs = runner.scene_inputs(cfg) if cfg.on_scans else None
         if (args.num_processes or 1) > 1 and cfg.external:
             raise ValueError(f"--num-processes runs the simulated VLMs inside the loop; not "
                              f"--vlm {cfg.vlm[0]}{' --vlm-service' * cfg.vlm_service}")
@@ -410,6 +414,23 @@ def import_mjx_quietly() -> None:
                              if not line.startswith(WARP_NOTICES)))
 
 
+# XLA's GPU autotuner times candidate kernels on the device while it compiles. ofjax's programs
+# are gathers, scatters, reductions and elementwise fusions with few matmuls, and a run compiles
+# its episode loop while the episodes' own programs run on the device: there the autotuner's
+# timings wait behind them. Without it the 2,000-episode run's loop compiled in 18.2 s instead
+# of 33.9 s, the cold run took 66.7 s instead of 71.8 s, and the loop 7.7 s against 7.5 s, with
+# identical rows (one H100, one run each; BENCHMARKS.md).
+NO_AUTOTUNE = "--xla_gpu_autotune_level=0"
+
+
+def without_autotuning() -> None:
+    """Adds NO_AUTOTUNE to XLA_FLAGS (read when JAX's backend starts) unless the user's
+    XLA_FLAGS already choose an autotune level."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_gpu_autotune_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {NO_AUTOTUNE}".strip()
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)  # --help and bad flags end here, before JAX loads
@@ -417,6 +438,7 @@ def main(argv=None) -> int:
     # Leave GPU memory to other processes (a VLM server beside the run, say); JAX reads this
     # when its backend starts, which is after this point.
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    without_autotuning()
     import jax
     jax.config.update("jax_compilation_cache_dir", compile_cache_dir())
     jax.config.update("jax_compilation_cache_max_size", COMPILE_CACHE_BYTES)

@@ -150,7 +150,7 @@ def _flag_fields(args, dest: str) -> dict:
 RUN_FLAGS_SHARED = ("episodes", "seed", "resolution", "max_steps")  # add_run_flags'
 RUN_FLAGS = RUN_FLAGS_SHARED + (
     "vlm", "method", "split", "goal_context", "context_twins", "batch", "plots", "no_progress", "categories",
-    "scene", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode", "prompt_set",
+    "scene", "scenes_dir", "semantics", "episodes_file", "vlm_url", "vlm_model", "vlm_mode", "prompt_set",
     "vlm_concurrency", "vlm_cache", "vlm_timeout", "vlm_history", "vlm_service", "controller",
     "weights", "pointnav_sample", "frontiers", "frontier_weights", "vlm_extra_body",
     "vlm_max_failure_share", "vlm_cache_gb", "agent")

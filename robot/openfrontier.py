@@ -15,7 +15,6 @@ from __future__ import annotations
 import jax
 from flax import struct
 
-import sparse_batch
 from ofjax import agent as ofa
 from ofjax import manager as mgr
 from policies import mapping_planner as planner
@@ -58,15 +57,8 @@ class OpenFrontierAgent:
         nav, cfg, mp = state.nav, self.cfg, self.params
         keyframe, _ = nav_step.asks(nav.agent, obs.T_wc, obs.t, nav.arrived, nav.unreachable,
                                     mp)
-        group = cfg.agent.learned.network_frames if cfg.agent.frontiers == "learned" else 0
-
-        def detect(rgb, depth, T_wc, K, agent, mp, net):
-            return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
-        with jax.named_scope("detect"):
-            fr = sparse_batch.cond(keyframe, detect, obs.rgb, obs.depth, obs.T_wc, obs.K,
-                                   nav.agent, mp, self.frontier_params,
-                                   min_batch=self.sparse_min_batch, levels=2, ratio=4,
-                                   group=group)
+        fr = nav_step.detect(keyframe, obs.rgb, obs.depth, obs.T_wc, obs.K, nav.agent, mp,
+                             self.frontier_params, cfg.agent, self.sparse_min_batch)
         probs = self.perception.frontier_probs(obs, fr.pos, fr.valid)
         labels = self.perception.target_masks(obs)
         presence = self.perception.presence(obs)

@@ -7,7 +7,7 @@ server's answers between the halves) and ``OpenFrontierAgent`` (``init`` / ``act
 observation, for the ObjectNav env and ``ofjax run --agent``):
 
   keyframe, wanted = asks(nav, T_wc, t, params)             # detect and ask the VLM? verify?
-  frontiers        = ofjax.agent.perceive(...)              # on keyframes
+  frontiers        = detect(keyframe, rgb, depth, ...)      # ofjax.agent.perceive on keyframes
   probs, masks, presence = the VLM and the segmenter        # the caller's
   nav, action, out = decide(nav, pose, depth, T_wc, K, frontiers, probs, keyframe, masks,
                             presence, params, cfg)
@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+import sparse_batch
 from ofjax import agent as ofa
 from ofjax import manager as mgr
 from policies import mapping_planner as planner
@@ -27,6 +28,8 @@ from policies import pointnav_controller
 
 STOP = 0
 CONTROLLERS = ("map", "pointnav")
+# Keyframe frames the geometric detector takes at once under vmap (``detect``).
+DETECT_GROUP = 128
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +86,27 @@ def asks(agent: ofa.AgentState, T_wc, t, arrived, unreachable, params: mgr.Manag
     frame's update verifies a target, so it reads the presence answer)."""
     return (ofa.wants_keyframe(agent, T_wc, t, params),
             ofa.wants_presence(agent, T_wc, arrived, unreachable, params))
+
+
+def detect(keyframe, rgb, depth, T_wc, K, agent: ofa.AgentState, params: mgr.ManagerParams,
+           net, cfg: ofa.AgentConfig, min_batch: int, group: int = DETECT_GROUP):
+    """``ofjax.agent.perceive``'s frontiers on a keyframe, an empty set otherwise.
+
+    Under vmap over at least ``min_batch`` episodes the detector runs on the keyframes only,
+    ``group`` at a time (FrontierNet: the frames its network sees at once). Episodes that
+    start together keyframe together, every sixth step all of them, and the steps between
+    hold only the few that face an emergency rotation: blocks sized to the batch would mostly
+    compute rows that are thrown away, where a loop over groups wastes at most a group's rows
+    a step and holds one copy of the detector (the 2,000-episode loop 6.6 s on an H100
+    against 7.9 s in blocks of the batch and a quarter of it; BENCHMARKS.md)."""
+    if cfg.frontiers == "learned":
+        group = cfg.learned.network_frames
+
+    def run(rgb, depth, T_wc, K, agent, params, net):
+        return ofa.perceive(rgb, depth, T_wc, K, agent, cfg, params, net)
+    with jax.named_scope("detect"):
+        return sparse_batch.cond(keyframe, run, rgb, depth, T_wc, K, agent, params, net,
+                                 min_batch=min_batch, group=group)
 
 
 def decide(agent: ofa.AgentState, ctrl, arrived, unreachable, pose, depth, T_wc, K, proposals,

@@ -15,8 +15,7 @@
 #                                                choosing frontiers with the segmenter's false
 #                                                detections off and at the default (is
 #                                                random_frontier's lead all false positives?)
-# (one device call each: on an H100 mp3d-like's run had not ended 340 s in, after XLA's alarm
-# for a very slow compile of one fusion)
+# (one device call each, or several in one: mp3d 111 s and context 136 s in process on an H200)
 # EPISODES replaces every count (a smoke test: EPISODES=4). 160x120 RGB-D, the evaluation's
 # resolution, batches of 4,096 slots. Run from the repo root (scripts/device_setup.sh: the
 # wheels, LOCAL=1). Runs in $OUT/<split>/, each with its command in command.txt, results.jsonl

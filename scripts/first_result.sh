@@ -11,6 +11,8 @@
 # JAX_LOG_COMPILES=1 puts each program's compile time in the runs' logs ($OUT/LABEL-PASS.log);
 # NEW_XLA_FLAGS replaces XLA_FLAGS for this tree's runs only (BASELINE=$PWD compares flags);
 # NO_PROFILE=1 skips the profiled warm runs.
+# VARIANTS="LABEL=DIR[@XLA_FLAGS] ..." runs each tree (its own XLA_FLAGS after @) in turn instead of
+# BASELINE and this tree, and compares every results file with the first variant's.
 set -o pipefail
 py=${PYTHON:-python3}
 [ -n "$LOCAL" ] || $py -m pip install -q --no-index --no-deps --no-cache-dir \
@@ -28,7 +30,7 @@ both() {  # $1: tree, $2: label
     local t0=$(date +%s.%N)
     local prof=()  # PROFILE_COLD=1: the cold pass under cProfile too (slower, for attribution)
     [ "$pass" = cold ] && [ -n "$PROFILE_COLD" ] && prof=(-m cProfile -o "$out/$label-cold.prof")
-    local flags=$XLA_FLAGS; [ "$label" = new ] && flags=${NEW_XLA_FLAGS:-$XLA_FLAGS}
+    local flags=${3-$XLA_FLAGS}; [ "$label" = new ] && flags=${NEW_XLA_FLAGS:-$flags}
     (cd "$tree" && XLA_FLAGS=$flags XDG_CACHE_HOME=$cache PYTHONPATH=/tmp/site:$PWD \
       $py "${prof[@]}" -m experiments.cli run $args --out "/tmp/run-$label-$pass" \
       > "$out/$label-$pass.log" 2>&1)
@@ -47,13 +49,26 @@ both() {  # $1: tree, $2: label
 {
   date -u; nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null || nproc
   $py -c "import jax; print('jax', jax.__version__, jax.devices())"
-  [ -n "$BASELINE" ] && both "$BASELINE" base
-  both "$PWD" new
-  if [ -n "$BASELINE" ]; then
-    for pass in cold warm; do
-      cmp "/tmp/run-base-$pass/results.jsonl" "/tmp/run-new-$pass/results.jsonl" \
-        && echo "results.jsonl identical ($pass)"
+  if [ -n "$VARIANTS" ]; then
+    first=
+    for v in $VARIANTS; do
+      label=${v%%=*} spec=${v#*=}; dir=${spec%%@*}
+      if [ "$dir" = "$spec" ]; then both "$dir" "$label"; else both "$dir" "$label" "${spec#*@}"; fi
+      [ -z "$first" ] && { first=$label; continue; }
+      for pass in cold warm; do
+        cmp "/tmp/run-$first-$pass/results.jsonl" "/tmp/run-$label-$pass/results.jsonl" \
+          && echo "results.jsonl identical ($first, $label, $pass)"
+      done
     done
+  else
+    [ -n "$BASELINE" ] && both "$BASELINE" base
+    both "$PWD" new
+    if [ -n "$BASELINE" ]; then
+      for pass in cold warm; do
+        cmp "/tmp/run-base-$pass/results.jsonl" "/tmp/run-new-$pass/results.jsonl" \
+          && echo "results.jsonl identical ($pass)"
+      done
+    fi
   fi
-  cat "$out"/*-profile.txt
+  cat "$out"/*-profile.txt 2>/dev/null
 } 2>&1 | tee "$out/first_result.log"

@@ -59,7 +59,36 @@ def _episode_goals(path, doc, ep):
     return goals
 
 
-def load_habitat_episodes(path, nav, origin, resolution: float = 0.1) -> HabitatEpisodes:
+def _read(path: Path) -> tuple[dict, list]:
+    """(document, its non-empty ``episodes`` list) of a habitat episode file; ValueError naming
+    the file otherwise."""
+    if not path.is_file():
+        file_error(path, "episode file not found")
+    try:
+        with gzip.open(path, "rt") as f:
+            doc = json.load(f)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        file_error(path, f"not a gzipped JSON episode file ({e})")
+    episodes = require_field(path, doc, "episodes", list, "top level")
+    if not episodes:
+        file_error(path, "no episodes")
+    return doc, episodes
+
+
+def scene_ids(path) -> list[str]:
+    """The distinct ``scene_id`` values of an episode file, in the order they first appear."""
+    path = Path(path)
+    _, episodes = _read(path)
+    out = {}
+    for k, ep in enumerate(episodes):
+        if "scene_id" not in ep:
+            file_error(path, f"episodes[{k}]: missing field 'scene_id'")
+        out.setdefault(str(ep["scene_id"]), None)
+    return list(out)
+
+
+def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
+                          scene_id: str | None = None) -> HabitatEpisodes:
     """Reads a habitat ObjectNav ``.json.gz`` (docs: FACTS section 2) into the MuJoCo frame.
 
     Positions map as (x, y, z)_habitat -> (x, -z)_mujoco on the floor (habitat's y is the
@@ -71,21 +100,14 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1) -> Habitat
     Args:
       path: the episode file.  nav: (Hg, Wg) bool navigable grid.
       origin: (2,) world (x, y) of the grid corner, m.  resolution: cell side, m.
+      scene_id: only the episodes of this ``scene_id`` (a file over many scenes, the grid
+        that scene's); None: all of them.
     Raises:
       ValueError naming the file on a missing file, bad JSON, a missing field, an unknown
       category or an episode without goals.
     """
     path = Path(path)
-    if not path.is_file():
-        file_error(path, "episode file not found")
-    try:
-        with gzip.open(path, "rt") as f:
-            doc = json.load(f)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        file_error(path, f"not a gzipped JSON episode file ({e})")
-    episodes = require_field(path, doc, "episodes", list, "top level")
-    if not episodes:
-        file_error(path, "no episodes")
+    doc, episodes = _read(path)
     nav = np.asarray(nav, bool)
     origin = np.asarray(origin, np.float32)
     fields, rows = {}, []
@@ -95,6 +117,8 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1) -> Habitat
                     "object_category"):
             if key not in ep:
                 file_error(path, f"{where}: missing field {key!r}")
+        if scene_id is not None and str(ep["scene_id"]) != scene_id:
+            continue
         cat = ep["object_category"]
         if cat not in CATEGORIES:
             file_error(path, f"{where}: unknown object_category {cat!r}")
@@ -116,6 +140,8 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1) -> Habitat
         rows.append((pose, CATEGORIES.index(cat), key, d0,
                      (ep.get("info") or {}).get("geodesic_distance", np.nan),
                      str(ep["episode_id"]), ep["scene_id"], cat))
+    if not rows:
+        file_error(path, f"no episodes of scene_id {scene_id!r}")
     return HabitatEpisodes(
         start_pose=np.stack([r[0] for r in rows]).reshape(-1, 3),
         category=np.array([r[1] for r in rows], np.int32),

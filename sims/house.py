@@ -118,6 +118,26 @@ def stack_houses(houses: list[House]) -> House:
                     for f in dataclasses.fields(House)})
 
 
+def pad_houses(houses: list[House]) -> House:
+    """Stacks houses of any capacities into a batch (leading axis) with the largest box, room
+    and object counts: a house's own slots first, then empty ones (``empty_house``: boxes
+    parked below the floor, nothing valid), so that every index keeps its meaning."""
+    spec = HouseSpec(max_boxes=max(h.box_pos.shape[0] for h in houses),
+                     max_rooms=max(h.room_rect.shape[0] for h in houses),
+                     max_objects=max(h.obj_valid.shape[0] for h in houses))
+    out = []
+    for h in houses:
+        fields = empty_house(spec)
+        for name, full in fields.items():
+            own = np.asarray(getattr(h, name))
+            if full.ndim == 0 or name == "bounds":
+                fields[name] = own.astype(full.dtype)
+            else:
+                full[:own.shape[0]] = own
+        out.append(House(**fields))
+    return stack_houses(out)
+
+
 def box_bounds(house: House) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi) corners of every box slot, each (..., G, 3)."""
     return house.box_pos - house.box_half, house.box_pos + house.box_half

@@ -126,9 +126,17 @@ def navigable(house: House, cfg: NavGridConfig):
                & (c[..., 1] >= r[:, 1]) & (c[..., 1] <= r[:, 3]) & house.room_valid)
     lo, hi = box_bounds(house)
     footprint = jnp.concatenate([lo[:, :2], hi[:, :2]], axis=-1)  # (G, 4)
-    d = jnp.where(blocking_boxes(house, cfg),
-                  jnp.hypot(rect_distance(c, footprint), axis_gap(house, cfg)), jnp.inf)
-    return jnp.any(in_room, axis=-1) & (jnp.min(d, axis=-1) > cfg.agent_radius)
+    blocking, gap = blocking_boxes(house, cfg), axis_gap(house, cfg)
+    cell = c[:, :, 0, :]
+
+    # One box at a time: as a min over an (Hg, Wg, G) array of distances, this was one
+    # reduction fusion that took 14 s of GPU compile for 64 hm3d-like houses on an H100 (0.4 s
+    # as this loop, the same grids; BENCHMARKS.md).
+    def clear_of(g, free):
+        touches = jnp.hypot(rect_distance(cell, footprint[g]), gap[g]) <= cfg.agent_radius
+        return free & ~(blocking[g] & touches)
+
+    return jax.lax.fori_loop(0, footprint.shape[0], clear_of, jnp.any(in_room, axis=-1))
 
 
 def shift(a, di, dj, fill):

@@ -137,7 +137,8 @@ def look(truth: EpisodeTruth, pose, cam: Camera) -> tuple[Frame, jax.Array]:
         if truth.mesh is None:
             frame = render(truth.house, pose, cam)
         elif isinstance(truth.mesh, BVHScenes):
-            frame = render_bvh(truth.mesh, jnp.int32(0), pose, cam)
+            scene = jnp.int32(0) if truth.scene is None else truth.scene
+            frame = render_bvh(truth.mesh, scene, pose, cam)
         else:
             frame = render_mesh(truth.mesh, pose, cam)
     return frame, camera_pose(pose, cam)
@@ -148,14 +149,24 @@ def scene_mesh(mesh: TriMesh, textures: tuple | None = None) -> TriMesh | BVHSce
     while it holds them (up to ``BRUTE_FORCE_TRIANGLES``; on the CPU it was the faster up to
     there, BENCHMARKS.md), the BVH caster's hierarchy beyond, and always for a textured scene
     (``MeshScene.textures``: only the BVH caster samples textures)."""
-    if textures is None:
-        if int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
-            return mesh
-        return bvh.build([mesh])
-    keep = np.asarray(mesh.valid, bool)
-    uv, tex, images = textures
-    return bvh.build([(*(np.asarray(a)[keep] for a in (mesh.tri, mesh.inst, mesh.rgb, uv, tex)),
-                       images)])
+    if textures is None and int(np.asarray(mesh.valid).sum()) <= BRUTE_FORCE_TRIANGLES:
+        return mesh
+    return scenes_mesh([(mesh, textures)])
+
+
+def scenes_mesh(scenes) -> BVHScenes:
+    """Several mesh scenes' triangles, ``[(TriMesh, textures or None), ...]``, in one BVH
+    caster's hierarchy: an episode in scene s (``EpisodeTruth.scene``) sees scene s only."""
+    parts = []
+    for mesh, textures in scenes:
+        if textures is None:
+            parts.append(mesh)
+            continue
+        keep = np.asarray(mesh.valid, bool)
+        uv, tex, images = textures
+        parts.append((*(np.asarray(a)[keep] for a in (mesh.tri, mesh.inst, mesh.rgb, uv, tex)),
+                      images))
+    return bvh.build(parts)
 
 
 def goals_in_view(truth: EpisodeTruth, inst) -> tuple[jax.Array, jax.Array]:

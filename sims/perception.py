@@ -190,6 +190,8 @@ class EpisodeTruth:
         (``sims.mesh_scene``) the TriMesh the camera sees, while ``house`` holds its collision
         boxes, rooms and objects. Its presence is static: it picks the renderer at trace time.
         It has no episode axis: a batch's episodes share it (``loop.TRUTH_AXES``).
+      scene: () int32 which of ``mesh``'s scenes the episode is in, where ``mesh`` is a
+        ``sims.bvh.BVHScenes`` of several (``objectnav.scenes_mesh``); None: its first.
     """
 
     house: House
@@ -202,6 +204,7 @@ class EpisodeTruth:
     driver: jax.Array
     perception: PerceptionParams
     mesh: TriMesh | None = None
+    scene: jax.Array | None = None
 
 
 @dataclasses.dataclass(frozen=True)

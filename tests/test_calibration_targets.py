@@ -95,3 +95,30 @@ def test_claims_per_split(folder):
     fp = [r for r in got if r["figure"].endswith("false_positive share of failures")]
     assert all(0.0 <= float(r["measured (95% CI over houses)"]) <= 1.0 for r in fp)
     assert (root / "claims.md").read_text().startswith("| claim |")
+
+
+def test_context_claims_and_the_frontier_scores_share(tmp_path):
+    """A --context-twins run's rows: each method's gain from the relation, paired by episode,
+    and openfrontier's gain minus exploration_only's on the episodes all four runs share."""
+    rate = {("openfrontier", "goal"): 0.7, ("openfrontier", "category"): 0.4,
+            ("exploration_only", "goal"): 0.6, ("exploration_only", "category"): 0.4}
+    rows = []
+    for (method, how), sr in rate.items():
+        for r in rows_for(method, sr):
+            rows.append(dict(r, told=how))
+    rows = [r for r in rows if not (r["method"] == "openfrontier" and r["episode_id"] == "0")]
+    write(tmp_path / "context", rows)
+    table = ct.claims({}, None, ct.load(str(tmp_path / "context")))
+    got = {row[2]: row[3] for row in table.rows}
+    success = {(r["method"], r["told"], r["episode_id"]): r["success"] for r in rows}
+    shared = [str(i) for i in range(1, EPISODES)]
+    gain = {m: np.array([success[(m, "goal", e)] - success[(m, "category", e)] for e in shared],
+                        float) for m in ("openfrontier", "exploration_only")}
+    share = next(v for k, v in got.items() if k.startswith("the frontier scores' share"))
+    assert share.value == pytest.approx((gain["openfrontier"] - gain["exploration_only"]).mean())
+    assert share.low <= share.value <= share.high
+    ex = next(v for k, v in got.items() if k.startswith("exploration_only: SR told"))
+    all_ex = np.array([success[("exploration_only", "goal", str(e))]
+                       - success[("exploration_only", "category", str(e))]
+                       for e in range(EPISODES)], float)
+    assert ex.value == pytest.approx(all_ex.mean())

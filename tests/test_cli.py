@@ -166,6 +166,9 @@ ERROR_CASES = {
                            "--vlm-model", "m"], "127.0.0.1:9"),
     "sweep_unknown_grid_field": (["sweep", "hm3d-like", "--grid", "no_such_field=1,2"],
                                  "no_such_field"),
+    "scenes_dir_without_episodes": (["run", "--scenes-dir", "/tmp"], "--episodes-file"),
+    "scenes_dir_no_episode_file": (["run", "--scenes-dir", "/tmp", "--episodes-file",
+                                    "/no/such/val.json.gz"], "/no/such/val.json.gz"),
 }
 
 
@@ -597,6 +600,19 @@ def test_every_help_works_without_jax_or_import_noise():
         assert text.startswith(f"usage: ofjax {cmd}".rstrip()), text[:300]
         assert "warp" not in text.lower() and "Traceback" not in text, text[-2000:]
     assert not res.stderr, res.stderr[-2000:]
+
+
+@pytest.mark.parametrize("given, want", [
+    ("", "--xla_gpu_autotune_level=0"),
+    ("--xla_force_host_platform_device_count=2",
+     "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"),
+    ("--xla_gpu_autotune_level=4", "--xla_gpu_autotune_level=4"),  # the user's choice stays
+])
+def test_the_cli_compiles_without_autotuning_unless_told(monkeypatch, given, want):
+    from experiments import cli
+    monkeypatch.setenv("XLA_FLAGS", given)
+    cli.without_autotuning()
+    assert os.environ["XLA_FLAGS"] == want
 
 
 def test_top_level_help_is_quick_and_quiet():

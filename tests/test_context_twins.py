@@ -53,7 +53,8 @@ def test_twins_run_beside_their_originals_and_the_claim_pairs_them(tmp_path, cap
                         "exploration_only" + report.TOLD_CATEGORY}
     table = calibration_targets.claims({}, None, rows)
     figures = [row for row in table.rows if row[0] == "context goals change the route"]
-    assert len(figures) == 2 and all(f"n={len(twins)}" in row[2] for row in figures)
+    # each method's gain, and openfrontier's minus exploration_only's
+    assert len(figures) == 3 and all(f"n={len(twins)}" in row[2] for row in figures)
 
 
 def test_twins_need_goals_with_relations(tmp_path, capsys):

@@ -170,16 +170,15 @@ def test_stream_hands_over_while_the_next_chunk_runs():
     assert counts["host_s"] < b.CHUNK_S
 
 
-def test_a_run_that_fits_one_batch_has_fewer_block_sizes():
-    """One batch (no streaming tail to hold down): two block sizes, a smaller program; a run
-    streaming more episodes than slots, and a caller that names no count, keep the loop's."""
+def test_a_run_that_fits_one_batch_steps_in_groups():
+    """One batch (no streaming tail to hold down): groups of a quarter of it, one copy of a
+    step in the program; a run streaming more episodes than slots, and a caller that names no
+    count, keep the loop's block sizes."""
     cfg = runner.RunConfig(episodes=EPISODES, batch=SLOTS, progress=False)
     default = loop.LoopConfig()
     one = cfg.loop_config((40, 40), SLOTS)
-    assert (one.sparse_levels, one.sparse_ratio) == runner.SINGLE_BATCH_SPARSE
-    assert one.sparse_levels < default.sparse_levels
+    assert one.sparse_group == -(-SLOTS // runner.SINGLE_BATCH_GROUPS) > 0
+    assert default.sparse_group == 0
     for streamed in (cfg.loop_config((40, 40), EPISODES), cfg.loop_config((40, 40))):
-        assert (streamed.sparse_levels, streamed.sparse_ratio) == (default.sparse_levels,
-                                                                   default.sparse_ratio)
-    assert dataclasses.replace(one, sparse_levels=default.sparse_levels,
-                               sparse_ratio=default.sparse_ratio) == cfg.loop_config((40, 40))
+        assert streamed.sparse_group == 0
+    assert dataclasses.replace(one, sparse_group=0) == cfg.loop_config((40, 40))

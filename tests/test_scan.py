@@ -246,7 +246,8 @@ def test_the_loop_sees_a_scans_textures_as_world_render_does(tmp_path):
     assert isinstance(textured, BVHScenes)
     cam = Camera(width=32, height=32, hfov_deg=90.0, height_m=1.0, max_depth=100.0)
     pose = jnp.asarray([0.0, 0.0, np.pi / 2])  # habitat's origin looking along -Z
-    frame, _ = objectnav.look(types.SimpleNamespace(mesh=textured, house=None), pose, cam)
+    frame, _ = objectnav.look(types.SimpleNamespace(mesh=textured, house=None, scene=None),
+                              pose, cam)
     out = tmp_path / "frame"
     assert cli.main(["world", "render", "--scene", str(path), "--pose=0,1,0,0",
                      "--resolution", "32x32", "--hfov", "90", "--out", str(out)]) in (0, None)
@@ -256,5 +257,95 @@ def test_the_loop_sees_a_scans_textures_as_world_render_does(tmp_path):
     same = np.abs(np.asarray(frame.rgb, int) - written.astype(int)).max(-1) <= 1
     assert same[hit].mean() > 0.99
     flat, _ = objectnav.look(types.SimpleNamespace(mesh=objectnav.scene_mesh(scene.mesh),
-                                                   house=None), pose, cam)
+                                                   house=None, scene=None), pose, cam)
     assert (np.asarray(flat.rgb) != np.asarray(frame.rgb)).any(-1)[hit].mean() > 0.5
+
+
+def _as_scene(exported_dir, root, folder: str, name: str) -> tuple[str, dict]:
+    """The export in ``exported_dir`` as scan ``root/folder/name.basis.glb`` (its semantic
+    files renamed with it), and its episode file with scene ids and goal keys as HM3D's name
+    them (``hm3d/val/folder/name.basis.glb``; goals_by_category keyed ``name.basis.glb_cat``)."""
+    import gzip
+    import json
+    import shutil
+
+    (root / folder).mkdir(parents=True)
+    for ext in ("basis.glb", "semantic.glb", "semantic.txt"):
+        shutil.copy(exported_dir / f"house_00000.{ext}", root / folder / f"{name}.{ext}")
+    with gzip.open(exported_dir / "episodes.json.gz", "rt") as f:
+        doc = json.load(f)
+    scene_id = f"hm3d/val/{folder}/{name}.basis.glb"
+    for ep in doc["episodes"]:
+        ep["scene_id"] = scene_id
+    doc["goals_by_category"] = {k.replace("house_00000", f"{name}.basis.glb"): v
+                                for k, v in doc["goals_by_category"].items()}
+    return scene_id, doc
+
+
+def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_path):
+    """`ofjax run --scenes-dir DIR --episodes-file EPS.json.gz`: each episode runs in the scan
+    its scene_id names (found under DIR by the tail of its path), two scans of different
+    sizes in one batch. The shortest-path agent reaches every goal (so each episode's physics,
+    grid and goals are its own scene's), and an episode of the second scan sees that scan, as
+    `ofjax world render` draws it."""
+    import dataclasses
+    import gzip
+    import json
+
+    import jax
+    import jax.numpy as jnp
+    from experiments.eval import runner
+    from sims import objectnav
+    from sims.export import mujoco_to_habitat
+    from sims.render import Camera
+
+    other = tmp_path_factory.mktemp("house1")
+    assert cli.main(["world", "export", "--seed", "1", "--out", str(other), "--mesh",
+                     "--max-edge", "1.0"]) in (0, None)
+    root = tmp_path / "scenes"
+    ids, docs = zip(*(_as_scene(src, root, f"0000{k}-scan{k}", f"scan{k}")
+                      for k, src in enumerate((exported, other))))
+    # each scan's two shortest episodes: short runs for the shortest-path agent
+    shortest = [sorted(d["episodes"], key=lambda e: e["info"]["geodesic_distance"])[:2]
+                for d in docs]
+    merged = dict(docs[0], episodes=shortest[0] + shortest[1],
+                  goals_by_category={**docs[0]["goals_by_category"],
+                                     **docs[1]["goals_by_category"]})
+    episodes = tmp_path / "val.json.gz"
+    with gzip.open(episodes, "wt") as f:
+        json.dump(merged, f)
+
+    cfg = runner.RunConfig(scenes_dir=str(root), episodes_file=str(episodes), episodes=4)
+    assert [p for p, _ in runner.scene_paths(cfg)] == [
+        str(root / f"0000{k}-scan{k}" / f"scan{k}.basis.glb") for k in (0, 1)]
+    truth, start, meta, _ = runner.scene_inputs(cfg)
+    assert np.asarray(truth.scene).tolist() == [0, 0, 1, 1]
+    assert [m["scene_id"] for m in meta] == [ids[0]] * 2 + [ids[1]] * 2
+    assert [m["episode_id"] for m in meta] == [e["episode_id"] for e in merged["episodes"]]
+    first = runner.scene_inputs(dataclasses.replace(cfg, episodes=2))  # the first scan holds them
+    assert first[0].scene is None and [m["scene_id"] for m in first[2]] == [ids[0]] * 2
+
+    # an episode of the second scan sees it: the loop's frame against world render's
+    cam = Camera(width=32, height=24)
+    pose = jnp.asarray(start[2])
+    frame, _ = objectnav.look(jax.tree.map(lambda a: a[2], truth.replace(mesh=None)).replace(
+        mesh=truth.mesh), pose, cam)
+    x, y, z = mujoco_to_habitat(np.array([start[2][0], start[2][1], cam.height_m]))
+    yaw = float(start[2][2]) - np.pi / 2  # MuJoCo yaw 0 looks along +x, habitat's along -Z
+    out = tmp_path / "frame"
+    assert cli.main(["world", "render", "--scene", str(root / "00001-scan1" / "scan1.basis.glb"),
+                     f"--pose={x},{y},{z},{yaw}", "--resolution", "32x24", "--hfov",
+                     str(cam.hfov_deg), "--out", str(out)]) in (0, None)
+    depth, seen = np.load(out / "depth.npy"), np.asarray(frame.depth)
+    hit = (depth > 0) & (depth < cam.max_depth - 0.05)  # the loop's camera reads 0 beyond
+    assert hit.mean() > 0.3
+    assert np.median(np.abs(seen - depth)[hit]) < 1e-3
+
+    out = tmp_path / "run"
+    assert cli.main(["run", "--scenes-dir", str(root), "--episodes-file", str(episodes),
+                     "--episodes", "4", "--method", "gt_path", "--max-steps", "120",
+                     "--resolution", "32x24", "--plots", "0", "--no-progress",
+                     "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["scene_id"] for r in rows) == sorted([ids[0]] * 2 + [ids[1]] * 2)
+    assert all(r["success"] for r in rows), [(r["scene_id"], r["failure_mode"]) for r in rows]

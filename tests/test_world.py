@@ -214,3 +214,29 @@ def test_one_compile_for_all_houses_and_actions(walk, houses):
         poses = np.stack([(h.room_rect[0, 0] + 1.0, h.room_rect[0, 1] + 1.0, 0.0) for h in batch])
         walk(batch, poses, rng.integers(0, 4, size=(3, T)))
     assert walk.run.traces == 1
+
+
+def test_pad_houses_keeps_each_house_and_empties_the_rest():
+    """Houses of different capacities in one batch: each keeps its slots at their indices, the
+    added ones are empty (parked boxes, nothing valid), and the world collides with the
+    padded house as with the house itself."""
+    from sims.house import pad_houses
+
+    big, small = toy_house(), toy_house(HouseSpec(max_boxes=40, max_rooms=3, max_objects=4))
+    assert small.box_valid.sum() == big.box_valid.sum()  # the same house in fewer slots
+    batch = pad_houses([big, small])
+    assert batch.box_pos.shape[:2] == (2, big.box_pos.shape[0])
+    for name in ("box_pos", "box_valid", "obj_category", "obj_valid", "room_rect", "bounds"):
+        np.testing.assert_array_equal(getattr(batch, name)[0], getattr(big, name))
+        n = getattr(small, name).shape[0] if name != "bounds" else 4
+        np.testing.assert_array_equal(getattr(batch, name)[1][:n], getattr(small, name))
+    assert not batch.box_valid[1, 40:].any() and not batch.obj_valid[1, 4:].any()
+    assert (batch.box_pos[1, 40:, 2] < -10).all()
+    poses = np.array([[1.5, 0.3, 0.0], [1.0, 2.0, 0.0], [3.0, 2.0, 0.0]], np.float32)
+    world = World.for_houses(batch)
+    one = World.for_houses(stack_houses([small]))
+    got = [bool(collides(world.model.tree_replace(world.house_fields(
+        jax.tree.map(lambda a: a[1], batch))), jnp.asarray(p))) for p in poses]
+    want = [bool(collides(one.model.tree_replace(one.house_fields(small)), jnp.asarray(p)))
+            for p in poses]
+    assert got == want and any(got) and not all(got)

@@ -63,6 +63,9 @@ def main(argv=None):
     p.add_argument("--sparse", default="", metavar="LEVELS:RATIO",
                    help="the loop's sparse block sizes (LoopConfig.sparse_levels, sparse_ratio) "
                         "instead of the run's: what one level less or more costs")
+    p.add_argument("--group", type=int, default=None, metavar="ROWS",
+                   help="run the finished-episode skipping in groups of ROWS "
+                        "(LoopConfig.sparse_group; 0: the block sizes) instead of the run's")
     a = p.parse_args(argv)
     # the load is timed as a warm run does it: from a persistent cache entry, here a fresh one
     cache = tempfile.mkdtemp(prefix="bench-program-")
@@ -77,12 +80,15 @@ def main(argv=None):
     if a.sparse:
         levels, ratio = (int(v) for v in a.sparse.split(":"))
         lcfg = dataclasses.replace(lcfg, sparse_levels=levels, sparse_ratio=ratio)
+    if a.group is not None:
+        lcfg = dataclasses.replace(lcfg, sparse_group=a.group)
     b = Batches(inp.truth, inp.start, inp.keys, inp.manager, lcfg, a.batch,
                 runner.network_weights(cfg))
     args = b.inputs_of(np.arange(1))
     counts = stage_counts(jax.make_jaxpr(b._chunk)(*args))
     print(f"{a.split}, batch {a.batch}, {a.resolution}, sparse levels {lcfg.sparse_levels} "
-          f"ratio {lcfg.sparse_ratio}, on {jax.devices()[0].device_kind}")
+          f"ratio {lcfg.sparse_ratio} group {lcfg.sparse_group}, on "
+          f"{jax.devices()[0].device_kind}")
     print(f"jaxpr equations {sum(counts.values())}: "
           + ", ".join(f"{k} {v}" for k, v in counts.most_common()))
     t = time.perf_counter()

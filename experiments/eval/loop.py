@@ -82,11 +82,16 @@ class LoopConfig:
         compute every step of every episode and keep what is needed (the same results from a
         smaller program; beyond any batch: the benchmarks' reference path).
       sparse_levels, sparse_ratio: the block sizes the skipping of finished episodes chooses
-        from (the batch, 1/ratio of it, ...: ``sparse_batch.tiers``; keyframe detection has
-        its own, in ``observe``). Episodes end over hundreds of steps with ~10% running to
-        the step limit; halving blocks keep a step's cost within 2x of its running episodes'
-        down to 1/4 of the batch (blocks of 1/8: up to 8x), at one more copy of a step in the
-        compiled program per level (measured in BENCHMARKS.md's log).
+        from (the batch, 1/ratio of it, ...: ``sparse_batch.tiers``; keyframe detection runs
+        in groups instead, ``detect_group``). Episodes end over hundreds of steps with ~10%
+        running to the step limit; halving blocks keep a step's cost within 2x of its running
+        episodes' down to 1/4 of the batch (blocks of 1/8: up to 8x), at one more copy of a
+        step in the compiled program per level (measured in BENCHMARKS.md's log).
+      sparse_group: > 0: the skipping of finished episodes runs the running ones this many
+        at a time in a loop instead (``sparse_batch.cond``'s ``group``): one copy of a step in
+        the program, whatever the batch (the block sizes above: one copy per size).
+      detect_group: keyframe frames the geometric detector takes at once under vmap
+        (``robot.step.detect``).
     """
 
     camera: Camera = Camera()
@@ -103,6 +108,8 @@ class LoopConfig:
     sparse_min_batch: int = 32
     sparse_levels: int = 3
     sparse_ratio: int = 2
+    sparse_group: int = 0
+    detect_group: int = nav_step.DETECT_GROUP
 
     def __post_init__(self):
         if self.controller not in CONTROLLERS:
@@ -190,7 +197,8 @@ class Observation:
 
 
 def _sparse(cfg: LoopConfig) -> dict:
-    return dict(min_batch=cfg.sparse_min_batch, levels=cfg.sparse_levels, ratio=cfg.sparse_ratio)
+    return dict(min_batch=cfg.sparse_min_batch, levels=cfg.sparse_levels, ratio=cfg.sparse_ratio,
+                group=cfg.sparse_group)
 
 
 def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
@@ -199,24 +207,11 @@ def observe(truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
     episode observes nothing (all zeros: no keyframe, no question)."""
     frame, T_wc, keyframe, wanted = sparse_batch.cond(
         ~s.done, functools.partial(_look, cfg=cfg), truth, s, params, **_sparse(cfg))
-    mp = params.manager
+    # Outside the cond over running episodes above (a finished one has no keyframe), so that
+    # the program holds one copy of the detector, not one per block size of that cond.
     K = jnp.asarray(intrinsics(cfg.camera))
-
-    def detect(rgb, depth, T_wc, K, agent, mp, net):
-        return ofa.perceive(rgb, depth, T_wc, K, agent, cfg.agent, mp, net)
-    # About 1/keyframe_interval (1/6) of the running episodes are on a keyframe: blocks of 1/4
-    # of the batch hold them. But episodes that start together keyframe together, every sixth
-    # step all of them, and the steps between hold only the few that face an emergency
-    # rotation: FrontierNet, whose cost is all per frame, runs on the keyframes in groups of
-    # the frames it sees at once instead (one copy of it in the program; at most a group's
-    # frames wasted a step, not a quarter of the batch). Outside the cond over running
-    # episodes above (a finished one has no keyframe), so that the program holds one copy of
-    # each detection block, not one per block size of that cond.
-    group = cfg.agent.learned.network_frames if cfg.agent.frontiers == "learned" else 0
-    with jax.named_scope("detect"):
-        fr = sparse_batch.cond(keyframe, detect, frame.rgb, frame.depth, T_wc, K, s.agent, mp,
-                               params.frontiers, min_batch=cfg.sparse_min_batch, levels=2,
-                               ratio=4, group=group)
+    fr = nav_step.detect(keyframe, frame.rgb, frame.depth, T_wc, K, s.agent, params.manager,
+                         params.frontiers, cfg.agent, cfg.sparse_min_batch, cfg.detect_group)
     return Observation(frame=frame, T_wc=T_wc, keyframe=keyframe, frontiers=fr,
                        presence_wanted=wanted)
 
@@ -329,7 +324,7 @@ def run_chunk(model, truth: EpisodeTruth, s: EpisodeState, params: LoopParams,
 # episodes of a scene share it, so it is passed once (unmapped) instead of once per episode.
 TRUTH_AXES = EpisodeTruth(house=0, goal_field=0, grid_origin=0, goal=0, goal_mask=0,
                           goal_room=0, vlm_kind=0, driver=0, perception=0,
-                          mesh=None)
+                          mesh=None, scene=0)
 
 
 def batched(model_axes, cfg: LoopConfig, params_axis=None):

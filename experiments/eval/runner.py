@@ -15,6 +15,7 @@ import sys
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -42,7 +43,7 @@ from policies.pointnav_convert import load_params
 from sims import episodes as ep_lib
 from sims import habitat_episodes, mesh_scene, navgrid, objectnav, objectnav_episodes, scan
 from sims.objectnav_episodes import category_twins, default_perception, episode_inputs
-from sims.house import House, empty_house
+from sims.house import House, empty_house, pad_houses
 from sims.splits import load_split
 from sims.render import Camera
 
@@ -51,9 +52,9 @@ MAX_BATCH = 1024
 # that wait on the longest episodes; the default CPU job's loop took 3.1 s through 2 slots and
 # 18.0 s through 16, the same rows (BENCHMARKS.md). Streamed runs on a CPU default to this.
 CPU_STREAM_SLOTS = 2
-# (LoopConfig.sparse_levels, sparse_ratio) of a run whose episodes fit in one batch: the batch
-# and a quarter of it (RunConfig.loop_config)
-SINGLE_BATCH_SPARSE = (2, 4)
+# A run whose episodes fit in one batch skips finished episodes in groups of this share of the
+# batch (LoopConfig.sparse_group; RunConfig.loop_config)
+SINGLE_BATCH_GROUPS = 4
 FAILURE_CODE_NO_FRONTIERS = 1
 EXTERNAL_VLMS = ("openai", "hf")  # real models behind ofjax.serving (experiments.eval.vlm_loop)
 HF_MODULES = ("torch", "transformers", "PIL")  # what --vlm hf loads (pyproject's hf extra)
@@ -132,6 +133,7 @@ class RunConfig:
     plots: int = 4
     progress: bool = True
     scene: str = ""  # mesh file: run the habitat episodes of episodes_file on it
+    scenes_dir: str = ""  # or scans under it: each episode in the scan its scene_id names
     semantics: str = ""  # the scene's annotation file (sims/mesh_scene.py)
     episodes_file: str = ""  # habitat ObjectNav .json.gz
     vlm_url: str = ""  # openai: the server's OpenAI-compatible root, e.g. http://host:8000/v1
@@ -207,7 +209,7 @@ class RunConfig:
             raise ValueError("--episodes and --max-steps must be positive")
         if not 0.0 <= self.goal_context <= 1.0:
             raise ValueError(f"--goal-context {self.goal_context} is not a probability in [0, 1]")
-        if self.context_twins and (self.goal_context <= 0 or self.scene):
+        if self.context_twins and (self.goal_context <= 0 or self.on_scans):
             raise ValueError("--context-twins needs goals with relations: --goal-context above "
                              "0, on a procedural split (not --scene)")
         if self.controller not in loop.CONTROLLERS:
@@ -230,14 +232,24 @@ class RunConfig:
             raise ValueError("--frontiers learned and --frontier-weights go together")
         if self.frontier_weights:  # load now: a bad folder fails before compiling
             detector_weights(self.frontier_weights)
-        if bool(self.scene) != bool(self.episodes_file) or (self.semantics and not self.scene):
-            raise ValueError("--scene and --episodes-file go together, and --semantics with "
-                             "them (without it the scene is a scan in HM3D's layout, its "
-                             "NAME.semantic.glb and NAME.semantic.txt beside it)")
-        if self.agent and (self.method != ("openfrontier",) or self.grid or self.scene
+        if self.scene and self.scenes_dir:
+            raise ValueError("--scene or --scenes-dir: one scan, or the scans an episode file "
+                             "names under a folder, not both")
+        if self.on_scans != bool(self.episodes_file) or (self.semantics and not self.scene):
+            raise ValueError("--scene (or --scenes-dir) and --episodes-file go together, and "
+                             "--semantics with --scene (without it the scene is a scan in "
+                             "HM3D's layout, its NAME.semantic.glb and NAME.semantic.txt beside "
+                             "it)")
+        if self.agent and (self.method != ("openfrontier",) or self.grid or self.on_scans
                            or len(self.vlm) > 1 or self.external):
             raise ValueError("--agent runs one agent on a split's episodes with one simulated "
                              "VLM: not with --method, a grid, --scene or an external --vlm")
+
+    @property
+    def on_scans(self) -> bool:
+        """Whether the episodes come from an episode file on mesh scenes (--scene or
+        --scenes-dir) instead of procedural houses."""
+        return bool(self.scene or self.scenes_dir)
 
     def manager_params(self) -> ManagerParams:
         """The paper's thresholds with ``manager`` applied (ValueError on an unknown field)."""
@@ -323,11 +335,13 @@ class RunConfig:
         the split's (OVON counts 0.25 m from a view point, HM3D and MP3D 0.1 m).
 
         ``episodes``: the run's episode count (all variants). A run whose episodes fit in one
-        batch skips finished episodes in blocks of the batch and a quarter of it
-        (``SINGLE_BATCH_SPARSE``) instead of the loop's default three sizes: its wait is
-        mostly compiling or loading the program, which one size less makes a third smaller,
-        while its loop gets 6% slower (BENCHMARKS.md). A run streaming more episodes than
-        slots keeps the three sizes, which hold its tail's cost down."""
+        batch steps its running episodes in groups of a quarter of the batch
+        (``SINGLE_BATCH_GROUPS``: one copy of a step in the program) instead of the loop's
+        three block sizes (a copy each): its wait is mostly compiling or loading the program,
+        which this makes smaller (the 2,000-episode run's compile 51.5 -> 33.9 s, its warm
+        load 4.1 -> 2.4 s beyond the episodes, on an H100) at a slower loop (6.6 -> 7.5 s;
+        BENCHMARKS.md). A run streaming more episodes than slots keeps the three sizes, which
+        hold its long tail's cost down."""
         cells = 2 * max(grid_shape)
         pointnav = (pointnav_controller.ControllerConfig(controller_weights(self.weights)[1],
                                                          sample=self.pointnav_sample)
@@ -340,7 +354,7 @@ class RunConfig:
                  if self.frontier_weights else ofa.AgentConfig())
         sparse = {}
         if episodes is not None and episodes <= batch_size(self, episodes):
-            sparse = dict(zip(("sparse_levels", "sparse_ratio"), SINGLE_BATCH_SPARSE))
+            sparse = dict(sparse_group=-(-batch_size(self, episodes) // SINGLE_BATCH_GROUPS))
         return loop.LoopConfig(camera=Camera(width=self.width, height=self.height), agent=agent,
                                controller=self.controller, pointnav=pointnav,
                                planner=planner.PlannerConfig(map_size=cells),
@@ -374,40 +388,89 @@ def select_episodes(cfg: RunConfig, ep_cfg: ep_lib.EpisodeConfig):
     return objectnav_episodes.select(cfg.split, cfg.seed, cfg.episodes, cfg.categories, ep_cfg)
 
 
+def resolve_scene(root: str, scene_id: str) -> str:
+    """The mesh file of an episode's ``scene_id`` under ``root``: ``root/scene_id`` as habitat
+    joins them, else the longest tail of scene_id's path that exists under root (a file that
+    names ``data/scene_datasets/hm3d/val/NAME/ID.basis.glb`` found as ``root/NAME/ID.basis.glb``
+    or ``root/ID.basis.glb``). ValueError naming both otherwise."""
+    parts = Path(scene_id).parts
+    for k in range(len(parts)):
+        path = Path(root, *parts[k:])
+        if path.is_file():
+            return str(path)
+    raise ValueError(f"--scenes-dir {root}: no scene file for scene_id {scene_id!r} (tried "
+                     f"{Path(root, scene_id)} and the shorter tails of its path)")
+
+
+def scene_paths(cfg: RunConfig) -> list[tuple[str, str | None]]:
+    """(mesh file, the scene_id whose episodes run on it; None: all the file's) of each scene
+    a run on scans reads, in the order the episode file first names them."""
+    if cfg.scene:
+        return [(cfg.scene, None)]
+    return [(resolve_scene(cfg.scenes_dir, sid), sid)
+            for sid in habitat_episodes.scene_ids(cfg.episodes_file)]
+
+
+def _padded(field: np.ndarray, shape) -> np.ndarray:
+    """A (Hg, Wg) DistanceToGoal field grown to ``shape`` with unreachable (inf) cells, which
+    lie beyond the scene's own grid (its origin stays the corner)."""
+    out = np.full(shape, np.inf, np.float32)
+    out[:field.shape[0], :field.shape[1]] = field
+    return out
+
+
 def scene_inputs(cfg: RunConfig):
-    """Device inputs of a mesh-scene run: the first ``cfg.episodes`` episodes of the file whose
-    category is wanted and whose goal is reachable from the start on the scene's navigable grid.
+    """Device inputs of a run on scans: the first ``cfg.episodes`` episodes of the file (scene
+    by scene, ``scene_paths``, reading no scan past the one that completes them) whose
+    category is wanted and whose goal is reachable from the
+    start on its scene's navigable grid. Several scenes share one BVH hierarchy
+    (``EpisodeTruth.scene`` picks an episode's) and pad their houses and grids to the largest.
 
     Returns (EpisodeTruth batch, start poses (N, 3), metadata list, excluded count). Raises
     ValueError (naming the file) on a bad scene, annotation or episode file.
     """
     spec = mesh_scene.SceneSpec(max_triangles=None, max_boxes=None, max_objects=None)
-    scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(cfg.scene, cfg.semantics, spec)
-                               if cfg.semantics else scan.load_scan_scene(cfg.scene, spec))
-    nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
-    eps = habitat_episodes.load_habitat_episodes(cfg.episodes_file, nav, scene.house.bounds[:2])
     wanted = set(cfg.categories) or set(load_split(cfg.split).goal_categories)
-    reachable = np.isfinite(eps.d0)
-    rows = [i for i in range(len(eps.d0)) if reachable[i] and eps.goal_text[i] in wanted]
+    scenes, files, rows, excluded = [], [], [], 0
+    for path, sid in scene_paths(cfg):
+        scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(path, cfg.semantics, spec)
+                                   if cfg.semantics else scan.load_scan_scene(path, spec))
+        nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
+        eps = habitat_episodes.load_habitat_episodes(cfg.episodes_file, nav,
+                                                     scene.house.bounds[:2], scene_id=sid)
+        reachable = np.isfinite(eps.d0)
+        excluded += int((~reachable).sum())
+        rows += [(len(scenes), i) for i in range(len(eps.d0))
+                 if reachable[i] and eps.goal_text[i] in wanted]
+        scenes.append(scene)
+        files.append(eps)
+        if len(rows) >= cfg.episodes:  # the later scenes' scans are not needed
+            break
     rows = rows[: cfg.episodes]
     if not rows:
         raise ValueError(f"{cfg.episodes_file}: no reachable episode of the wanted categories")
-    tile = lambda v: np.repeat(np.asarray(v)[None], len(rows), 0)  # noqa: E731
-    house = jax.tree.map(tile, scene.house)
-    cat = eps.category[rows]
+    which = np.array([s for s, _ in rows], np.int32)
+    house = jax.tree.map(lambda a: a[which], pad_houses([s.house for s in scenes]))
+    shape = tuple(max(f.goal_field.shape[k + 1] for f in files) for k in (0, 1))
+    cat = np.array([files[s].category[i] for s, i in rows], np.int32)
     goal_mask = house.obj_valid & (house.obj_category == cat[:, None])
-    truth = EpisodeTruth(house=house, goal_field=eps.goal_field[rows],
+    mesh = (objectnav.scene_mesh(scenes[0].mesh, scenes[0].textures) if len(scenes) == 1 else
+            objectnav.scenes_mesh([(s.mesh, s.textures) for s in scenes]))
+    truth = EpisodeTruth(house=house,
+                         goal_field=np.stack([_padded(files[s].goal_field[i], shape)
+                                              for s, i in rows]),
                          grid_origin=house.bounds[:, :2], goal=cat, goal_mask=goal_mask,
                          goal_room=np.full_like(cat, -1),
                          vlm_kind=np.zeros_like(cat), driver=np.zeros_like(cat),
                          perception=default_perception(len(rows)),
                          # shared by the episodes: loop.TRUTH_AXES
-                         mesh=objectnav.scene_mesh(scene.mesh, scene.textures))
-    meta = [dict(episode_id=eps.episode_id[i], scene_id=eps.scene_id[i],
-                 object_category=eps.goal_text[i], goal_text=eps.goal_text[i], relation="none",
-                 geodesic_distance=float(eps.d0[i]))
-            for i in rows]
-    return truth, eps.start_pose[rows], meta, int((~reachable).sum())
+                         mesh=mesh, scene=which if len(scenes) > 1 else None)
+    meta = [dict(episode_id=files[s].episode_id[i], scene_id=files[s].scene_id[i],
+                 object_category=files[s].goal_text[i], goal_text=files[s].goal_text[i],
+                 relation="none", geodesic_distance=float(files[s].d0[i]))
+            for s, i in rows]
+    start = np.stack([files[s].start_pose[i] for s, i in rows])
+    return truth, start, meta, excluded
 
 
 def external_vlm(cfg: RunConfig) -> tuple:
@@ -670,7 +733,7 @@ RUN_FILES = ("config.json", "results.jsonl", "summary.json")
 # not depend on them): free to change on --resume.
 UNCHECKED_FIELDS = ("run.out", "run.progress", "run.vlm_max_failure_share",
                     "run.vlm_failure_min_queries", "run.vlm_cache_gb", "loop.sparse_levels",
-                    "loop.sparse_ratio")
+                    "loop.sparse_ratio", "loop.sparse_group", "loop.detect_group")
 
 
 def check_out(out: str, resume: bool) -> None:
@@ -789,7 +852,7 @@ class RunInputs:
 def prepare(cfg: RunConfig, inputs=None) -> RunInputs:
     """The episodes of ``cfg`` under each of its variants. ``inputs``: ``scene_inputs(cfg)``
     when already loaded."""
-    if cfg.scene:
+    if cfg.on_scans:
         truth, start, meta, excluded = scene_inputs(cfg) if inputs is None else inputs
     else:
         ep_cfg = ep_lib.EpisodeConfig(context=cfg.goal_context)
@@ -838,7 +901,7 @@ def compile_ahead(cfg: RunConfig) -> threading.Thread | None:
     Returns the thread, or None where the run compiles another way (a mesh scene, an external
     VLM, several devices or processes, the program cache off). A failure here only warns: the
     run then compiles as it would have."""
-    if (cfg.scene or cfg.external or not program_cache.enabled_by_env()
+    if (cfg.on_scans or cfg.external or not program_cache.enabled_by_env()
             or distributed.process()[1] > 1 or len(episode_devices()) > 1):
         return None
 

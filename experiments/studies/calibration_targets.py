@@ -157,6 +157,21 @@ def claims(splits: dict[str, list[dict]], quality: list[dict] | None,
                      f"{method}: SR told the goal with its relation minus told only its "
                      f"category (same episodes and instances, paired, n={d['n']})",
                      Interval(d["mean"], d["low"], d["high"])])
+    methods = {r["method"] for r in context or []}
+    if {"openfrontier", "exploration_only"} <= methods:
+        # What the frontier scores add to the context's gain, beyond verification's (which
+        # exploration_only, whose scores are constant, has too): a difference of the paired
+        # differences on the episodes all four runs share.
+        runs = [told(context, m, how) for m in ("exploration_only", "openfrontier")
+                for how in ("category", "goal")]
+        shared = sorted(set.intersection(*(set(r) for r in runs)))
+        gain = [[float(g[k]["success"]) - float(c[k]["success"]) for k in shared]
+                for c, g in (runs[:2], runs[2:])]
+        d = stats.cluster_paired_difference(*gain, [k[1] for k in shared])
+        body.append(["context goals change the route", "hm3d-like",
+                     "the frontier scores' share: openfrontier's gain from the relation minus "
+                     f"exploration_only's (paired, n={d['n']})",
+                     Interval(d["mean"], d["low"], d["high"])])
     return Table("claims", ["claim", "split", "figure", "measured (95% CI over houses)"], body,
                  intervals=("measured (95% CI over houses)",))
 
