@@ -6,6 +6,12 @@ convention ((x, y, z)_habitat = (x, z, -y)_mujoco, rotations about +y by yaw - p
 episode, the DistanceToGoal field: the geodesic distance on the scene's navigable grid to the
 cells of the view points of its goals (``goals_by_category["{basename(scene_id)}_{category}"]``,
 or the episode's own ``goals`` when a file fills them in).
+
+A large dataset (HM3D ObjectNav v2, MP3D) keeps its episodes in one file per scene beside the
+split's file: ``val/val.json.gz`` (often with an empty ``episodes`` list) and
+``val/content/{scene}.json.gz``, each with its own ``goals_by_category``. As habitat-lab's
+dataset loader does, the episodes of a split file are its own followed by those of every
+``content/*.json.gz`` beside it, in sorted file-name order.
 """
 from __future__ import annotations
 
@@ -59,9 +65,8 @@ def _episode_goals(path, doc, ep):
     return goals
 
 
-def _read(path: Path) -> tuple[dict, list]:
-    """(document, its non-empty ``episodes`` list) of a habitat episode file; ValueError naming
-    the file otherwise."""
+def _load(path: Path) -> dict:
+    """The document of one gzipped JSON episode file; ValueError naming the file otherwise."""
     if not path.is_file():
         file_error(path, "episode file not found")
     try:
@@ -69,21 +74,50 @@ def _read(path: Path) -> tuple[dict, list]:
             doc = json.load(f)
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
         file_error(path, f"not a gzipped JSON episode file ({e})")
-    episodes = require_field(path, doc, "episodes", list, "top level")
-    if not episodes:
-        file_error(path, "no episodes")
-    return doc, episodes
+    require_field(path, doc, "episodes", list, "top level")
+    return doc
+
+
+def content_files(path) -> list[Path]:
+    """The per-scene files of a split file ``path``: ``content/*.json.gz`` beside it, sorted by
+    name (habitat-lab's order); [] for a file without a ``content`` folder."""
+    folder = Path(path).parent / "content"
+    return sorted(folder.glob("*.json.gz")) if folder.is_dir() else []
+
+
+def _scene_names(scene_id: str) -> set[str]:
+    """The names a per-scene file of ``scene_id`` goes by: its mesh's name without its
+    suffixes (``TEEsavR23oF`` of ``.../00800-TEEsavR23oF/TEEsavR23oF.basis.glb``) and its
+    folder's (``00800-TEEsavR23oF``)."""
+    p = Path(scene_id)
+    return {p.name.split(".")[0], p.parent.name} - {""}
+
+
+def _documents(path: Path, scene_id: str | None = None):
+    """(file, document) of the split file and then of its per-scene files; with ``scene_id``
+    only the per-scene file named after that scene where there is one (else all of them).
+    ValueError naming the file when none of them holds an episode."""
+    doc = _load(path)
+    parts = content_files(path)
+    if scene_id is not None:
+        named = [f for f in parts if f.name[: -len(".json.gz")] in _scene_names(scene_id)]
+        parts = named or parts
+    docs = [(path, doc)] + [(f, _load(f)) for f in parts]
+    if not any(d["episodes"] for _, d in docs):
+        file_error(path, "no episodes" + (" (nor in content/*.json.gz beside it)"
+                                          if content_files(path) else ""))
+    return docs
 
 
 def scene_ids(path) -> list[str]:
-    """The distinct ``scene_id`` values of an episode file, in the order they first appear."""
-    path = Path(path)
-    _, episodes = _read(path)
+    """The distinct ``scene_id`` values of an episode file (and its per-scene files), in the
+    order they first appear."""
     out = {}
-    for k, ep in enumerate(episodes):
-        if "scene_id" not in ep:
-            file_error(path, f"episodes[{k}]: missing field 'scene_id'")
-        out.setdefault(str(ep["scene_id"]), None)
+    for file, doc in _documents(Path(path)):
+        for k, ep in enumerate(doc["episodes"]):
+            if "scene_id" not in ep:
+                file_error(file, f"episodes[{k}]: missing field 'scene_id'")
+            out.setdefault(str(ep["scene_id"]), None)
     return list(out)
 
 
@@ -98,7 +132,8 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
     gives distances >= those over all of them).
 
     Args:
-      path: the episode file.  nav: (Hg, Wg) bool navigable grid.
+      path: the episode file (a split file reads its per-scene files too: module docstring).
+        nav: (Hg, Wg) bool navigable grid.
       origin: (2,) world (x, y) of the grid corner, m.  resolution: cell side, m.
       scene_id: only the episodes of this ``scene_id`` (a file over many scenes, the grid
         that scene's); None: all of them.
@@ -107,24 +142,25 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
       category or an episode without goals.
     """
     path = Path(path)
-    doc, episodes = _read(path)
     nav = np.asarray(nav, bool)
     origin = np.asarray(origin, np.float32)
     fields, rows = {}, []
-    for k, ep in enumerate(episodes):
+    episodes = [(file, doc, k, ep) for file, doc in _documents(path, scene_id)
+                for k, ep in enumerate(doc["episodes"])]
+    for file, doc, k, ep in episodes:
         where = f"episodes[{k}]"
         for key in ("episode_id", "scene_id", "start_position", "start_rotation",
                     "object_category"):
             if key not in ep:
-                file_error(path, f"{where}: missing field {key!r}")
+                file_error(file, f"{where}: missing field {key!r}")
         if scene_id is not None and str(ep["scene_id"]) != scene_id:
             continue
         cat = ep["object_category"]
         if cat not in CATEGORIES:
-            file_error(path, f"{where}: unknown object_category {cat!r}")
-        goals = _episode_goals(path, doc, ep)
+            file_error(file, f"{where}: unknown object_category {cat!r}")
+        goals = _episode_goals(file, doc, ep)
         points = [vp["agent_state"]["position"] for g in goals for vp in g.get("view_points", [])]
-        key = (Path(ep["scene_id"]).name, cat) if not ep.get("goals") else (where,)
+        key = (Path(ep["scene_id"]).name, cat) if not ep.get("goals") else (str(file), where)
         if key not in fields:
             xy = habitat_to_mujoco(np.reshape(points, (-1, 3)))[:, :2].astype(np.float32)
             ij = np.asarray(world_to_cell(xy, origin, resolution))

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import gzip
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -455,6 +456,47 @@ def test_episode_file_errors(tmp_path, exported):
         habitat_episodes.load_habitat_episodes(bad, nav, [0.0, 0.0])
     with pytest.raises(ValueError, match="episode file not found"):
         habitat_episodes.load_habitat_episodes(tmp_path / "none.json.gz", nav, [0.0, 0.0])
+    # HM3D v2's layout: a split file without episodes, and a per-scene file that lacks a field
+    split = tmp_path / "val" / "val.json.gz"
+    (split.parent / "content").mkdir(parents=True)
+    for path, d in ((split, dict(doc, episodes=[])),
+                    (split.parent / "content" / "house_00000.json.gz", dict(doc, episodes=[]))):
+        with gzip.open(path, "wt") as f:
+            json.dump(d, f)
+    with pytest.raises(ValueError, match=r"val.json.gz: no episodes \(nor in content"):
+        habitat_episodes.scene_ids(split)
+    with gzip.open(split.parent / "content" / "house_00000.json.gz", "wt") as f:
+        json.dump(dict(doc, episodes=[{k: v for k, v in e.items() if k != "start_position"}
+                                      for e in doc["episodes"]]), f)
+    with pytest.raises(ValueError, match=r"house_00000.json.gz.*missing field 'start_position'"):
+        habitat_episodes.load_habitat_episodes(split, nav, [0.0, 0.0])
+
+
+def test_per_scene_episode_files_read_as_one(tmp_path, exported, scene):
+    """A split file and its content/{scene}.json.gz hold the episodes of one file: the same
+    rows, also when the scene's own file is read alone (``scene_id``) beside another's."""
+    paths, _ = exported
+    with gzip.open(paths["episodes"], "rt") as f:
+        doc = json.load(f)
+    split = tmp_path / "val" / "val.json.gz"
+    (split.parent / "content").mkdir(parents=True)
+    sid = doc["episodes"][0]["scene_id"]
+    other = dict(doc, episodes=[dict(e, scene_id="hm3d/val/00009-other/other.basis.glb")
+                                for e in doc["episodes"]], goals_by_category={})
+    for path, d in ((split, dict(doc, episodes=doc["episodes"][:1])),
+                    (split.parent / "content" / f"{Path(sid).name.split('.')[0]}.json.gz",
+                     dict(doc, episodes=doc["episodes"][1:])),
+                    (split.parent / "content" / "other.json.gz", other)):
+        with gzip.open(path, "wt") as f:
+            json.dump(d, f)
+    nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
+    whole = habitat_episodes.load_habitat_episodes(paths["episodes"], nav, scene.house.bounds[:2])
+    assert habitat_episodes.scene_ids(split) == [sid, other["episodes"][0]["scene_id"]]
+    parts = habitat_episodes.load_habitat_episodes(split, nav, scene.house.bounds[:2],
+                                                   scene_id=sid)
+    assert parts.episode_id == whole.episode_id
+    np.testing.assert_array_equal(parts.start_pose, whole.start_pose)
+    np.testing.assert_array_equal(parts.goal_field, whole.goal_field)
 
 
 # ---------------------------------------------------------------- the episode loop on a scene

@@ -285,9 +285,11 @@ def _as_scene(exported_dir, root, folder: str, name: str) -> tuple[str, dict]:
 def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_path):
     """`ofjax run --scenes-dir DIR --episodes-file EPS.json.gz`: each episode runs in the scan
     its scene_id names (found under DIR by the tail of its path), two scans of different
-    sizes in one batch. The shortest-path agent reaches every goal (so each episode's physics,
-    grid and goals are its own scene's), and an episode of the second scan sees that scan, as
-    `ofjax world render` draws it."""
+    sizes in one batch, from HM3D v2's layout (a split file without episodes, one
+    content/{scene}.json.gz per scene with its own goals) as from one file over both scenes.
+    The shortest-path agent reaches every goal (so each episode's physics, grid and goals are
+    its own scene's), and an episode of the second scan sees that scan, as `ofjax world
+    render` draws it."""
     import dataclasses
     import gzip
     import json
@@ -295,9 +297,14 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
     import jax
     import jax.numpy as jnp
     from experiments.eval import runner
-    from sims import objectnav
+    from sims import habitat_episodes, objectnav
     from sims.export import mujoco_to_habitat
     from sims.render import Camera
+
+    def write(path, doc):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with gzip.open(path, "wt") as f:
+            json.dump(doc, f)
 
     other = tmp_path_factory.mktemp("house1")
     assert cli.main(["world", "export", "--seed", "1", "--out", str(other), "--mesh",
@@ -308,12 +315,16 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
     # each scan's two shortest episodes: short runs for the shortest-path agent
     shortest = [sorted(d["episodes"], key=lambda e: e["info"]["geodesic_distance"])[:2]
                 for d in docs]
+    episodes = tmp_path / "v2" / "val" / "val.json.gz"  # written in reverse: read sorted
+    for k in (1, 0):
+        write(episodes.parent / "content" / f"scan{k}.json.gz", dict(docs[k], episodes=shortest[k]))
+    write(episodes, dict(docs[0], episodes=[], goals_by_category={}))
     merged = dict(docs[0], episodes=shortest[0] + shortest[1],
                   goals_by_category={**docs[0]["goals_by_category"],
                                      **docs[1]["goals_by_category"]})
-    episodes = tmp_path / "val.json.gz"
-    with gzip.open(episodes, "wt") as f:
-        json.dump(merged, f)
+    write(tmp_path / "one.json.gz", merged)
+    assert habitat_episodes.scene_ids(episodes) == list(ids)
+    assert habitat_episodes.scene_ids(tmp_path / "one.json.gz") == list(ids)
 
     cfg = runner.RunConfig(scenes_dir=str(root), episodes_file=str(episodes), episodes=4)
     assert [p for p, _ in runner.scene_paths(cfg)] == [
@@ -322,6 +333,9 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
     assert np.asarray(truth.scene).tolist() == [0, 0, 1, 1]
     assert [m["scene_id"] for m in meta] == [ids[0]] * 2 + [ids[1]] * 2
     assert [m["episode_id"] for m in meta] == [e["episode_id"] for e in merged["episodes"]]
+    one = runner.scene_inputs(dataclasses.replace(cfg, episodes_file=str(tmp_path / "one.json.gz")))
+    np.testing.assert_array_equal(one[1], start)
+    np.testing.assert_array_equal(one[0].goal_field, truth.goal_field)
     first = runner.scene_inputs(dataclasses.replace(cfg, episodes=2))  # the first scan holds them
     assert first[0].scene is None and [m["scene_id"] for m in first[2]] == [ids[0]] * 2
 
