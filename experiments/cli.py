@@ -168,6 +168,9 @@ def build_parser() -> argparse.ArgumentParser:
     exp.add_argument("--max-edge", type=float, default=0.0,
                      help="--mesh: split triangles until no edge is longer than this, m (a "
                           "scan's triangle sizes; 0: 12 triangles a box)")
+    exp.add_argument("--storeys", type=int, default=1,
+                     help="--mesh: a scan of this many storeys, houses 0, 1, ... of (split, "
+                          "seed) stacked, with every storey's episodes on its own floor")
     add_split_flag(exp, help="the house is house 0 of (split, seed), as in `ofjax run`; ")
     ren = wsub.add_parser("render", help="depth.npy, rgb.png, semantic.npy at a pose")
     ren.add_argument("--seed", type=int, help="a procedural house of --split")
@@ -295,9 +298,12 @@ def _cmd_world(args):
     if args.world_command == "export":
         if args.max_edge < 0 or (args.max_edge and not args.mesh):
             raise UsageError("--max-edge is a length in m >= 0, for --mesh")
+        if args.storeys < 1 or (args.storeys > 1 and not args.mesh):
+            raise UsageError("--storeys is a count >= 1, for --mesh")
         if args.mesh:
             from sims.scan import export_scan
-            paths = export_scan(args.seed, args.out, split=args.split, max_edge=args.max_edge)
+            paths = export_scan(args.seed, args.out, split=args.split, max_edge=args.max_edge,
+                                storeys=args.storeys)
         else:
             from sims.export import export_world
             paths = export_world(args.seed, args.out, split=args.split)

@@ -121,8 +121,28 @@ def scene_ids(path) -> list[str]:
     return list(out)
 
 
+def start_heights(path, scene_id: str | None = None) -> np.ndarray:
+    """(N,) float64 habitat y (the height, m) of each episode's start, of ``scene_id``'s
+    episodes (None: all), in the order ``load_habitat_episodes`` reads them."""
+    out = []
+    for file, doc in _documents(Path(path), scene_id):
+        for k, ep in enumerate(doc["episodes"]):
+            if scene_id is None or str(ep.get("scene_id")) == scene_id:
+                position = ep.get("start_position")
+                if not isinstance(position, list) or len(position) != 3:
+                    file_error(file, f"episodes[{k}]: want start_position [x, y, z]")
+                out.append(float(position[1]))
+    return np.asarray(out, np.float64)
+
+
+def _within(position, heights) -> bool:
+    """Whether a habitat position's height lies in [lo, hi) of ``heights`` (None: any)."""
+    return heights is None or heights[0] <= position[1] < heights[1]
+
+
 def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
-                          scene_id: str | None = None) -> HabitatEpisodes:
+                          scene_id: str | None = None,
+                          heights: tuple | None = None) -> HabitatEpisodes:
     """Reads a habitat ObjectNav ``.json.gz`` (docs: FACTS section 2) into the MuJoCo frame.
 
     Positions map as (x, y, z)_habitat -> (x, -z)_mujoco on the floor (habitat's y is the
@@ -137,6 +157,9 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
       origin: (2,) world (x, y) of the grid corner, m.  resolution: cell side, m.
       scene_id: only the episodes of this ``scene_id`` (a file over many scenes, the grid
         that scene's); None: all of them.
+      heights: (lo, hi) habitat y, m: only the episodes starting at a height in [lo, hi),
+        and of their goals' view points only those in it (the grid is that floor's; HM3D
+        v2's episodes stay on their start's floor); None: all.
     Raises:
       ValueError naming the file on a missing file, bad JSON, a missing field, an unknown
       category or an episode without goals.
@@ -153,13 +176,15 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
                     "object_category"):
             if key not in ep:
                 file_error(file, f"{where}: missing field {key!r}")
-        if scene_id is not None and str(ep["scene_id"]) != scene_id:
+        if ((scene_id is not None and str(ep["scene_id"]) != scene_id)
+                or not _within(ep["start_position"], heights)):
             continue
         cat = ep["object_category"]
         if cat not in CATEGORIES:
             file_error(file, f"{where}: unknown object_category {cat!r}")
         goals = _episode_goals(file, doc, ep)
-        points = [vp["agent_state"]["position"] for g in goals for vp in g.get("view_points", [])]
+        points = [vp["agent_state"]["position"] for g in goals for vp in g.get("view_points", [])
+                  if _within(vp["agent_state"]["position"], heights)]
         key = (Path(ep["scene_id"]).name, cat) if not ep.get("goals") else (str(file), where)
         if key not in fields:
             xy = habitat_to_mujoco(np.reshape(points, (-1, 3)))[:, :2].astype(np.float32)
@@ -177,7 +202,9 @@ def load_habitat_episodes(path, nav, origin, resolution: float = 0.1,
                      (ep.get("info") or {}).get("geodesic_distance", np.nan),
                      str(ep["episode_id"]), ep["scene_id"], cat))
     if not rows:
-        file_error(path, f"no episodes of scene_id {scene_id!r}")
+        file_error(path, f"no episodes of scene_id {scene_id!r}"
+                         + (f" starting at heights in [{heights[0]}, {heights[1]})"
+                            if heights is not None else ""))
     return HabitatEpisodes(
         start_pose=np.stack([r[0] for r in rows]).reshape(-1, 3),
         category=np.array([r[1] for r in rows], np.int32),

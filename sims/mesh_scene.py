@@ -11,7 +11,10 @@ converts habitat's y-up frame to MuJoCo's z-up one, and returns a ``MeshScene``:
 
 Frames: the mesh and the annotation are in habitat's frame (y up); MuJoCo = (x, -z, y)_habitat
 (``sims.export.habitat_to_mujoco``), then z is shifted so that habitat's y = ``floor_height`` is
-the floor z = 0. One floor only.
+the floor z = 0. The scene is that floor: faces in the agent's height band above it are
+obstacles, and so is every cell without floor under it (an upward face within ``FLOOR_BAND``
+of z = 0): a stairwell, a void over the storey below, the ground outside. A scan of several
+storeys is one scene per floor (``sims.scan.load_scan_floors``).
 
 Annotation file (JSON, written by ``write_house_mesh`` for procedural houses)::
 
@@ -46,6 +49,8 @@ from sims.trirender import MAX_TRIANGLES, TriMesh
 FORMAT = "ofjax-semantics-1"
 MESH_SUFFIXES = (".glb", ".gltf", ".obj")
 DEFAULT_ROOM_TYPE = "hallway"
+FLOOR_BAND = 0.1  # m: an upward face within this of the floor's height is floor (scans are rough)
+FLOOR_NORMAL = 0.9  # the least z component of a floor face's unit normal (slopes up to ~25 deg)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,7 +97,8 @@ class MeshScene:
     Attributes:
       mesh: TriMesh with T = spec.max_triangles slots, MuJoCo frame.
       house: House of spec.house_spec (box slots = collision boxes, rooms, objects, bounds).
-      occupancy: (Hc, Wc) bool obstacle cells of side spec.cell from house.bounds[:2].
+      occupancy: (Hc, Wc) bool obstacle cells of side spec.cell from house.bounds[:2] (an
+        obstacle in the height band or no floor).
       object_ids: annotation ``id`` of each object slot (len = number of objects).
       nodes: {node name: (first face, face count)} in the concatenated face order.
       spec: the SceneSpec it was loaded with.
@@ -301,10 +307,23 @@ def _object_tables(objects, tris, rect, room_slot, spec: SceneSpec, path):
     return cat, room, aabb, np.arange(o_cap) < len(objects), inst
 
 
+def floor_cells(tris, origin, cell: float, shape) -> np.ndarray:
+    """(Hc, Wc) bool cells over floor: an upward face (unit normal's z at least
+    ``FLOOR_NORMAL``; counter-clockwise seen from above, as glTF's front faces) within
+    ``FLOOR_BAND`` of z = 0. tris: (T, 3, 3) simulator frame, floor at z = 0."""
+    tris = np.asarray(tris, np.float64)
+    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    up = n[:, 2] >= FLOOR_NORMAL * np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+    near = (tris[..., 2].min(1) <= FLOOR_BAND) & (tris[..., 2].max(1) >= -FLOOR_BAND)
+    return occupancy.rasterize(tris[up & near], origin, cell, shape, -FLOOR_BAND, FLOOR_BAND)
+
+
 def _collision_boxes(tris, bounds, spec: SceneSpec, path):
-    """Occupancy grid and the box slot arrays (pos, half, valid) of the merged rectangles."""
+    """Occupancy grid (obstacles and cells without floor) and the box slot arrays (pos, half,
+    valid) of the merged rectangles."""
     shape = tuple(int(np.ceil((bounds[k + 2] - bounds[k]) / spec.cell - 1e-6)) for k in (1, 0))
     grid = occupancy.rasterize(tris, bounds[:2], spec.cell, shape, spec.z_lo, spec.z_hi)
+    grid |= ~floor_cells(tris, bounds[:2], spec.cell, shape)
     rects = occupancy.merge_rectangles(grid)
     if spec.max_boxes is None:
         spec = dataclasses.replace(spec, max_boxes=max(1, len(rects)))

@@ -14,6 +14,9 @@ the simulator's frame, the file's own coordinates.
 from __future__ import annotations
 
 import csv
+import dataclasses
+import gzip
+import json
 from pathlib import Path
 
 import jax
@@ -139,7 +142,27 @@ def object_colour(instance: int) -> int:
     return (instance * 0x9E3779) % 0xFFFFFF + 1  # a stride coprime with 2^24 - 1 spreads them
 
 
-def write_scan(house: House, out_dir, name: str, max_edge: float = 0.0) -> dict:
+STOREY_SLAB = 0.3  # m: from a storey's ceiling top to the floor above (slab and services)
+
+
+def storey_height(houses) -> float:
+    """The height, m, at which one house of ``houses`` stands on the one below: its tallest
+    box (the ceiling) and ``STOREY_SLAB`` above it, rounded up to 0.1 m, so that the ceiling
+    below lies beyond the floor band (``mesh_scene.FLOOR_BAND``) of the floor above."""
+    top = max(float(np.max((h.box_pos + h.box_half)[np.asarray(h.box_valid, bool), 2]))
+              for h in houses)
+    return float(np.ceil((top + STOREY_SLAB) * 10.0 - 1e-6) / 10.0)
+
+
+def _storey_offsets(houses) -> tuple[list, list]:
+    """(instance id offsets, room id offsets) of each storey: storey k's objects and rooms
+    follow those of the storeys below it."""
+    obj = np.cumsum([0] + [len(h.obj_valid) for h in houses])[:-1]
+    room = np.cumsum([0] + [len(h.room_valid) for h in houses])[:-1]
+    return [int(v) for v in obj], [int(v) for v in room]
+
+
+def write_scan(house: House | list, out_dir, name: str, max_edge: float = 0.0) -> dict:
     """A procedural house as a scan in HM3D's layout, Z-up as HM3D's raw files are (the
     simulator's frame as it is):
 
@@ -152,14 +175,23 @@ def write_scan(house: House, out_dir, name: str, max_edge: float = 0.0) -> dict:
       * ``NAME.semantic.txt``: the header line, then ``id,HEXCOLOUR,"category",room`` for every
         object, id its instance id (object index + 1, as the box renderer's frames give it).
 
+    A list of houses is a scan of several storeys: house k stands at k * ``storey_height``
+    with its object ids and rooms after those of the houses below (``_storey_offsets``).
+
     Returns {"mesh", "semantic_mesh", "semantic_table": path}.
     """
     import trimesh
 
-    parts = mesh_scene._house_parts(house)
-    tri = np.concatenate([t for _, t, _, _ in parts])
-    rgba = np.concatenate([c for _, _, c, _ in parts])
-    inst = np.concatenate([np.full(len(t), i) for _, t, _, i in parts])
+    houses = [house] if isinstance(house, House) else list(house)
+    rise = storey_height(houses)
+    obj_off, room_off = _storey_offsets(houses)
+    tri, rgba, inst = [], [], []
+    for k, h in enumerate(houses):
+        for _, t, c, i in mesh_scene._house_parts(h):
+            tri.append(t + np.array([0.0, 0.0, k * rise]))
+            rgba.append(c)
+            inst.append(np.full(len(t), i + obj_off[k] if i > 0 else 0))
+    tri, rgba, inst = np.concatenate(tri), np.concatenate(rgba), np.concatenate(inst)
     if max_edge > 0:
         tri, src = split_triangles(tri, max_edge)
         rgba, inst = rgba[src], inst[src]
@@ -177,26 +209,74 @@ def write_scan(house: House, out_dir, name: str, max_edge: float = 0.0) -> dict:
                                vertex_colors=np.repeat(colours, 3, axis=0))
         mesh.export(str(paths[key]), file_type="glb")
     lines = [SEMANTIC_HEADER]
-    for o in np.flatnonzero(house.obj_valid):
-        category = CATEGORIES[int(house.obj_category[o])]
-        lines.append(f'{o + 1},{object_colour(int(o) + 1):06X},"{category}",'
-                     f'{int(house.obj_room[o])}')
+    for k, h in enumerate(houses):
+        for o in np.flatnonzero(h.obj_valid):
+            category = CATEGORIES[int(h.obj_category[o])]
+            ident = int(o) + 1 + obj_off[k]
+            lines.append(f'{ident},{object_colour(ident):06X},"{category}",'
+                         f'{int(h.obj_room[o]) + room_off[k]}')
     paths["semantic_table"].write_text("\n".join(lines) + "\n")
     return paths
 
 
+def storeys_dataset(docs: list, houses) -> dict:
+    """One habitat episode file over a scan of storeys (``write_scan`` of ``houses``) from
+    each storey's own (``docs[k]``, ``sims.export.habitat_dataset`` of house k): positions
+    raised by the storey's height, object and room ids offset as the scan's, every episode in
+    the scene of storey 0's episodes, a category's instances of all storeys under one goal key
+    (as a multi-storey HM3D scene lists them)."""
+    scene = docs[0]["episodes"][0]["scene_id"]
+    rise = storey_height(houses)
+    obj_off, room_off = _storey_offsets(houses)
+
+    def up(position, k):
+        return [position[0], position[1] + k * rise, position[2]]
+
+    episodes, goals = [], {}
+    for k, doc in enumerate(docs):
+        for ep in doc["episodes"]:
+            info = dict(ep["info"], closest_goal_object_id=ep["info"]["closest_goal_object_id"]
+                        + obj_off[k],
+                        goal_object_ids=[o + obj_off[k] for o in ep["info"]["goal_object_ids"]])
+            episodes.append(dict(ep, scene_id=scene, start_position=up(ep["start_position"], k),
+                                 info=info))
+        for key, records in doc["goals_by_category"].items():
+            category = records[0]["object_category"]
+            goals.setdefault(f"{Path(scene).name}_{category}", []).extend(
+                dict(g, position=up(g["position"], k), object_id=g["object_id"] + obj_off[k],
+                     object_name_id=g["object_name_id"] + obj_off[k],
+                     object_name=f"{category}_{g['object_id'] + obj_off[k]}",
+                     room_id=g["room_id"] + room_off[k],
+                     view_points=[dict(v, agent_state=dict(v["agent_state"],
+                                                           position=up(v["agent_state"]
+                                                                       ["position"], k)))
+                                  for v in g["view_points"]])
+                for g in records)
+    return dict(docs[0], episodes=episodes, goals_by_category=goals)
+
+
 def export_scan(seed: int, out_dir, split: str = "hm3d-like", max_edge: float = 0.0,
-                cfg: ep_lib.EpisodeConfig = ep_lib.EpisodeConfig()) -> dict:
+                cfg: ep_lib.EpisodeConfig = ep_lib.EpisodeConfig(), storeys: int = 1) -> dict:
     """``sims.export.export_world``'s files of house 0 of (split, seed) and the same house as a
     scan in HM3D's layout beside them (``write_scan``, named as the episodes' scene: e.g.
     ``house_00000.basis.glb``): one house that runs as boxes and as a scan. Returns the paths
-    of both."""
+    of both.
+
+    ``storeys`` > 1: the scan stacks houses 0, 1, ... of (split, seed), and the episode file
+    holds every storey's episodes, each on its own floor (``storeys_dataset``); the box-world
+    files stay house 0's."""
+    if storeys < 1:
+        raise ValueError(f"storeys must be at least 1, got {storeys}")
     cfg = cfg.for_split(split)
-    eps = ep_lib.make_episodes(split, seed, [0], cfg)
+    eps = ep_lib.make_episodes(split, seed, range(storeys), cfg)
     paths = export.write_world(eps, out_dir, cfg)
-    house = jax.tree.map(lambda v: np.asarray(v[0]), eps.houses)
+    houses = [jax.tree.map(lambda v, k=k: np.asarray(v[k]), eps.houses) for k in range(storeys)]
+    if storeys > 1:
+        with gzip.open(paths["episodes"], "wt") as f:
+            json.dump(storeys_dataset([export.habitat_dataset(eps, k, cfg)
+                                       for k in range(storeys)], houses), f)
     name = ep_lib.scene_name(int(eps.house_ids[0]))
-    return {**paths, **write_scan(house, out_dir, name, max_edge)}
+    return {**paths, **write_scan(houses if storeys > 1 else houses[0], out_dir, name, max_edge)}
 
 
 SCAN_SPEC = mesh_scene.SceneSpec(max_triangles=None, max_boxes=None, max_objects=None)
@@ -210,13 +290,24 @@ def load_scan_scene(mesh_path, spec: mesh_scene.SceneSpec = SCAN_SPEC,
     of ``CATEGORIES`` (with spaces for underscores or the other way: "tv monitor"). The
     layout gives regions but no room types or extents: the scene is one room of
     ``mesh_scene.DEFAULT_ROOM_TYPE`` over its footprint. Objects whose names are no category
-    are structure.
+    are structure. The floor is ``spec.floor_height``'s (``load_scan_floors``: others).
 
     The semantic mesh must hold the scan's triangles in the scan's order (as
     ``write_scan`` writes them), since ids pass from triangle to triangle of the same index.
     A textured scan keeps its textures (``MeshScene.textures``), which the loop's BVH caster
     samples. ValueError naming the file otherwise, or where the semantic files are missing.
     """
+    return load_scan_floors(mesh_path, [None], spec, up)[0]
+
+
+def load_scan_floors(mesh_path, near, spec: mesh_scene.SceneSpec = SCAN_SPEC,
+                     up: str = "auto") -> list[mesh_scene.MeshScene]:
+    """The scan (read once, as ``load_scan_scene`` reads it) as one MeshScene per floor: the
+    floor of ``near[k]`` is the scan's floor surface nearest that height (``floor_surface``;
+    habitat's y, m: e.g. the height of an episode's start on the navmesh), or
+    ``spec.floor_height`` for None. Every floor keeps the whole scan's triangles and objects
+    (a stairwell shows the storey above); its obstacles, floor cells and so its navigable grid
+    are its own."""
     sem_glb, sem_txt = beside(mesh_path)
     if sem_glb is None or sem_txt is None:
         file_error(mesh_path, "no NAME.semantic.glb and NAME.semantic.txt beside it (or give "
@@ -244,5 +335,43 @@ def load_scan_scene(mesh_path, spec: mesh_scene.SceneSpec = SCAN_SPEC,
         lo, hi = np.searchsorted(rank[order], [obj, obj + 1])
         objects.append((obj, category[obj], int(lo), int(hi), None))
     textures = (uv[order], tex[order], images) if (tex >= 0).any() else None
-    return mesh_scene.scene_of(tri[order].astype(np.float64), rgb[order], [], objects, {}, spec,
-                               mesh_path, sem_txt, textures)
+    tri = tri[order].astype(np.float64)
+    floors = [spec if h is None else
+              dataclasses.replace(spec, floor_height=floor_surface(tri, h)) for h in near]
+    return [mesh_scene.scene_of(tri, rgb[order], [], objects, {}, f, mesh_path, sem_txt,
+                                textures) for f in floors]
+
+
+FLOOR_GAP = 1.0  # m: starts closer in height than this stand on one floor (a storey is ~3 m)
+FLOOR_SEARCH = 0.3  # m: how far from a start's height its floor surface is looked for
+
+
+def floor_levels(heights, gap: float = FLOOR_GAP) -> tuple[np.ndarray, np.ndarray]:
+    """Episode starts grouped by floor: sorted heights (habitat's y, m) split where two
+    neighbours lie more than ``gap`` apart. Returns (the median height of each floor (F,),
+    each start's floor (N,) int)."""
+    h = np.asarray(heights, np.float64)
+    order = np.argsort(h, kind="stable")
+    group = np.concatenate([[0], np.cumsum(np.diff(h[order]) > gap)])
+    floor = np.empty(len(h), np.int64)
+    floor[order] = group
+    levels = np.array([np.median(h[floor == k]) for k in range(int(group[-1]) + 1 if len(h) else 0)])
+    return levels, floor
+
+
+def floor_surface(tris, near: float, search: float = FLOOR_SEARCH) -> float:
+    """The height (z, m) of the floor surface nearest ``near``: the area-weighted median
+    height of the upward faces (``mesh_scene.FLOOR_NORMAL``) whose centres lie within
+    ``search`` of it; ``near`` itself where there are none. tris: (T, 3, 3) simulator frame."""
+    tris = np.asarray(tris, np.float64)
+    n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    area = np.linalg.norm(n, axis=1)
+    z = tris[..., 2].mean(1)
+    pick = (n[:, 2] >= mesh_scene.FLOOR_NORMAL * np.maximum(area, 1e-12)) & (
+        np.abs(z - near) <= search)
+    if not pick.any():
+        return float(near)
+    z, w = z[pick], area[pick]
+    order = np.argsort(z, kind="stable")
+    cum = np.cumsum(w[order])
+    return float(z[order][np.searchsorted(cum, 0.5 * cum[-1])])

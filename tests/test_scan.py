@@ -145,13 +145,46 @@ def test_an_exported_house_renders_as_its_boxes(exported, tmp_path):
     assert checked == 1
 
 
-@pytest.mark.parametrize("flags", [["--max-edge", "0.5"], ["--mesh", "--max-edge", "-1"]])
+@pytest.mark.parametrize("flags", [["--max-edge", "0.5"], ["--mesh", "--max-edge", "-1"],
+                                   ["--storeys", "2"], ["--mesh", "--storeys", "0"]])
 def test_bad_export_requests_are_one_line_errors(flags, tmp_path, capsys):
     assert cli.main(["world", "export", "--seed", "0", "--out", str(tmp_path / "x"),
                      *flags]) == 2
     err = capsys.readouterr().err
-    assert "--max-edge" in err and len(err.strip().splitlines()) == 1
+    assert flags[-2] in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_floors_from_the_starts_and_the_mesh():
+    """Starts group into floors by height; each floor's surface is the mesh's upward faces
+    nearest it (not a table top, not the ceiling below); a cell without floor under it is no
+    floor cell (a stairwell)."""
+    from sims import mesh_scene
+    from sims.mesh_scene import _box_triangles
+
+    levels, floor = scan.floor_levels([3.02, 0.0, 0.05, 2.98, 3.0])
+    np.testing.assert_allclose(levels, [0.05 / 2, 3.0])
+    assert floor.tolist() == [1, 0, 0, 1, 1]
+    assert scan.floor_levels([])[0].shape == (0,)
+    # storey 0: a 4 x 4 m slab top at z = 0 and a table top at 0.7; storey 1: its slab top at
+    # 3.0 with a 1 x 1 m stairwell at x, y in [1, 2] (four boxes round it), the ceiling below
+    # at 2.6 (its box's upward face)
+    lower = [_box_triangles([2, 2, -0.05], [2, 2, 0.05]),
+             _box_triangles([3, 3, 0.68], [0.4, 0.4, 0.02]),
+             _box_triangles([2, 2, 2.55], [2, 2, 0.05])]
+    upper = [_box_triangles(c, h) for c, h in (
+        ([0.5, 2, 2.95], [0.5, 2, 0.05]), ([3, 2, 2.95], [1, 2, 0.05]),
+        ([1.5, 0.5, 2.95], [0.5, 0.5, 0.05]), ([1.5, 3, 2.95], [0.5, 1, 0.05]))]
+    tris = np.concatenate(lower + upper)
+    assert scan.floor_surface(tris, 0.05) == pytest.approx(0.0)
+    assert scan.floor_surface(tris, 2.9) == pytest.approx(3.0)
+    assert scan.floor_surface(tris, 10.0) == 10.0  # no face near: the height itself
+    shifted = tris - np.array([0.0, 0.0, 3.0])
+    cells = mesh_scene.floor_cells(shifted, [0.0, 0.0], 0.25, (16, 16))
+    hole = np.zeros((16, 16), bool)
+    hole[4:8, 4:8] = True  # y, x in [1, 2] m
+    np.testing.assert_array_equal(cells, ~hole)
+    assert mesh_scene.floor_cells(tris, [0.0, 0.0], 0.25, (16, 16)).all()
 
 
 def test_ofjax_run_on_an_exported_scan_reads_hm3d_layout(exported, tmp_path):
@@ -284,12 +317,12 @@ def _as_scene(exported_dir, root, folder: str, name: str) -> tuple[str, dict]:
 
 def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_path):
     """`ofjax run --scenes-dir DIR --episodes-file EPS.json.gz`: each episode runs in the scan
-    its scene_id names (found under DIR by the tail of its path), two scans of different
-    sizes in one batch, from HM3D v2's layout (a split file without episodes, one
-    content/{scene}.json.gz per scene with its own goals) as from one file over both scenes.
-    The shortest-path agent reaches every goal (so each episode's physics, grid and goals are
-    its own scene's), and an episode of the second scan sees that scan, as `ofjax world
-    render` draws it."""
+    its scene_id names (found under DIR by the tail of its path) and on the floor it starts
+    on, two scans of different sizes in one batch, the second of two storeys, from HM3D v2's
+    layout (a split file without episodes, one content/{scene}.json.gz per scene with its own
+    goals) as from one file over both scenes. The shortest-path agent reaches every goal (so
+    each episode's physics, grid and goals are its own floor's), and an episode on the upper
+    floor sees that floor, as `ofjax world render` draws it."""
     import dataclasses
     import gzip
     import json
@@ -308,13 +341,20 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
 
     other = tmp_path_factory.mktemp("house1")
     assert cli.main(["world", "export", "--seed", "1", "--out", str(other), "--mesh",
-                     "--max-edge", "1.0"]) in (0, None)
+                     "--max-edge", "1.0", "--storeys", "2"]) in (0, None)
     root = tmp_path / "scenes"
     ids, docs = zip(*(_as_scene(src, root, f"0000{k}-scan{k}", f"scan{k}")
                       for k, src in enumerate((exported, other))))
-    # each scan's two shortest episodes: short runs for the shortest-path agent
-    shortest = [sorted(d["episodes"], key=lambda e: e["info"]["geodesic_distance"])[:2]
-                for d in docs]
+
+    def nearest(eps):  # the shortest-path agent's shortest run
+        return min(eps, key=lambda e: e["info"]["geodesic_distance"])
+
+    # the first scan's two shortest episodes, and the shortest of each floor of the second
+    rise = max(e["start_position"][1] for e in docs[1]["episodes"])
+    assert rise > 2.0
+    shortest = [sorted(docs[0]["episodes"], key=lambda e: e["info"]["geodesic_distance"])[:2],
+                [nearest([e for e in docs[1]["episodes"] if (e["start_position"][1] > 1) == up])
+                 for up in (False, True)]]
     episodes = tmp_path / "v2" / "val" / "val.json.gz"  # written in reverse: read sorted
     for k in (1, 0):
         write(episodes.parent / "content" / f"scan{k}.json.gz", dict(docs[k], episodes=shortest[k]))
@@ -330,7 +370,11 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
     assert [p for p, _ in runner.scene_paths(cfg)] == [
         str(root / f"0000{k}-scan{k}" / f"scan{k}.basis.glb") for k in (0, 1)]
     truth, start, meta, _ = runner.scene_inputs(cfg)
-    assert np.asarray(truth.scene).tolist() == [0, 0, 1, 1]
+    assert np.asarray(truth.scene).tolist() == [0, 0, 1, 2]  # the second scan's two floors
+    # the upper floor's goal field reaches its own goals only (a view point of the floor below
+    # would shorten it): the file's geodesic distance, up to the grid's
+    file_d0 = [e["info"]["geodesic_distance"] for e in merged["episodes"]]
+    assert all(-0.15 <= m["geodesic_distance"] - d <= 0.5 for m, d in zip(meta, file_d0))
     assert [m["scene_id"] for m in meta] == [ids[0]] * 2 + [ids[1]] * 2
     assert [m["episode_id"] for m in meta] == [e["episode_id"] for e in merged["episodes"]]
     one = runner.scene_inputs(dataclasses.replace(cfg, episodes_file=str(tmp_path / "one.json.gz")))
@@ -339,13 +383,14 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
     first = runner.scene_inputs(dataclasses.replace(cfg, episodes=2))  # the first scan holds them
     assert first[0].scene is None and [m["scene_id"] for m in first[2]] == [ids[0]] * 2
 
-    # an episode of the second scan sees it: the loop's frame against world render's
+    # the episode on the second scan's upper floor sees that floor: the loop's frame against
+    # world render's
     cam = Camera(width=32, height=24)
-    pose = jnp.asarray(start[2])
-    frame, _ = objectnav.look(jax.tree.map(lambda a: a[2], truth.replace(mesh=None)).replace(
+    pose = jnp.asarray(start[3])
+    frame, _ = objectnav.look(jax.tree.map(lambda a: a[3], truth.replace(mesh=None)).replace(
         mesh=truth.mesh), pose, cam)
-    x, y, z = mujoco_to_habitat(np.array([start[2][0], start[2][1], cam.height_m]))
-    yaw = float(start[2][2]) - np.pi / 2  # MuJoCo yaw 0 looks along +x, habitat's along -Z
+    x, y, z = mujoco_to_habitat(np.array([start[3][0], start[3][1], rise + cam.height_m]))
+    yaw = float(start[3][2]) - np.pi / 2  # MuJoCo yaw 0 looks along +x, habitat's along -Z
     out = tmp_path / "frame"
     assert cli.main(["world", "render", "--scene", str(root / "00001-scan1" / "scan1.basis.glb"),
                      f"--pose={x},{y},{z},{yaw}", "--resolution", "32x24", "--hfov",

@@ -419,12 +419,26 @@ def _padded(field: np.ndarray, shape) -> np.ndarray:
     return out
 
 
+def _floors(cfg: RunConfig, path: str, sid: str | None, spec: mesh_scene.SceneSpec):
+    """[(MeshScene, heights)] of one scene file: with ``--semantics`` the annotated scene, one
+    floor (heights None: all its episodes); a scan, one scene per floor that its episodes start
+    on (``scan.floor_levels``), each with the habitat heights [lo, hi) of its episodes'
+    starts (the midpoints to the floors beside it)."""
+    if cfg.semantics:
+        return [(mesh_scene.load_mesh_scene(path, cfg.semantics, spec), None)]
+    levels, _ = scan.floor_levels(habitat_episodes.start_heights(cfg.episodes_file, sid))
+    cuts = np.concatenate([[-np.inf], 0.5 * (levels[1:] + levels[:-1]), [np.inf]])
+    scenes = scan.load_scan_floors(path, list(levels), spec)
+    return [(scene, (float(cuts[k]), float(cuts[k + 1]))) for k, scene in enumerate(scenes)]
+
+
 def scene_inputs(cfg: RunConfig):
     """Device inputs of a run on scans: the first ``cfg.episodes`` episodes of the file (scene
-    by scene, ``scene_paths``, reading no scan past the one that completes them) whose
-    category is wanted and whose goal is reachable from the
-    start on its scene's navigable grid. Several scenes share one BVH hierarchy
-    (``EpisodeTruth.scene`` picks an episode's) and pad their houses and grids to the largest.
+    by scene, ``scene_paths``, and floor by floor, ``_floors``, reading no scan past the one
+    that completes them) whose category is wanted and whose goal is reachable from the start
+    on its floor's navigable grid. Several scenes (or floors of one) share one BVH
+    hierarchy (``EpisodeTruth.scene`` picks an episode's) and pad their houses and grids to the
+    largest; each floor holds its own copy of its scan's triangles.
 
     Returns (EpisodeTruth batch, start poses (N, 3), metadata list, excluded count). Raises
     ValueError (naming the file) on a bad scene, annotation or episode file.
@@ -433,17 +447,17 @@ def scene_inputs(cfg: RunConfig):
     wanted = set(cfg.categories) or set(load_split(cfg.split).goal_categories)
     scenes, files, rows, excluded = [], [], [], 0
     for path, sid in scene_paths(cfg):
-        scene = mesh_scene.trimmed(mesh_scene.load_mesh_scene(path, cfg.semantics, spec)
-                                   if cfg.semantics else scan.load_scan_scene(path, spec))
-        nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
-        eps = habitat_episodes.load_habitat_episodes(cfg.episodes_file, nav,
-                                                     scene.house.bounds[:2], scene_id=sid)
-        reachable = np.isfinite(eps.d0)
-        excluded += int((~reachable).sum())
-        rows += [(len(scenes), i) for i in range(len(eps.d0))
-                 if reachable[i] and eps.goal_text[i] in wanted]
-        scenes.append(scene)
-        files.append(eps)
+        for scene, heights in _floors(cfg, path, sid, spec):
+            scene = mesh_scene.trimmed(scene)
+            nav = navgrid.navigable(scene.house, mesh_scene.navgrid_config(scene))
+            eps = habitat_episodes.load_habitat_episodes(
+                cfg.episodes_file, nav, scene.house.bounds[:2], scene_id=sid, heights=heights)
+            reachable = np.isfinite(eps.d0)
+            excluded += int((~reachable).sum())
+            rows += [(len(scenes), i) for i in range(len(eps.d0))
+                     if reachable[i] and eps.goal_text[i] in wanted]
+            scenes.append(scene)
+            files.append(eps)
         if len(rows) >= cfg.episodes:  # the later scenes' scans are not needed
             break
     rows = rows[: cfg.episodes]
