@@ -403,7 +403,8 @@ def test_ofjax_run_on_many_scans_in_one_batch(exported, tmp_path_factory, tmp_pa
     out = tmp_path / "run"
     assert cli.main(["run", "--scenes-dir", str(root), "--episodes-file", str(episodes),
                      "--episodes", "4", "--method", "gt_path", "--max-steps", "120",
-                     "--resolution", "32x24", "--plots", "0", "--no-progress",
+                     # the BVH caster on the CPU: ~2,000 rays/s in the loop
+                     "--resolution", "16x16", "--plots", "0", "--no-progress",
                      "--out", str(out)]) == 0
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
     assert sorted(r["scene_id"] for r in rows) == sorted([ids[0]] * 2 + [ids[1]] * 2)
