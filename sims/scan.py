@@ -219,13 +219,12 @@ def write_scan(house: House | list, out_dir, name: str, max_edge: float = 0.0) -
     return paths
 
 
-def storeys_dataset(docs: list, houses) -> dict:
+def storeys_dataset(docs: list, houses, scene: str) -> dict:
     """One habitat episode file over a scan of storeys (``write_scan`` of ``houses``) from
     each storey's own (``docs[k]``, ``sims.export.habitat_dataset`` of house k): positions
     raised by the storey's height, object and room ids offset as the scan's, every episode in
-    the scene of storey 0's episodes, a category's instances of all storeys under one goal key
-    (as a multi-storey HM3D scene lists them)."""
-    scene = docs[0]["episodes"][0]["scene_id"]
+    scene ``scene`` (its id), a category's instances of all storeys under one goal key (as a
+    multi-storey HM3D scene lists them)."""
     rise = storey_height(houses)
     obj_off, room_off = _storey_offsets(houses)
 
@@ -240,7 +239,7 @@ def storeys_dataset(docs: list, houses) -> dict:
                         goal_object_ids=[o + obj_off[k] for o in ep["info"]["goal_object_ids"]])
             episodes.append(dict(ep, scene_id=scene, start_position=up(ep["start_position"], k),
                                  info=info))
-        for key, records in doc["goals_by_category"].items():
+        for records in doc["goals_by_category"].values():
             category = records[0]["object_category"]
             goals.setdefault(f"{Path(scene).name}_{category}", []).extend(
                 dict(g, position=up(g["position"], k), object_id=g["object_id"] + obj_off[k],
@@ -274,7 +273,8 @@ def export_scan(seed: int, out_dir, split: str = "hm3d-like", max_edge: float = 
     if storeys > 1:
         with gzip.open(paths["episodes"], "wt") as f:
             json.dump(storeys_dataset([export.habitat_dataset(eps, k, cfg)
-                                       for k in range(storeys)], houses), f)
+                                       for k in range(storeys)], houses,
+                                      ep_lib.scene_id(split, int(eps.house_ids[0]))), f)
     name = ep_lib.scene_name(int(eps.house_ids[0]))
     return {**paths, **write_scan(houses if storeys > 1 else houses[0], out_dir, name, max_edge)}
 
