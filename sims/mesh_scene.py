@@ -308,12 +308,12 @@ def _object_tables(objects, tris, rect, room_slot, spec: SceneSpec, path):
 
 
 def floor_cells(tris, origin, cell: float, shape) -> np.ndarray:
-    """(Hc, Wc) bool cells over floor: an upward face (unit normal's z at least
-    ``FLOOR_NORMAL``; counter-clockwise seen from above, as glTF's front faces) within
-    ``FLOOR_BAND`` of z = 0. tris: (T, 3, 3) simulator frame, floor at z = 0."""
+    """(Hc, Wc) bool cells over floor: a level face (its unit normal's z at least
+    ``FLOOR_NORMAL`` either way: a scan's winding need not face up) within ``FLOOR_BAND`` of
+    z = 0. tris: (T, 3, 3) simulator frame, floor at z = 0."""
     tris = np.asarray(tris, np.float64)
     n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
-    up = n[:, 2] >= FLOOR_NORMAL * np.maximum(np.linalg.norm(n, axis=1), 1e-12)
+    up = np.abs(n[:, 2]) >= FLOOR_NORMAL * np.maximum(np.linalg.norm(n, axis=1), 1e-12)
     near = (tris[..., 2].min(1) <= FLOOR_BAND) & (tris[..., 2].max(1) >= -FLOOR_BAND)
     return occupancy.rasterize(tris[up & near], origin, cell, shape, -FLOOR_BAND, FLOOR_BAND)
 

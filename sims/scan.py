@@ -361,8 +361,10 @@ def floor_levels(heights, gap: float = FLOOR_GAP) -> tuple[np.ndarray, np.ndarra
 
 def floor_surface(tris, near: float, search: float = FLOOR_SEARCH) -> float:
     """The height (z, m) of the floor surface nearest ``near``: the area-weighted median
-    height of the upward faces (``mesh_scene.FLOOR_NORMAL``) whose centres lie within
-    ``search`` of it; ``near`` itself where there are none. tris: (T, 3, 3) simulator frame."""
+    height of the upward faces (``mesh_scene.FLOOR_NORMAL``; counter-clockwise seen from
+    above, glTF's front faces, so that a ceiling's underside does not count) whose centres
+    lie within ``search`` of it; ``near`` itself where there are none (a start's height on
+    the navmesh is its floor's, up to a few cm). tris: (T, 3, 3) simulator frame."""
     tris = np.asarray(tris, np.float64)
     n = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     area = np.linalg.norm(n, axis=1)

@@ -184,6 +184,9 @@ def test_floors_from_the_starts_and_the_mesh():
     hole = np.zeros((16, 16), bool)
     hole[4:8, 4:8] = True  # y, x in [1, 2] m
     np.testing.assert_array_equal(cells, ~hole)
+    flipped = shifted[:, ::-1]  # the other winding: the same floor
+    np.testing.assert_array_equal(mesh_scene.floor_cells(flipped, [0.0, 0.0], 0.25, (16, 16)),
+                                  ~hole)
     assert mesh_scene.floor_cells(tris, [0.0, 0.0], 0.25, (16, 16)).all()
 
 
